@@ -1,0 +1,111 @@
+"""Reconstruction settings: one frozen dataclass that validates itself, and the numeric tolerances."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .errors import ConfigError
+
+__all__ = ["Settings", "Tolerances", "TOLERANCES", "NORMAL_MODES"]
+
+NORMAL_MODES = ("auto", "input", "estimate")
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Numeric tolerances used by the geometric kernels, gathered in one place."""
+
+    #: rotation angles below this (radians) count as "the ball did not move" (co-circular points)
+    angle_epsilon: float = 1e-9
+    #: a seed ball must leave points out by this fraction of its radius to count as empty
+    empty_ball_margin: float = 1e-7
+    #: triangles whose squared sine of smallest angle is below this are rejected as degenerate
+    min_triangle_quality: float = 1e-10
+
+
+TOLERANCES = Tolerances()
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Options of one reconstruction.
+
+    Parameters
+    ----------
+    diameter : float or None
+        Initial ball diameter in input units; ``None`` chooses one from the point spacing.
+    max_diameter : float or None
+        Largest ball diameter tried by the growing passes; ``None`` means
+        ``DEFAULT_MAX_DIAMETER_FACTOR * diameter``.
+    growth : float
+        Factor by which the diameter grows from one pass to the next (> 1).
+    normals : {"auto", "input", "estimate"}
+        ``auto`` uses the input's normals when present and estimates them otherwise;
+        ``input`` requires them; ``estimate`` ignores them.
+    viewpoint : (3,) tuple of float or None
+        Orient estimated normals towards this scanner position instead of propagating
+        one orientation over the neighbour graph.
+    normal_neighbors : int
+        Neighbours used for PCA normal estimation.
+    max_hole : int
+        Largest boundary loop, in boundary edges, closed by Delaunay hole filling;
+        0 turns filling off.
+    rotate_ball : bool
+        When the ball reaches nothing on the normal side of an edge, pivot it on the
+        other side ("ball rotated in 3D").
+    """
+
+    diameter: float | None = None
+    max_diameter: float | None = None
+    growth: float = 1.5
+    normals: str = "auto"
+    viewpoint: tuple[float, float, float] | None = None
+    normal_neighbors: int = 16
+    max_hole: int = 64
+    rotate_ball: bool = True
+
+    DEFAULT_MAX_DIAMETER_FACTOR = 2.25
+
+    def __post_init__(self) -> None:
+        if self.diameter is not None and not (math.isfinite(self.diameter) and self.diameter > 0):
+            raise ConfigError(f"--diameter must be a positive number, got {self.diameter!r}")
+        if self.max_diameter is not None:
+            if not (math.isfinite(self.max_diameter) and self.max_diameter > 0):
+                raise ConfigError(f"--max-diameter must be a positive number, got {self.max_diameter!r}")
+            if self.diameter is not None and self.max_diameter < self.diameter:
+                raise ConfigError(
+                    f"--max-diameter ({self.max_diameter:g}) is smaller than --diameter ({self.diameter:g})"
+                )
+        if not (math.isfinite(self.growth) and self.growth > 1.0):
+            raise ConfigError(f"growth factor must be greater than 1, got {self.growth!r}")
+        if self.normals not in NORMAL_MODES:
+            raise ConfigError(f"--normals must be one of {', '.join(NORMAL_MODES)}, got {self.normals!r}")
+        if self.viewpoint is not None:
+            if len(self.viewpoint) != 3 or not all(math.isfinite(float(v)) for v in self.viewpoint):
+                raise ConfigError(f"--viewpoint must be three finite numbers X,Y,Z, got {self.viewpoint!r}")
+        if self.normal_neighbors < 3:
+            raise ConfigError(f"normal_neighbors must be at least 3, got {self.normal_neighbors}")
+        if self.max_hole < 0:
+            raise ConfigError(f"--max-hole must be 0 or more, got {self.max_hole}")
+
+    def diameters(self, initial: float) -> list[float]:
+        """Ball diameters of the successive passes, from ``initial`` up to the maximum.
+
+        Parameters
+        ----------
+        initial : float
+            The first pass's diameter (``self.diameter`` or the one chosen from spacing).
+
+        Returns
+        -------
+        list of float
+            Increasing diameters; the last one equals the maximum diameter.
+        """
+        top = self.max_diameter if self.max_diameter is not None else self.DEFAULT_MAX_DIAMETER_FACTOR * initial
+        out = [initial]
+        while out[-1] * self.growth < top * (1 - 1e-9):
+            out.append(out[-1] * self.growth)
+        if top > out[-1] * (1 + 1e-9):
+            out.append(top)
+        return out

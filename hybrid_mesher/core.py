@@ -1,0 +1,239 @@
+"""In-core reconstruction: normals, ball-pivoting passes with growing diameter, Delaunay hole filling."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from .config import Settings
+from .errors import InputError
+
+__all__ = ["PassStats", "ReconstructionStats", "ReconstructionResult", "reconstruct", "estimate_spacing"]
+
+logger = logging.getLogger(__name__)
+
+#: progress callback: (stage name, done, total)
+ProgressCallback = Callable[[str, int, int], None]
+
+
+@dataclass
+class PassStats:
+    """One ball-pivoting pass."""
+
+    diameter: float
+    triangles_added: int
+    seeds: int
+
+
+@dataclass
+class ReconstructionStats:
+    """What one reconstruction did."""
+
+    points: int = 0
+    points_used: int = 0
+    normals_source: str = ""
+    diameter: float = 0.0
+    passes: list[PassStats] = field(default_factory=list)
+    holes_found: int = 0
+    holes_filled: int = 0
+    points_added_by_filling: int = 0
+    triangles: int = 0
+    normals_time_s: float = 0.0
+    pivot_time_s: float = 0.0
+    fill_time_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ReconstructionResult:
+    """Output of :func:`reconstruct`.
+
+    Attributes
+    ----------
+    faces : (m, 3) int32
+        Triangles as indices into the input points, counter-clockwise seen from the
+        side the normals point to.
+    normals : (n, 3) float64
+        Unit normals used (given, or estimated and oriented).
+    stats : ReconstructionStats
+    """
+
+    faces: np.ndarray
+    normals: np.ndarray
+    stats: ReconstructionStats
+
+
+def estimate_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Median nearest-neighbour distance of a (sub)sample of the points.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    sample : int
+        At most this many points are queried (chosen deterministically).
+
+    Returns
+    -------
+    float
+        The median distance from a point to its nearest other point.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    if len(points) > sample:
+        idx = np.random.default_rng(seed).choice(len(points), sample, replace=False)
+        query = points[np.sort(idx)]
+    else:
+        query = points
+    d, _ = tree.query(query, k=2, workers=-1)
+    nn = d[:, 1]
+    nn = nn[nn > 0]
+    if len(nn) == 0:
+        raise InputError("all points are identical")
+    return float(np.median(nn))
+
+
+def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: Settings) -> tuple[np.ndarray, str]:
+    """The normals to pivot with and where they came from."""
+    from . import normals as normals_module
+
+    if settings.normals == "input" and normals is None:
+        raise InputError("--normals input was given but the input has no normals (nx, ny, nz)")
+    use_given = normals is not None and settings.normals in ("auto", "input")
+    if use_given:
+        n = np.asarray(normals, dtype=np.float64)
+        length = np.linalg.norm(n, axis=1)
+        good = np.isfinite(length) & (length > 1e-12)
+        if good.all():
+            n = n / length[:, None]
+            if settings.viewpoint is not None:
+                n = normals_module.orient_normals_towards(points, n, np.asarray(settings.viewpoint, np.float64))
+            return n, "input"
+        logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
+    estimated = normals_module.estimate_normals(
+        points,
+        k=settings.normal_neighbors,
+        viewpoint=None if settings.viewpoint is None else np.asarray(settings.viewpoint, np.float64),
+    )
+    return estimated, "estimated"
+
+
+def reconstruct(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    diameter: float | None = None,
+    *,
+    settings: Settings | None = None,
+    progress: ProgressCallback | None = None,
+    initial_faces: np.ndarray | None = None,
+) -> ReconstructionResult:
+    """Mesh a point cloud: ball pivoting with growing balls, then Delaunay hole filling.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Point coordinates. Rows with non-finite coordinates are left out of the mesh
+        (no face references them).
+    normals : (n, 3) float, optional
+        Per-point normals; estimated (PCA + orientation) when absent or when
+        ``settings.normals == "estimate"``.
+    diameter : float, optional
+        Initial ball diameter; overrides ``settings.diameter``. Chosen from the point
+        spacing when neither gives one.
+    settings : Settings, optional
+        All other options (growth, maximum diameter, hole size, ...).
+    progress : callable(stage, done, total), optional
+        Called after each stage.
+    initial_faces : (f, 3) int, optional
+        Triangles already decided (used to continue a mesh across a slice seam).
+
+    Returns
+    -------
+    ReconstructionResult
+
+    Raises
+    ------
+    InputError
+        Fewer than 3 usable points, or all points identical or collinear.
+    """
+    from .holes import fill_holes
+    from .pivot import ball_pivot
+
+    settings = settings or Settings()
+    if diameter is not None:
+        settings = replace(settings, diameter=float(diameter))
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"points must have shape (n, 3), got {pts.shape}")
+    n_total = len(pts)
+    stats = ReconstructionStats(points=n_total)
+    finite = np.isfinite(pts).all(axis=1)
+    # exact duplicates are meshed once: only the first occurrence takes part
+    keep_idx = np.flatnonzero(finite)
+    _, first = np.unique(pts[keep_idx], axis=0, return_index=True)
+    keep_idx = keep_idx[np.sort(first)]
+    if len(keep_idx) < 3:
+        raise InputError(f"too few usable points: {len(keep_idx)} (at least 3 are needed)")
+    local = pts[keep_idx]
+    # centring keeps full precision for projected coordinates with large offsets
+    centre = np.round(local.mean(axis=0), 0) if np.abs(local).max() > 1e3 else np.zeros(3)
+    local = local - centre
+    extent = local.max(axis=0) - local.min(axis=0)
+    if extent.max() == 0.0:
+        raise InputError("all points are identical")
+    s = np.linalg.svd(local - local.mean(axis=0), compute_uv=False)
+    if s[1] <= 1e-12 * s[0]:
+        raise InputError("all points are collinear")
+
+    t0 = time.perf_counter()
+    given = None if normals is None else np.asarray(normals, dtype=np.float64)[keep_idx]
+    local_normals, stats.normals_source = _prepare_normals(local, given, settings)
+    stats.normals_time_s = time.perf_counter() - t0
+    if progress:
+        progress("normals", 1, 1)
+
+    spacing = estimate_spacing(local)
+    d0 = settings.diameter if settings.diameter is not None else 2.0 * spacing
+    if settings.diameter is None:
+        logger.info("ball diameter %.6g chosen from the point spacing %.6g", d0, spacing)
+    stats.diameter = d0
+    diameters = settings.diameters(d0)
+
+    init_local = None
+    if initial_faces is not None and len(initial_faces):
+        remap = np.full(n_total, -1, np.int64)
+        remap[keep_idx] = np.arange(len(keep_idx))
+        init_local = remap[np.asarray(initial_faces, np.int64)]
+        init_local = init_local[(init_local >= 0).all(axis=1)]
+
+    t0 = time.perf_counter()
+    pivoted = ball_pivot(local, local_normals, diameters, initial_faces=init_local, rotate_ball=settings.rotate_ball)
+    stats.pivot_time_s = time.perf_counter() - t0
+    stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds) for p in pivoted.passes]
+    faces_local = pivoted.faces.astype(np.int64)
+    if progress:
+        progress("pivot", 1, 1)
+
+    t0 = time.perf_counter()
+    if settings.max_hole > 0:
+        used = np.zeros(len(local), bool)
+        used[faces_local.ravel()] = True
+        filled = fill_holes(local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=~used)
+        faces_local = np.asarray(filled.faces, np.int64)
+        stats.holes_found = filled.holes_found
+        stats.holes_filled = filled.holes_filled
+        stats.points_added_by_filling = filled.points_added
+    stats.fill_time_s = time.perf_counter() - t0
+    if progress:
+        progress("holes", 1, 1)
+
+    faces = keep_idx[faces_local].astype(np.int32)
+    out_normals = np.full((n_total, 3), np.nan)
+    out_normals[keep_idx] = local_normals
+    stats.triangles = len(faces)
+    stats.points_used = int(len(np.unique(faces))) if len(faces) else 0
+    logger.info("%d triangles, %d of %d points used", stats.triangles, stats.points_used, n_total)
+    return ReconstructionResult(faces=faces, normals=out_normals, stats=stats)

@@ -1,0 +1,229 @@
+"""File to file: read a PLY point cloud, reconstruct a mesh in core, write a PLY mesh."""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from . import __version__
+from .config import Settings
+from .errors import InputError, OutputError, ReconstructionError
+from .io.ply_reader import NORMAL_PROPERTIES, read_cloud
+from .io.ply_writer import PlyMeshWriter
+from .stats import PeakMemoryMonitor, RunStats, RunTimer
+
+__all__ = ["MeshFileStats", "mesh_file", "check_output_path"]
+
+logger = logging.getLogger(__name__)
+
+#: progress callback: (stage name, done, total)
+ProgressCallback = Callable[[str, int, int], None]
+
+
+@dataclass
+class MeshFileStats(RunStats):
+    """What one :func:`mesh_file` run did: a :class:`~hybrid_mesher.stats.RunStats` plus file details.
+
+    ``points`` counts the input's vertices, ``points_dropped`` those with a
+    non-finite coordinate (neither meshed nor written) and ``points_used`` the rest,
+    which were passed to the reconstruction. ``io_time_s`` holds ``"read"`` and
+    ``"write"`` seconds.
+
+    Attributes
+    ----------
+    input, output : str
+        The files read and written.
+    vertices_written : int
+        Vertices in the output (input points minus the dropped ones, plus any the
+        reconstruction added).
+    normals_added : bool
+        True when the input had no normals and float32 ``nx, ny, nz`` were added.
+    reconstruct_time_s : float
+        Wall seconds spent in :func:`~hybrid_mesher.core.reconstruct`.
+    reconstruction : dict
+        The reconstruction's own statistics (passes, holes, ...), as a dict.
+    """
+
+    input: str = ""
+    output: str = ""
+    vertices_written: int = 0
+    normals_added: bool = False
+    reconstruct_time_s: float = 0.0
+    reconstruction: dict[str, Any] = field(default_factory=dict)
+
+
+def _same_file(a: str, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathLike) -> None:
+    """Fail early, before any work, when the output cannot be written.
+
+    Raises
+    ------
+    OutputError
+        ``output_path`` is the input file, is a directory, or its folder is missing
+        or not writable.
+    """
+    out = os.fspath(output_path)
+    if _same_file(os.fspath(input_path), out):
+        raise OutputError(f"{out}: output path is the input file")
+    if os.path.isdir(out):
+        raise OutputError(f"{out}: is a directory")
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise OutputError(f"{out}: output folder does not exist")
+    if not os.access(folder, os.W_OK):
+        raise OutputError(f"{out}: cannot write: permission denied")
+
+
+def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, bool]:
+    """The input's vertex properties, plus float32 ``nx, ny, nz`` when it had none."""
+    names = vertex.dtype.names
+    if normals is None or all(n in names for n in NORMAL_PROPERTIES):
+        return vertex, False
+    # Some but not all of nx, ny, nz: the missing ones get the computed values.
+    extra = [n for n in NORMAL_PROPERTIES if n not in names]
+    dtype = np.dtype([(n, vertex.dtype.fields[n][0]) for n in names] + [(n, "<f4") for n in extra])
+    out = np.empty(len(vertex), dtype=dtype)
+    for name in names:
+        out[name] = vertex[name]
+    for k, name in enumerate(NORMAL_PROPERTIES):
+        if name in extra:
+            # points the reconstruction skipped (exact duplicates) have no normal: write 0
+            out[name] = np.nan_to_num(normals[: len(vertex), k], nan=0.0)
+    return out, True
+
+
+def _append_new_points(vertex: np.ndarray, points: np.ndarray | None, normals: np.ndarray) -> np.ndarray:
+    """Vertices for points the reconstruction added after the input ones (other properties 0)."""
+    if points is None or len(points) <= len(vertex):
+        return vertex
+    n = len(vertex)
+    added = np.zeros(len(points) - n, dtype=vertex.dtype)
+    for k, name in enumerate(("x", "y", "z")):
+        added[name] = points[n:, k]
+    if len(normals) == len(points):
+        for k, name in enumerate(NORMAL_PROPERTIES):
+            if name in vertex.dtype.names:
+                added[name] = np.nan_to_num(normals[n:, k], nan=0.0)
+    logger.info("%d points added by the reconstruction are written after the input points", len(added))
+    return np.concatenate([vertex, added])
+
+
+def mesh_file(
+    input_path: str | os.PathLike,
+    output_path: str | os.PathLike,
+    settings: Settings | None = None,
+    *,
+    ascii: bool = False,
+    progress: ProgressCallback | None = None,
+) -> MeshFileStats:
+    """Mesh a PLY point cloud into a PLY triangle mesh, in core.
+
+    The output's vertex element carries the input's vertex properties in input
+    order (float32 ``nx, ny, nz`` are added when the input has no normals); points
+    with a non-finite coordinate are neither meshed nor written, and are counted.
+    The output is written through a temporary file and appears only when complete.
+
+    Parameters
+    ----------
+    input_path : str or path-like
+        PLY point cloud (faces, if any, are ignored).
+    output_path : str or path-like
+        PLY mesh to write; must differ from ``input_path``.
+    settings : Settings, optional
+        Reconstruction options; defaults to ``Settings()``.
+    ascii : bool
+        Write ASCII PLY instead of binary little-endian.
+    progress : callable(stage, done, total), optional
+        Passed on to the reconstruction.
+
+    Returns
+    -------
+    MeshFileStats
+
+    Raises
+    ------
+    InputError
+        The input cannot be read or has too few usable points.
+    ReconstructionError
+        Meshing failed on valid input.
+    OutputError
+        The output cannot be written.
+    ConfigError
+        Contradictory settings found by the reconstruction.
+
+    All messages are one line; input and reconstruction errors start with the
+    input path, output errors with the output path.
+    """
+    from .core import reconstruct
+
+    settings = settings if settings is not None else Settings()
+    in_path, out_path = os.fspath(input_path), os.fspath(output_path)
+    stats = MeshFileStats(input=in_path, output=out_path)
+    check_output_path(in_path, out_path)
+    timer = RunTimer()
+    with PeakMemoryMonitor() as monitor:
+        with timer.phase("read"):
+            cloud = read_cloud(in_path)
+        stats.points = len(cloud.points)
+        finite = np.isfinite(cloud.points).all(axis=1)
+        stats.points_dropped = int(len(finite) - np.count_nonzero(finite))
+        if stats.points_dropped:
+            logger.warning(
+                "%s: %d points with non-finite coordinates are not meshed and not written",
+                in_path,
+                stats.points_dropped,
+            )
+            points = cloud.points[finite]
+            normals = cloud.normals[finite] if cloud.normals is not None else None
+            vertex = cloud.vertex[finite]
+        else:
+            points, normals, vertex = cloud.points, cloud.normals, cloud.vertex
+        del cloud, finite
+        stats.points_used = len(points)
+
+        with timer.phase("reconstruct"):
+            try:
+                result = reconstruct(points, normals, settings=settings, progress=progress)
+            except (InputError, ReconstructionError) as e:
+                # The library speaks of arrays; name the file the arrays came from.
+                msg = str(e)
+                raise type(e)(msg if msg.startswith(f"{in_path}:") else f"{in_path}: {msg}") from None
+
+        with timer.phase("write"):
+            faces = np.asarray(result.faces)
+            result_normals = np.asarray(result.normals)
+            out_vertex, stats.normals_added = _output_vertices(vertex, result_normals if normals is None else None)
+            out_vertex = _append_new_points(out_vertex, getattr(result, "points", None), result_normals)
+            comments = [f"generated by hybrid_mesher {__version__}"]
+            with PlyMeshWriter(out_path, out_vertex.dtype, len(out_vertex), ascii=ascii, comments=comments) as w:
+                w.write_vertices(out_vertex)
+                w.write_faces(faces)
+    stats.record(timer, monitor)
+    stats.reconstruct_time_s = timer.phases.get("reconstruct", 0.0)
+    stats.vertices_written = len(out_vertex)
+    stats.triangles = int(len(faces))
+    rstats = getattr(result, "stats", None)
+    if rstats is not None:
+        stats.reconstruction = asdict(rstats)
+        stats.diameters = [float(p.diameter) for p in getattr(rstats, "passes", [])]
+        stats.holes_filled = int(getattr(rstats, "holes_filled", 0))
+    logger.info(
+        "%s: %d vertices, %d triangles (read %.2f s, reconstruct %.2f s, write %.2f s)",
+        out_path,
+        stats.vertices_written,
+        stats.triangles,
+        stats.io_time_s["read"],
+        stats.reconstruct_time_s,
+        stats.io_time_s["write"],
+    )
+    return stats

@@ -1,0 +1,791 @@
+"""Delaunay hole filling: close small boundary loops of a ball-pivoting mesh with planar patches.
+
+A *hole* is a closed boundary loop: a cycle of boundary half-edges (edges used by a single
+face), walked so that the hole lies on the right of every edge. Loops with at most
+``max_hole_edges`` boundary edges are closed:
+
+1. the loop is projected on its best-fit plane (PCA of its vertices, oriented by the faces
+   around it) together with the unreached points lying in the hole, and triangulated with
+   :class:`scipy.spatial.Delaunay`; the triangles inside the polygon form the patch when
+   every loop edge is one of their edges;
+2. otherwise a minimum-area dynamic-programming triangulation of the loop polygon is used,
+   which never needs a projection and never uses a diagonal the mesh already has.
+
+A patch is accepted only when it is an oriented disk whose border is exactly the loop
+(traversed against the existing faces), none of its interior edges exists in the mesh, all its
+triangles face the side of the loop's average face normal and none folds back onto the face
+across a loop edge. So filling never creates non-manifold edges, duplicate faces or orientation
+conflicts; a loop that admits no such patch stays open. Outer rims of open surfaces are left
+alone by the normal test (a patch over them would face the wrong way).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.spatial import Delaunay, QhullError, cKDTree
+
+from .config import TOLERANCES
+from .errors import ConfigError, InputError
+from .topology import directed_edges
+
+__all__ = ["HoleFillResult", "fill_holes", "boundary_cycles"]
+
+logger = logging.getLogger(__name__)
+
+#: a patch triangle and the existing face across a loop edge must not fold back onto each other:
+#: the cosine between their normals must be at least this (-0.9 ~ a dihedral opening of 25 degrees)
+RIM_MIN_COS = -0.9
+#: unreached points farther than this fraction of the loop radius from the loop plane are not inserted
+PLANE_DISTANCE_FACTOR = 0.5
+#: weight of the squared edge lengths in the dynamic-programming cost (area + w * sum of l^2): only
+#: breaks ties between triangulations of (nearly) equal area towards short diagonals
+SHAPE_WEIGHT = 0.01
+#: loops longer than this are not triangulated by the O(k^3) dynamic programme (Delaunay only)
+MAX_DP_EDGES = 400
+#: a fan walk around a vertex gives up after this many faces (only reached on broken topology)
+_FAN_MAX_STEPS = 1024
+
+
+@dataclass(frozen=True)
+class HoleFillResult:
+    """Output of :func:`fill_holes`.
+
+    Attributes
+    ----------
+    faces : (m', 3) int64
+        The input faces, unchanged and in their order, followed by the patch faces.
+    holes_found : int
+        Closed boundary loops (simple cycles) in the input mesh, of any size.
+    holes_filled : int
+        Loops closed by a patch.
+    points_added : int
+        Unreached points that became vertices of a patch.
+    faces_added : int
+        ``len(faces) - len(input faces)``.
+    holes_too_large : int
+        Loops left open because they have more than ``max_hole_edges`` edges.
+    """
+
+    faces: np.ndarray
+    holes_found: int
+    holes_filled: int
+    points_added: int
+    faces_added: int
+    holes_too_large: int = 0
+
+
+# --------------------------------------------------------------------------------------------
+# boundary loops
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Boundary:
+    """Half-edge view of a mesh's boundary (internal)."""
+
+    n_vertices: int
+    edge_keys: np.ndarray  # (e,) int64 sorted undirected edge keys lo * n + hi
+    b_from: np.ndarray  # (b,) int64 global vertex each boundary half-edge leaves
+    b_face: np.ndarray  # (b,) int64 face owning it
+    b_area: np.ndarray  # (b, 3) float64 area vector (2 * area * unit normal) of that face
+    cycle_edges: np.ndarray  # (c,) int64 boundary edge ids, cycles concatenated in walk order
+    cycle_starts: np.ndarray  # (n_cycles + 1,) int64 offsets into cycle_edges
+    cycle_closed: np.ndarray  # (n_cycles,) bool False for chains the walk could not close
+
+
+@numba.njit(cache=True)
+def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
+    """Boundary edge leaving the end vertex of ``cur`` in the same face fan (-1 if none)."""
+    h = he_next[b_he[cur]]
+    for _ in range(_FAN_MAX_STEPS):
+        bid = he_bid[h]
+        if bid >= 0:
+            return bid
+        t = he_twin[h]
+        if t < 0:
+            return -1
+        h = he_next[t]
+    return -1
+
+
+@numba.njit(cache=True)
+def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_area):
+    """Unused boundary edge leaving the end of ``cur`` with the smallest clockwise turn from
+    the reversed incoming edge, in the tangent plane of the incoming edge's face (-1 if none)."""
+    v = b_to[cur]
+    u = b_from[cur]
+    n = b_area[cur]
+    nn = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    if nn > 0.0:
+        n = n / nn
+    a = vpos[u] - vpos[v]
+    a = a - (a[0] * n[0] + a[1] * n[1] + a[2] * n[2]) * n
+    best = -1
+    best_turn = 10.0
+    for q in range(out_ptr[v], out_ptr[v + 1]):
+        c = out_ids[q]
+        if used[c] and c != start:
+            continue
+        b = vpos[b_to[c]] - vpos[v]
+        b = b - (b[0] * n[0] + b[1] * n[1] + b[2] * n[2]) * n
+        cx = a[1] * b[2] - a[2] * b[1]
+        cy = a[2] * b[0] - a[0] * b[2]
+        cz = a[0] * b[1] - a[1] * b[0]
+        ccw = math.atan2(cx * n[0] + cy * n[1] + cz * n[2], a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+        turn = -ccw if ccw < 0.0 else 2.0 * math.pi - ccw  # clockwise angle in (0, 2 pi]
+        if turn < best_turn:
+            best_turn = turn
+            best = c
+    return best
+
+
+@numba.njit(cache=True)
+def _walk_cycles(start_order, b_from, b_to, b_he, he_next, he_twin, he_bid, out_ptr, out_ids, vpos, b_area):
+    """Chain boundary half-edges into cycles and split each at repeated vertices.
+
+    ``b_from``/``b_to`` are compact boundary-vertex ids; walks start from edges in
+    ``start_order``. At each vertex the successor of an incoming edge is the outgoing boundary
+    edge of the same face fan (exact on an oriented edge-manifold mesh); where that fails, the
+    smallest clockwise turn decides. A closed walk that passes a vertex twice is cut there into
+    simple cycles; a walk that gets stuck is returned as an open chain.
+    """
+    nb = b_from.shape[0]
+    used = np.zeros(nb, np.bool_)
+    seq = np.empty(nb, np.int64)
+    starts = np.empty(nb + 1, np.int64)
+    closed = np.empty(nb, np.bool_)
+    walk = np.empty(nb, np.int64)
+    stack = np.empty(nb, np.int64)
+    pos = np.full(vpos.shape[0], -1, np.int64)
+    n_cycles = 0
+    n_seq = 0
+    for s in start_order:
+        if used[s]:
+            continue
+        length = 0
+        cur = s
+        is_closed = False
+        while True:
+            used[cur] = True
+            walk[length] = cur
+            length += 1
+            nxt = _next_by_fan(cur, b_he, he_next, he_twin, he_bid)
+            if nxt < 0 or (used[nxt] and nxt != s) or b_from[nxt] != b_to[cur]:
+                nxt = _next_by_angle(cur, s, used, b_from, b_to, out_ptr, out_ids, vpos, b_area)
+            if nxt < 0:
+                break
+            if nxt == s:
+                is_closed = True
+                break
+            cur = nxt
+        if not is_closed:
+            starts[n_cycles] = n_seq
+            for i in range(length):
+                seq[n_seq] = walk[i]
+                n_seq += 1
+            closed[n_cycles] = False
+            n_cycles += 1
+            continue
+        top = 0
+        for i in range(length):
+            e = walk[i]
+            a = b_from[e]
+            p = pos[a]
+            if p >= 0:
+                # the walk came back to a: edges since its first visit form a simple cycle
+                starts[n_cycles] = n_seq
+                for j in range(p, top):
+                    seq[n_seq] = stack[j]
+                    n_seq += 1
+                    pos[b_from[stack[j]]] = -1
+                closed[n_cycles] = True
+                n_cycles += 1
+                top = p
+            stack[top] = e
+            pos[a] = top
+            top += 1
+        starts[n_cycles] = n_seq
+        for j in range(top):
+            seq[n_seq] = stack[j]
+            n_seq += 1
+            pos[b_from[stack[j]]] = -1
+        closed[n_cycles] = True
+        n_cycles += 1
+    starts[n_cycles] = n_seq
+    return seq, starts[: n_cycles + 1].copy(), closed[:n_cycles].copy()
+
+
+def _boundary(points: np.ndarray, faces: np.ndarray) -> _Boundary:
+    """Half-edge structure of the boundary and its cycles (vectorized apart from the walk)."""
+    n = len(points)
+    m = len(faces)
+    nk = np.int64(max(n, 1))
+    d = directed_edges(faces)
+    ukeys, uinv, ucount = np.unique(
+        np.minimum(d[:, 0], d[:, 1]) * nk + np.maximum(d[:, 0], d[:, 1]), return_inverse=True, return_counts=True
+    )
+    is_boundary = (ucount[uinv] == 1).reshape(3, m)
+    if not is_boundary.any():
+        empty = np.zeros(0, np.int64)
+        return _Boundary(n, ukeys, empty, empty, np.zeros((0, 3)), empty, np.zeros(1, np.int64), np.zeros(0, bool))
+
+    # the walk only turns around boundary vertices: keep the faces touching one
+    on_boundary = np.zeros(n, bool)
+    on_boundary[faces[is_boundary.any(axis=0)]] = True
+    sel = np.flatnonzero(on_boundary[faces].any(axis=1))
+    ms = len(sel)
+    ds = directed_edges(faces[sel])  # local half-edge h = k * ms + j is edge k of face sel[j]
+    b_he = np.flatnonzero(is_boundary[:, sel].ravel())  # same (k, face) order as topology.boundary_edges
+
+    # twins: the unique half-edge running the other way, when this one is unique too
+    dkey = ds[:, 0] * nk + ds[:, 1]
+    order = np.argsort(dkey, kind="stable")
+    sk = dkey[order]
+    rkey = ds[:, 1] * nk + ds[:, 0]
+    left = np.searchsorted(sk, rkey, "left")
+    right = np.searchsorted(sk, rkey, "right")
+    own = np.searchsorted(sk, dkey, "right") - np.searchsorted(sk, dkey, "left")
+    he_twin = np.where((right - left == 1) & (own == 1), order[np.minimum(left, len(sk) - 1)], -1).astype(np.int64)
+    he_next = (np.arange(3 * ms, dtype=np.int64) + ms) % (3 * ms)
+    he_bid = np.full(3 * ms, -1, dtype=np.int64)
+    he_bid[b_he] = np.arange(len(b_he))
+
+    b_from = ds[b_he, 0]
+    b_to = ds[b_he, 1]
+    b_face = sel[b_he % ms]
+    f = faces[b_face]
+    b_area = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])
+
+    verts, local = np.unique(np.concatenate([b_from, b_to]), return_inverse=True)
+    lf, lt = local[: len(b_he)].astype(np.int64), local[len(b_he) :].astype(np.int64)
+    out_ids = np.argsort(lf, kind="stable").astype(np.int64)
+    out_degree = np.bincount(lf, minlength=len(verts))
+    out_ptr = np.concatenate([[0], np.cumsum(out_degree)]).astype(np.int64)
+    # open chains (only where orientation conflicts unbalance a vertex) are walked first, from
+    # their surplus ends, so that they do not swallow the closed loops they touch
+    surplus = out_degree > np.bincount(lt, minlength=len(verts))
+    start_order = np.argsort(~surplus[lf], kind="stable").astype(np.int64)
+    seq, starts, closed = _walk_cycles(
+        start_order, lf, lt, b_he.astype(np.int64), he_next, he_twin, he_bid, out_ptr, out_ids,
+        np.ascontiguousarray(points[verts]), b_area,
+    )
+    return _Boundary(n, ukeys, b_from, b_face, b_area, seq, starts, closed)
+
+
+def _check_inputs(points, normals, faces, unreached):
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"points must have shape (n, 3), got {points.shape}")
+    n = len(points)
+    faces = np.asarray(faces)
+    if faces.size == 0:
+        faces = np.zeros((0, 3), dtype=np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise InputError(f"faces must be an (m, 3) integer array, got {faces.dtype} {faces.shape}")
+    faces = faces.astype(np.int64, copy=False)
+    if len(faces) and (faces.min() < 0 or faces.max() >= n):
+        raise InputError(f"face indices must lie in [0, {n}), got [{faces.min()}, {faces.max()}]")
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        if normals.shape != points.shape:
+            raise InputError(f"normals must have shape {points.shape}, got {normals.shape}")
+    if unreached is not None:
+        unreached = np.asarray(unreached, dtype=bool)
+        if unreached.shape != (n,):
+            raise InputError(f"unreached must have shape ({n},), got {unreached.shape}")
+    return points, normals, faces, unreached
+
+
+def boundary_cycles(points: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
+    """Closed boundary loops of a mesh as simple vertex cycles.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    faces : (m, 3) int
+        Consistently oriented triangles.
+
+    Returns
+    -------
+    list of (k,) int64
+        Vertex indices of each loop in walk order: the edge ``loop[i] -> loop[i + 1]`` is a
+        boundary half-edge as it appears in its face, so the hole lies on its right. No vertex
+        repeats within a loop; loops touching at a vertex are separate entries.
+    """
+    points, _, faces, _ = _check_inputs(points, None, faces, None)
+    b = _boundary(points, faces)
+    out = []
+    for i in np.flatnonzero(b.cycle_closed):
+        out.append(b.b_from[b.cycle_edges[b.cycle_starts[i] : b.cycle_starts[i + 1]]])
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# planar geometry kernels
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _polygon_is_simple(p, tol):
+    """True when no two non-adjacent edges of the closed polygon ``p`` (k, 2) touch or cross."""
+    k = p.shape[0]
+    for i in range(k):
+        ax, ay = p[i, 0], p[i, 1]
+        bx, by = p[(i + 1) % k, 0], p[(i + 1) % k, 1]
+        for j in range(i + 2, k):
+            if i == 0 and j == k - 1:
+                continue
+            cx, cy = p[j, 0], p[j, 1]
+            dx, dy = p[(j + 1) % k, 0], p[(j + 1) % k, 1]
+            if max(ax, bx) < min(cx, dx) or max(cx, dx) < min(ax, bx):
+                continue
+            if max(ay, by) < min(cy, dy) or max(cy, dy) < min(ay, by):
+                continue
+            d1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+            d2 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+            d3 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
+            d4 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
+            d1 = 0.0 if abs(d1) < tol else d1
+            d2 = 0.0 if abs(d2) < tol else d2
+            d3 = 0.0 if abs(d3) < tol else d3
+            d4 = 0.0 if abs(d4) < tol else d4
+            if d1 * d2 <= 0.0 and d3 * d4 <= 0.0:
+                if d1 == 0.0 and d2 == 0.0 and d3 == 0.0 and d4 == 0.0:
+                    # collinear: they touch only if their extents overlap along the line
+                    if abs(bx - ax) + abs(dx - cx) >= abs(by - ay) + abs(dy - cy):
+                        if max(ax, bx) <= min(cx, dx) or max(cx, dx) <= min(ax, bx):
+                            continue
+                    elif max(ay, by) <= min(cy, dy) or max(cy, dy) <= min(ay, by):
+                        continue
+                return False
+    return True
+
+
+@numba.njit(cache=True)
+def _points_in_polygon(q, p):
+    """Crossing-number test of points ``q`` (s, 2) against the closed polygon ``p`` (k, 2)."""
+    k = p.shape[0]
+    out = np.zeros(q.shape[0], np.bool_)
+    for s in range(q.shape[0]):
+        x, y = q[s, 0], q[s, 1]
+        inside = False
+        for i in range(k):
+            ax, ay = p[i, 0], p[i, 1]
+            bx, by = p[(i + 1) % k, 0], p[(i + 1) % k, 1]
+            if (ay > y) != (by > y):
+                if x < ax + (y - ay) * (bx - ax) / (by - ay):
+                    inside = not inside
+        out[s] = inside
+    return out
+
+
+@numba.njit(cache=True)
+def _triangle_weight(p, i, m, j, k, nref, rim_normals, min_quality, rim_min_cos, shape_weight):
+    """Cost of the patch triangle (j, m, i) of loop polygon ``p``; inf when it is unacceptable."""
+    ax, ay, az = p[j, 0], p[j, 1], p[j, 2]
+    ux, uy, uz = p[m, 0] - ax, p[m, 1] - ay, p[m, 2] - az
+    vx, vy, vz = p[i, 0] - ax, p[i, 1] - ay, p[i, 2] - az
+    wx, wy, wz = p[i, 0] - p[m, 0], p[i, 1] - p[m, 1], p[i, 2] - p[m, 2]
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    n2 = nx * nx + ny * ny + nz * nz
+    l1 = ux * ux + uy * uy + uz * uz
+    l2 = vx * vx + vy * vy + vz * vz
+    l3 = wx * wx + wy * wy + wz * wz
+    # squared sine of the smallest angle = |n|^2 / (product of the two longest squared edges)
+    lmin = min(l1, min(l2, l3))
+    longest = l1 * l2 * l3 / lmin if lmin > 0.0 else 0.0
+    if longest <= 0.0 or n2 < min_quality * longest:
+        return np.inf
+    nlen = math.sqrt(n2)
+    if nx * nref[0] + ny * nref[1] + nz * nref[2] <= 0.0:
+        return np.inf
+    # loop edges of this triangle: (i, i+1), (m, m+1) and the closing edge (k-1, 0)
+    for e in (i if m == i + 1 else -1, m if j == m + 1 else -1, k - 1 if (i == 0 and j == k - 1) else -1):
+        if e >= 0:
+            r = rim_normals[e]
+            if (nx * r[0] + ny * r[1] + nz * r[2]) < rim_min_cos * nlen:
+                return np.inf
+    return 0.5 * nlen + shape_weight * (l1 + l2 + l3)
+
+
+@numba.njit(cache=True)
+def _dp_triangulation(p, nref, rim_normals, forbidden, min_quality, rim_min_cos, shape_weight):
+    """Minimum-area triangulation of the closed 3-D polygon ``p`` (k, 3).
+
+    Triangles are emitted as (j, m, i) so they run against the loop; ``forbidden[i, j]`` bans
+    the diagonal i-j. Returns a (k - 2, 3) array of polygon positions, or (0, 3) if no
+    triangulation satisfies the constraints.
+    """
+    k = p.shape[0]
+    cost = np.full((k, k), np.inf)
+    best = np.full((k, k), -1, np.int64)
+    for i in range(k - 1):
+        cost[i, i + 1] = 0.0
+    for gap in range(2, k):
+        for i in range(k - gap):
+            j = i + gap
+            if gap < k - 1 and forbidden[i, j]:
+                continue
+            bc = np.inf
+            bm = -1
+            for m in range(i + 1, j):
+                c = cost[i, m] + cost[m, j]
+                if c == np.inf:
+                    continue
+                w = _triangle_weight(p, i, m, j, k, nref, rim_normals, min_quality, rim_min_cos, shape_weight)
+                if c + w < bc:
+                    bc = c + w
+                    bm = m
+            cost[i, j] = bc
+            best[i, j] = bm
+    if cost[0, k - 1] == np.inf:
+        return np.zeros((0, 3), np.int64)
+    tris = np.empty((k - 2, 3), np.int64)
+    t = 0
+    stack = np.empty((k, 2), np.int64)
+    stack[0, 0] = 0
+    stack[0, 1] = k - 1
+    top = 1
+    while top > 0:
+        top -= 1
+        i, j = stack[top, 0], stack[top, 1]
+        if j - i < 2:
+            continue
+        m = best[i, j]
+        tris[t, 0] = j
+        tris[t, 1] = m
+        tris[t, 2] = i
+        t += 1
+        stack[top, 0] = i
+        stack[top, 1] = m
+        stack[top + 1, 0] = m
+        stack[top + 1, 1] = j
+        top += 2
+    return tris
+
+
+# --------------------------------------------------------------------------------------------
+# filling
+# --------------------------------------------------------------------------------------------
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.divide(v, n, out=np.zeros_like(v), where=n > 0)
+
+
+def _plane_basis(n: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal rows e1, e2 with e1 x e2 = n (CCW in the plane = facing n)."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = _unit(a - (a @ n) * n)
+    return np.stack([e1, np.cross(n, e1)])
+
+
+def _triangle_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    a = points[tris[:, 0]]
+    return np.cross(points[tris[:, 1]] - a, points[tris[:, 2]] - a)
+
+
+def _sin2_min_angle(points: np.ndarray, tris: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    p = points[tris]
+    l2 = np.sort(((p - np.roll(p, -1, axis=1)) ** 2).sum(axis=2), axis=1)
+    longest = l2[:, 1] * l2[:, 2]
+    return np.divide((normals**2).sum(axis=1), longest, out=np.zeros(len(tris)), where=longest > 0)
+
+
+class _Filler:
+    """State shared by the loops of one :func:`fill_holes` call (internal)."""
+
+    def __init__(self, points, normals, faces, boundary: _Boundary, unreached):
+        self.points = points
+        self.normals = normals
+        self.n = np.int64(max(len(points), 1))
+        self.edge_keys = boundary.edge_keys
+        self.added_edges: set[int] = set()
+        self.min_quality = TOLERANCES.min_triangle_quality
+        if unreached is not None:
+            free = unreached.copy()
+            free[np.unique(faces)] = False  # a point some face uses is reached whatever the mask says
+            self.free_idx = np.flatnonzero(free)
+        else:
+            self.free_idx = np.zeros(0, np.int64)
+        self.taken = np.zeros(len(self.free_idx), bool)
+        self.tree = cKDTree(points[self.free_idx]) if len(self.free_idx) else None
+
+    # --- mesh edge index ---------------------------------------------------------------------
+
+    def edges_exist(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        key = np.minimum(a, b) * self.n + np.maximum(a, b)
+        if len(self.edge_keys):
+            i = np.minimum(np.searchsorted(self.edge_keys, key), len(self.edge_keys) - 1)
+            hit = self.edge_keys[i] == key
+        else:
+            hit = np.zeros(len(key), bool)
+        if self.added_edges:
+            hit |= np.fromiter((x in self.added_edges for x in key.tolist()), bool, len(key))
+        return hit
+
+    def accept(self, tris: np.ndarray, cand_pos: np.ndarray) -> None:
+        d = directed_edges(tris)
+        self.added_edges.update((np.minimum(d[:, 0], d[:, 1]) * self.n + np.maximum(d[:, 0], d[:, 1])).tolist())
+        self.taken[cand_pos] = True
+
+    # --- patch checks ------------------------------------------------------------------------
+
+    def patch_problem(self, tris, loop, nref, rim_normals) -> str | None:
+        """Why ``tris`` is not an oriented disk bounded by the reversed loop that fits the
+        mesh, or None when it is."""
+        if len(tris) == 0:
+            return "empty patch"
+        tn = _triangle_normals(self.points, tris)
+        if (_sin2_min_angle(self.points, tris, tn) < self.min_quality).any():
+            return "degenerate triangle"
+        if (tn @ nref <= 0).any():
+            return "triangle facing away from the loop normal"
+        n = self.n
+        d = directed_edges(tris)
+        dkey = d[:, 0] * n + d[:, 1]
+        ukey, uinv, ucount = np.unique(np.minimum(d[:, 0], d[:, 1]) * n + np.maximum(d[:, 0], d[:, 1]),
+                                       return_inverse=True, return_counts=True)
+        if len(np.unique(dkey)) != len(dkey) or (ucount > 2).any():
+            return "patch not an oriented manifold"
+        rev = np.roll(loop, -1) * n + loop  # loop edge i reversed: loop[i+1] -> loop[i]
+        border = dkey[ucount[uinv] == 1]
+        if len(border) != len(rev) or not np.array_equal(np.sort(border), np.sort(rev)):
+            return "patch border is not the loop"
+        if len(np.unique(tris)) - len(ukey) + len(tris) != 1:  # Euler characteristic of a disk
+            return "patch not a disk"
+        inner = ukey[ucount == 2]
+        if self.edges_exist(inner // n, inner % n).any():
+            return "patch edge already in the mesh"
+        # no fold-back onto the face across each loop edge
+        order = np.argsort(dkey)
+        face_of_rev = order[np.searchsorted(dkey[order], rev)] % len(tris)
+        cos = (_unit(tn[face_of_rev]) * rim_normals).sum(axis=1)
+        if (cos < RIM_MIN_COS).any():
+            return "patch folds back onto a neighbouring face"
+        return None
+
+    # --- unreached points ----------------------------------------------------------------------
+
+    def candidates(self, centre, radius, n, basis, poly2):
+        """Free unreached points inside the projected loop and near its plane."""
+        if self.tree is None:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        near = np.asarray(
+            self.tree.query_ball_point(centre, radius * math.hypot(1.0, PLANE_DISTANCE_FACTOR), return_sorted=True),
+            dtype=np.int64,
+        )
+        near = near[~self.taken[near]]
+        x = self.points[self.free_idx[near]] - centre
+        keep = np.abs(x @ n) <= PLANE_DISTANCE_FACTOR * radius
+        if self.normals is not None:
+            keep &= self.normals[self.free_idx[near]] @ n > 0  # not the far side of a thin part
+        near, x = near[keep], x[keep]
+        q2 = x @ basis.T
+        inside = _points_in_polygon(q2, poly2)
+        return near[inside], q2[inside]
+
+    # --- one loop ------------------------------------------------------------------------------
+
+    def delaunay_patch(self, loop, poly2, cand_pos, q2):
+        pts2 = np.concatenate([poly2, q2])
+        try:
+            simplices = Delaunay(pts2).simplices
+        except (QhullError, ValueError):
+            return None
+        cen = pts2[simplices].mean(axis=1)
+        s = simplices[_points_in_polygon(cen, poly2)]
+        a, b, c = pts2[s[:, 0]], pts2[s[:, 1]], pts2[s[:, 2]]
+        cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        s = np.where((cross < 0)[:, None], s[:, [0, 2, 1]], s)  # CCW in the plane = facing the normal
+        return np.concatenate([loop, self.free_idx[cand_pos]])[s]
+
+    def fill(self, loop, nref, rim_normals):
+        """Patch of one loop: (triangles (t, 3), candidate positions used) or the reason for none."""
+        p = self.points[loop]
+        k = len(loop)
+        nref_len = np.linalg.norm(nref)
+        if nref_len == 0:
+            return "no loop normal"
+        nref = nref / nref_len
+        # any patch's total area vector is the loop's Newell vector: it must face nref too
+        rp = p[::-1]
+        if np.cross(rp, np.roll(rp, -1, axis=0)).sum(axis=0) @ nref <= 0:
+            return "loop runs against its faces (outer rim or fold)"
+        centre = p.mean(axis=0)
+        radius = float(np.linalg.norm(p - centre, axis=1).max())
+        _, vec = np.linalg.eigh(np.cov((p - centre).T))
+        n_pca = vec[:, 0] if vec[:, 0] @ nref >= 0 else -vec[:, 0]
+        planes = [n_pca] if abs(n_pca @ nref) > 0.999 else [n_pca, nref]
+        tol = 1e-12 * radius * radius
+        problem = "projected loop not simple"
+        for n in planes:
+            basis = _plane_basis(n)
+            poly2 = (p - centre) @ basis.T
+            area2 = (poly2[:, 0] * np.roll(poly2[:, 1], -1) - np.roll(poly2[:, 0], -1) * poly2[:, 1]).sum()
+            if area2 >= 0 or not _polygon_is_simple(poly2, tol):
+                continue  # the loop must run clockwise (hole on its right) and not overlap itself
+            cand_pos, q2 = self.candidates(centre, radius, n, basis, poly2)
+            attempts = [(cand_pos, q2)]
+            if len(cand_pos):
+                # points inside an edge's diametral circle can keep Delaunay from using that edge
+                a, b = poly2[None, :, :], np.roll(poly2, -1, axis=0)[None, :, :]
+                enc = (((a - q2[:, None, :]) * (b - q2[:, None, :])).sum(axis=2) < 0).any(axis=1)
+                if enc.any() and not enc.all():
+                    attempts.append((cand_pos[~enc], q2[~enc]))
+                attempts.append((cand_pos[:0], q2[:0]))
+            for cp, q in attempts:
+                tris = self.delaunay_patch(loop, poly2, cp, q)
+                problem = "Delaunay failed" if tris is None else self.patch_problem(tris, loop, nref, rim_normals)
+                if problem is None:
+                    used = np.isin(self.free_idx[cp], tris)
+                    return tris, cp[used]
+            break
+        if k > MAX_DP_EDGES:
+            return f"Delaunay: {problem}; too long for the minimum-area triangulation"
+        ii, jj = np.triu_indices(k, 2)
+        keep = ~((ii == 0) & (jj == k - 1))
+        ii, jj = ii[keep], jj[keep]
+        forbidden = np.zeros((k, k), dtype=np.bool_)
+        forbidden[ii, jj] = self.edges_exist(loop[ii], loop[jj])
+        local = _dp_triangulation(
+            np.ascontiguousarray(p), nref, np.ascontiguousarray(rim_normals), forbidden,
+            self.min_quality, RIM_MIN_COS, SHAPE_WEIGHT,
+        )
+        if len(local) == 0:
+            return f"Delaunay: {problem}; no minimum-area triangulation within the constraints"
+        tris = loop[local]
+        dp_problem = self.patch_problem(tris, loop, nref, rim_normals)
+        if dp_problem is not None:
+            return f"Delaunay: {problem}; minimum-area triangulation: {dp_problem}"
+        return tris, np.zeros(0, np.int64)
+
+
+def _fill_triangles(points, b: _Boundary, edges: np.ndarray, filler: _Filler) -> np.ndarray:
+    """Vectorized test of the three-edge loops ``edges`` (t, 3): True where the single
+    reversed triangle closes the loop."""
+    loop = b.b_from[edges]
+    tris = loop[:, [0, 2, 1]]
+    tn = _triangle_normals(points, tris)
+    nref = b.b_area[edges].sum(axis=1)
+    ok = (np.einsum("ij,ij->i", tn, nref) > 0) & (_sin2_min_angle(points, tris, tn) >= filler.min_quality)
+    rim = _unit(b.b_area[edges])
+    ok &= (np.einsum("ij,ikj->ik", _unit(tn), rim) >= RIM_MIN_COS).all(axis=1)
+    return ok
+
+
+def fill_holes(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    faces: np.ndarray,
+    *,
+    max_hole_edges: int,
+    unreached: np.ndarray | None = None,
+) -> HoleFillResult:
+    """Close the small holes of a triangle mesh with Delaunay patches.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Vertex positions (the whole point cloud; faces index into it).
+    normals : (n, 3) float64 or None
+        Unit point normals. Used to keep unreached points of the far side of thin parts out
+        of a patch, and to orient a loop whose faces give no normal.
+    faces : (m, 3) int
+        Consistently oriented triangles (counter-clockwise seen from the normals' side).
+    max_hole_edges : int
+        Largest loop closed, counted in boundary edges; 0 disables filling. Larger loops,
+        usually real openings of the scanned object, stay open.
+    unreached : (n,) bool or None
+        Points the surface did not reach (no face uses them); those lying inside a hole,
+        near its plane and facing its way become vertices of the patch.
+
+    Returns
+    -------
+    HoleFillResult
+        ``faces`` holds the input faces unchanged, then the patches in loop order.
+
+    Raises
+    ------
+    InputError
+        When array shapes do not match or a face index is out of range.
+    ConfigError
+        When ``max_hole_edges`` is negative.
+    """
+    if max_hole_edges < 0:
+        raise ConfigError(f"max_hole_edges must be 0 or more, got {max_hole_edges}")
+    points, normals, faces, unreached = _check_inputs(points, normals, faces, unreached)
+    b = _boundary(points, faces)
+    starts = b.cycle_starts
+    sizes = np.diff(starts)
+    closed = b.cycle_closed
+    holes_found = int(closed.sum())
+    eligible = closed & (sizes >= 3) & (sizes <= max_hole_edges)
+    too_large = int((closed & (sizes > max_hole_edges)).sum())
+    patches: dict[int, np.ndarray] = {}
+    filler = _Filler(points, normals, faces, b, unreached) if eligible.any() else None
+    points_added = 0
+
+    if filler is not None:
+        # three-edge loops without unreached points nearby: one triangle each, tested at once
+        tri_ids = np.flatnonzero(eligible & (sizes == 3))
+        if len(tri_ids):
+            e3 = b.cycle_edges[starts[tri_ids][:, None] + np.arange(3)]
+            if filler.tree is not None:
+                v = points[b.b_from[e3]]
+                c = v.mean(axis=1)
+                r = np.linalg.norm(v - c[:, None, :], axis=2).max(axis=1)
+                near = filler.tree.query_ball_point(c, r * math.hypot(1.0, PLANE_DISTANCE_FACTOR), return_length=True)
+                simple = near == 0
+                tri_ids, e3 = tri_ids[simple], e3[simple]
+            ok = _fill_triangles(points, b, e3, filler)
+            if not ok.all():
+                logger.debug("%d three-edge loops left open: their triangle faces away or folds back", int((~ok).sum()))
+            loops3 = b.b_from[e3]
+            for i, loop in zip(tri_ids[ok].tolist(), loops3[ok]):
+                patches[i] = loop[None, [0, 2, 1]]
+            handled = set(tri_ids.tolist())
+        else:
+            handled = set()
+        for i in np.flatnonzero(eligible).tolist():
+            if i in handled:
+                continue
+            e = b.cycle_edges[starts[i] : starts[i + 1]]
+            loop = b.b_from[e]
+            nref = b.b_area[e].sum(axis=0)
+            if not nref.any() and normals is not None:
+                nref = normals[loop].sum(axis=0)  # zero-area faces around the loop
+            result = filler.fill(loop, nref, _unit(b.b_area[e]))
+            if isinstance(result, str):
+                logger.debug("hole %d (%d edges at vertex %d) left open: %s", i, sizes[i], loop[0], result)
+                continue
+            tris, used = result
+            filler.accept(tris, used)
+            points_added += len(used)
+            patches[i] = tris
+
+    new = [patches[i] for i in sorted(patches)]
+    out = np.concatenate([faces] + new).astype(np.int64, copy=False) if new else faces.copy()
+    faces_added = len(out) - len(faces)
+    logger.info(
+        "hole filling: %d boundary loops, %d within %d edges, %d filled with %d faces, %d unreached points inserted",
+        holes_found, int(eligible.sum()), max_hole_edges, len(patches), faces_added, points_added,
+    )
+    if int((~closed).sum()):
+        logger.info("hole filling: %d boundary chains could not be closed into loops", int((~closed).sum()))
+    return HoleFillResult(
+        faces=out,
+        holes_found=holes_found,
+        holes_filled=len(patches),
+        points_added=points_added,
+        faces_added=faces_added,
+        holes_too_large=too_large,
+    )

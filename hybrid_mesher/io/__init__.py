@@ -1,0 +1,8 @@
+"""PLY input and output: point clouds in, triangle meshes out."""
+
+from __future__ import annotations
+
+from .ply_reader import PointCloud, read_cloud
+from .ply_writer import PlyMeshWriter, write_mesh
+
+__all__ = ["PointCloud", "read_cloud", "PlyMeshWriter", "write_mesh"]

@@ -1,0 +1,302 @@
+"""Chunked reading of the vertex element of a PLY file, for the out-of-core path.
+
+Only the header is parsed up front (with plyfile's header parser); vertex rows are
+then read in fixed-size chunks, so memory stays bounded by the chunk size whatever
+the file size. ``plyfile.PlyData.read`` is not used here because it reads every
+element: with the default ``mmap='c'`` a binary vertex element is memory-mapped, but
+a face element (variable-length lists) is read row by row into memory, and an ASCII
+file is parsed whole.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import logging
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import plyfile
+
+from ..errors import InputError
+
+__all__ = ["PlyVertexSource", "xyz", "normals", "DEFAULT_CHUNK_POINTS"]
+
+logger = logging.getLogger(__name__)
+
+#: default rows per chunk: a few MB of vertex data; larger chunks were no faster
+#: when bucketing 10 million points, and cost proportionally more memory
+DEFAULT_CHUNK_POINTS = 250_000
+
+_NORMAL_NAMES = ("nx", "ny", "nz")
+
+
+class PlyVertexSource:
+    """The vertex element of a PLY file, read chunk by chunk.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        PLY file in ASCII, binary little-endian or binary big-endian format.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    name : str
+        The path as given, used in messages.
+    format : {"ascii", "binary_little_endian", "binary_big_endian"}
+    n_vertices : int
+        Row count of the vertex element, as declared in the header.
+    vertex_dtype : numpy.dtype
+        Structured dtype of one vertex row as stored on disk (byte order of the file,
+        packed fields); native byte order for ASCII files.
+    has_normals : bool
+        The vertex element has ``nx``, ``ny`` and ``nz`` properties.
+    comments : list of str
+        Header comments.
+
+    Raises
+    ------
+    InputError
+        The file cannot be opened, its header is malformed, it has no vertex element
+        with ``x``, ``y``, ``z``, the vertex rows cannot be located (binary file whose
+        vertex element follows an element with list properties), or, for binary files,
+        the file is too short to hold the declared vertex rows.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.name = os.fspath(path)  # as given, for messages
+        try:
+            with open(self.path, "rb") as f:
+                file_size = os.fstat(f.fileno()).st_size
+                if file_size == 0:
+                    raise InputError(f"{self.name}: file is empty")
+                head = f.read(4)
+                if head[:3] != b"ply" or head[3:4] not in (b"\n", b"\r"):
+                    raise InputError(f"{self.name}: not a PLY file")
+                f.seek(0)
+                # plyfile has no public header-only entry point; PlyData._parse_header is
+                # what PlyData.read calls first, and it leaves the stream at the first
+                # data byte, whereas PlyData.read would go on to read every element.
+                try:
+                    header = plyfile.PlyData._parse_header(f)
+                except plyfile.PlyHeaderParseError as e:
+                    raise InputError(f"{self.name}: malformed header: {e}") from None
+                except UnicodeDecodeError:
+                    raise InputError(f"{self.name}: malformed header: non-ASCII characters") from None
+                except ValueError as e:  # e.g. an unknown property type
+                    raise InputError(f"{self.name}: malformed header: {' '.join(str(e).split())}") from None
+                header_end = f.tell()
+        except FileNotFoundError:
+            raise InputError(f"{self.name}: no such file") from None
+        except IsADirectoryError:
+            raise InputError(f"{self.name}: is a directory") from None
+        except PermissionError:
+            raise InputError(f"{self.name}: permission denied") from None
+        except OSError as e:
+            raise InputError(f"{self.name}: cannot read: {e.strerror or e}") from None
+
+        self.format = "ascii" if header.text else (
+            "binary_little_endian" if header.byte_order == "<" else "binary_big_endian"
+        )
+        self.comments = list(header.comments)
+        self._text = bool(header.text)
+        byte_order = "=" if header.text else header.byte_order
+
+        names = [e.name for e in header.elements]
+        if "vertex" not in names:
+            raise InputError(f"{self.name}: no vertex element")
+        vi = names.index("vertex")
+        vertex = header.elements[vi]
+        for p in vertex.properties:
+            if isinstance(p, plyfile.PlyListProperty):
+                raise InputError(
+                    f"{self.name}: vertex property {p.name!r} is a list; streaming needs fixed-size vertex rows"
+                )
+        prop_names = [p.name for p in vertex.properties]
+        for axis in ("x", "y", "z"):
+            if axis not in prop_names:
+                raise InputError(f"{self.name}: vertex element has no {axis!r} property")
+        try:
+            self.vertex_dtype = np.dtype([(p.name, p.dtype(byte_order)) for p in vertex.properties])
+        except ValueError as e:
+            raise InputError(f"{self.name}: malformed header: {e}") from None
+        self.n_vertices = int(vertex.count)
+        for e in header.elements:
+            if e.count < 0:
+                raise InputError(f"{self.name}: malformed header: element {e.name!r} has negative count {e.count}")
+        self.has_normals = all(n in prop_names for n in _NORMAL_NAMES)
+        self.property_names = prop_names
+
+        # Where the vertex rows start: binary needs byte offsets of fixed-size rows of
+        # the preceding elements; ASCII skips one line per preceding row.
+        self._skip_lines = 0
+        offset = header_end
+        for e in header.elements[:vi]:
+            if self._text:
+                self._skip_lines += int(e.count)
+                continue
+            lists = [p.name for p in e.properties if isinstance(p, plyfile.PlyListProperty)]
+            if lists:
+                raise InputError(
+                    f"{self.name}: element 'vertex' follows element {e.name!r} with list "
+                    f"property {lists[0]!r}; its position in a binary file is unknown without "
+                    "reading that element"
+                )
+            offset += int(e.count) * np.dtype([(p.name, p.dtype(byte_order)) for p in e.properties]).itemsize
+        self._data_offset = offset
+
+        if not self._text:
+            need = self.n_vertices * self.vertex_dtype.itemsize
+            have = max(file_size - offset, 0)
+            if have < need:
+                rows = have // self.vertex_dtype.itemsize
+                raise InputError(
+                    f"{self.name}: truncated data: element 'vertex': row {rows}: early end-of-file "
+                    f"({need - have} bytes missing)"
+                )
+        logger.debug(
+            "%s: %s, %d vertices, row %d bytes, data at byte %d",
+            self.path, self.format, self.n_vertices, self.vertex_dtype.itemsize, self._data_offset,
+        )
+
+    def __repr__(self) -> str:
+        return f"PlyVertexSource({str(self.path)!r}, format={self.format!r}, n_vertices={self.n_vertices})"
+
+    def iter_chunks(self, chunk_points: int = DEFAULT_CHUNK_POINTS) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield the vertex rows in order, ``chunk_points`` at a time.
+
+        Each call opens the file anew, so several passes may run one after another.
+
+        Parameters
+        ----------
+        chunk_points : int
+            Rows per chunk (the last chunk may be shorter).
+
+        Yields
+        ------
+        start : int
+            Index of the chunk's first row in the vertex element.
+        chunk : (k,) structured ndarray of dtype ``vertex_dtype``
+            A fresh array (not a view of the file), ``1 <= k <= chunk_points``.
+
+        Raises
+        ------
+        InputError
+            The data ends early or, for ASCII, a row is malformed; the message names
+            the file, the row and the property.
+        """
+        if chunk_points < 1:
+            raise ValueError(f"chunk_points must be at least 1, got {chunk_points}")
+        try:
+            if self._text:
+                yield from self._iter_ascii(chunk_points)
+            else:
+                yield from self._iter_binary(chunk_points)
+        except OSError as e:  # e.g. the file went away between two passes
+            raise InputError(f"{self.name}: cannot read: {e.strerror or e}") from None
+
+    def _iter_binary(self, chunk_points: int) -> Iterator[tuple[int, np.ndarray]]:
+        # Plain sequential reads rather than np.memmap: the resident set then holds one
+        # chunk, not every page of the file touched so far.
+        with open(self.path, "rb") as f:
+            f.seek(self._data_offset)
+            start = 0
+            while start < self.n_vertices:
+                k = min(chunk_points, self.n_vertices - start)
+                chunk = np.fromfile(f, dtype=self.vertex_dtype, count=k)
+                if len(chunk) < k:  # the file shrank after the header check
+                    raise InputError(
+                        f"{self.name}: truncated data: element 'vertex': row {start + len(chunk)}: early end-of-file"
+                    )
+                yield start, chunk
+                start += k
+
+    def _iter_ascii(self, chunk_points: int) -> Iterator[tuple[int, np.ndarray]]:
+        with open(self.path, "rb") as raw:
+            raw.seek(self._data_offset)
+            # errors="replace" turns stray bytes into U+FFFD, which then fails number
+            # parsing with a row number instead of a decode error without one.
+            lines = io.TextIOWrapper(raw, encoding="ascii", errors="replace", newline=None)
+            for _ in itertools.islice(lines, self._skip_lines):
+                pass
+            start = 0
+            while start < self.n_vertices:
+                k = min(chunk_points, self.n_vertices - start)
+                block = list(itertools.islice(lines, k))
+                if len(block) < k:
+                    raise InputError(
+                        f"{self.name}: truncated data: element 'vertex': row {start + len(block)}: early end-of-file"
+                    )
+                yield start, self._parse_ascii_block(block, start)
+                start += k
+
+    def _parse_ascii_block(self, block: list[str], start: int) -> np.ndarray:
+        try:
+            chunk = np.loadtxt(block, dtype=self.vertex_dtype, comments=None, ndmin=1)
+        except ValueError:
+            chunk = None
+        # loadtxt skips blank lines, so a short result means a row was empty
+        if chunk is None or len(chunk) != len(block):
+            raise InputError(self._diagnose_ascii(block, start))
+        return chunk
+
+    def _diagnose_ascii(self, block: list[str], start: int) -> str:
+        """Message for the first bad row of a block that failed to parse (error path only)."""
+        props = self.property_names
+        for r, line in enumerate(block):
+            fields = line.split()
+            where = f"{self.name}: malformed data: element 'vertex': row {start + r}"
+            if len(fields) < len(props):
+                return f"{where}: property {props[len(fields)]!r}: early end-of-line"
+            if len(fields) > len(props):
+                return f"{where}: expected end-of-line"
+            for name, text in zip(props, fields):
+                try:
+                    self.vertex_dtype[name].type(text)
+                except (ValueError, OverflowError):
+                    return f"{where}: property {name!r}: malformed input {text!r}"
+        return f"{self.name}: malformed data: element 'vertex': rows {start}-{start + len(block) - 1}: malformed input"
+
+
+def xyz(chunk: np.ndarray) -> np.ndarray:
+    """Coordinates of a chunk of vertex rows.
+
+    Parameters
+    ----------
+    chunk : (k,) structured ndarray with fields ``x``, ``y``, ``z``
+
+    Returns
+    -------
+    (k, 3) float64
+        C-contiguous, native byte order.
+    """
+    out = np.empty((len(chunk), 3), dtype=np.float64)
+    out[:, 0] = chunk["x"]
+    out[:, 1] = chunk["y"]
+    out[:, 2] = chunk["z"]
+    return out
+
+
+def normals(chunk: np.ndarray) -> np.ndarray | None:
+    """Normals of a chunk of vertex rows, or ``None`` when it has no ``nx``, ``ny``, ``nz``.
+
+    Parameters
+    ----------
+    chunk : (k,) structured ndarray
+
+    Returns
+    -------
+    (k, 3) float32 or None
+        As stored (not normalised); C-contiguous, native byte order.
+    """
+    names = chunk.dtype.names or ()
+    if not all(n in names for n in _NORMAL_NAMES):
+        return None
+    out = np.empty((len(chunk), 3), dtype=np.float32)
+    for j, n in enumerate(_NORMAL_NAMES):
+        out[:, j] = chunk[n]
+    return out

@@ -1,0 +1,254 @@
+"""Read the vertex element of a PLY file into a point cloud (ASCII and binary, both byte orders)."""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import warnings
+from dataclasses import dataclass
+from typing import BinaryIO
+
+import numpy as np
+import plyfile
+
+from ..errors import InputError
+
+__all__ = ["PointCloud", "read_cloud", "COORDINATE_PROPERTIES", "NORMAL_PROPERTIES"]
+
+logger = logging.getLogger(__name__)
+
+COORDINATE_PROPERTIES = ("x", "y", "z")
+NORMAL_PROPERTIES = ("nx", "ny", "nz")
+
+
+@dataclass
+class PointCloud:
+    """Points read from a PLY file.
+
+    Attributes
+    ----------
+    points : (n, 3) float64
+        Coordinates ``x, y, z``; non-finite values are kept as read.
+    normals : (n, 3) float64 or None
+        ``nx, ny, nz`` when the vertex element has all three, else ``None``.
+    vertex : (n,) structured ndarray
+        The whole vertex element in native byte order, scalar properties in file
+        order, so that they can be carried over to the output.
+    path : str
+        The file the cloud was read from.
+    format : str
+        ``"ascii"``, ``"binary_little_endian"`` or ``"binary_big_endian"``.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    vertex: np.ndarray
+    path: str
+    format: str = "binary_little_endian"
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _fail(path: str, problem: str) -> InputError:
+    # One line only: plyfile messages never contain newlines, but be safe.
+    return InputError(f"{path}: {' '.join(problem.split())}")
+
+
+def _open(path: str) -> BinaryIO:
+    try:
+        if os.path.isdir(path):
+            raise _fail(path, "is a directory")
+        if os.path.getsize(path) == 0:
+            raise _fail(path, "file is empty")
+        return open(path, "rb")
+    except FileNotFoundError:
+        raise _fail(path, "no such file") from None
+    except PermissionError:
+        raise _fail(path, "permission denied") from None
+    except OSError as e:
+        raise _fail(path, f"cannot read: {e.strerror or e}") from None
+
+
+def _parse_header(path: str, stream: BinaryIO) -> plyfile.PlyData:
+    """Header only, leaving ``stream`` at the first data byte."""
+    head = stream.read(4)
+    if head[:3] != b"ply" or head[3:4] not in (b"\n", b"\r"):
+        raise _fail(path, "not a PLY file")
+    stream.seek(0)
+    try:
+        # plyfile has no public header-only entry point; _parse_header is what
+        # PlyData.read calls first, and reading only the header lets us skip
+        # the (often much larger) face element entirely.
+        return plyfile.PlyData._parse_header(stream)
+    except plyfile.PlyHeaderParseError as e:
+        raise _fail(path, f"malformed header: {e}") from None
+    except UnicodeDecodeError:
+        raise _fail(path, "malformed header: non-ASCII characters") from None
+    except ValueError as e:  # e.g. two properties with the same name
+        raise _fail(path, f"malformed header: {e}") from None
+
+
+def _check_vertex_element(path: str, ply: plyfile.PlyData) -> plyfile.PlyElement:
+    names = [e.name for e in ply.elements]
+    if "vertex" not in names:
+        raise _fail(path, "no vertex element")
+    vertex = ply["vertex"]
+    if vertex.count < 0:
+        raise _fail(path, f"malformed header: element 'vertex' has negative count {vertex.count}")
+    props = {p.name: p for p in vertex.properties}
+    for name in COORDINATE_PROPERTIES:
+        if name not in props:
+            raise _fail(path, f"vertex element has no '{name}' property")
+        if isinstance(props[name], plyfile.PlyListProperty):
+            raise _fail(path, f"vertex property '{name}' is a list, expected a scalar")
+    for p in vertex.properties:
+        if p.name not in COORDINATE_PROPERTIES and isinstance(p, plyfile.PlyListProperty):
+            logger.warning("%s: vertex list property '%s' is not carried over to the output", path, p.name)
+    return vertex
+
+
+def _data_error(path: str, e: Exception) -> InputError:
+    if isinstance(e, plyfile.PlyElementParseError) and e.message == "early end-of-file":
+        return _fail(path, f"truncated data: {e}")
+    if isinstance(e, plyfile.PlyParseError):
+        return _fail(path, f"malformed data: {e}")
+    if isinstance(e, UnicodeDecodeError):
+        return _fail(path, "malformed data: non-ASCII bytes in ASCII data")
+    if isinstance(e, OverflowError):
+        return _fail(path, f"malformed data: element 'vertex': value out of range ({e})")
+    return _fail(path, f"malformed data: {e}")
+
+
+def _cut_in_last_line(e: Exception, stream: BinaryIO, start: int) -> bool:
+    """True when an ASCII row came up short because the file ends inside it (a truncated file)."""
+    if not (isinstance(e, plyfile.PlyElementParseError) and e.message == "early end-of-line" and e.row is not None):
+        return False
+    # Error path only: walking the rows again is fine.
+    stream.seek(start)
+    for _ in range(e.row):
+        if not stream.readline():
+            return False
+    line = stream.readline()
+    return not line.endswith(b"\n") and not stream.read(1)
+
+
+def _read_element_plyfile(elt: plyfile.PlyElement, stream: BinaryIO, ply: plyfile.PlyData) -> np.ndarray:
+    data_stream = io.TextIOWrapper(stream, "ascii") if ply.text else stream
+    try:
+        # Binary elements without list properties are memory-mapped (copy-on-write)
+        # and copied out below; that is much faster than plyfile's row-wise reader.
+        elt._read(data_stream, ply.text, ply.byte_order, "c")
+        return elt.data
+    finally:
+        if ply.text:
+            data_stream.detach()
+
+
+def _skip_element(elt: plyfile.PlyElement, stream: BinaryIO, ply: plyfile.PlyData) -> None:
+    if ply.text:
+        # One row per line; read on the binary stream so its position stays exact.
+        for k in range(elt.count):
+            if not stream.readline():
+                raise plyfile.PlyElementParseError("early end-of-file", elt, k)
+    else:
+        _read_element_plyfile(elt, stream, ply)
+
+
+def _read_ascii_fast(elt: plyfile.PlyElement, stream: BinaryIO) -> np.ndarray | None:
+    """Scalar-only ASCII element through numpy's C parser; ``None`` if it does not parse cleanly."""
+    if any(isinstance(p, plyfile.PlyListProperty) for p in elt.properties):
+        return None
+    if elt.count == 0:
+        return np.empty(0, dtype=elt.dtype())
+    text = io.TextIOWrapper(stream, "ascii")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data": plyfile reports it better
+            data = np.loadtxt(text, dtype=elt.dtype(), max_rows=elt.count, comments=None, ndmin=1)
+    except (ValueError, OverflowError, UnicodeDecodeError, TypeError):
+        return None
+    finally:
+        text.detach()
+    return data if len(data) == elt.count else None
+
+
+def _native_scalar_dtype(elt: plyfile.PlyElement) -> np.dtype:
+    fields = [
+        (p.name, np.dtype(p.dtype()).newbyteorder("="))
+        for p in elt.properties
+        if not isinstance(p, plyfile.PlyListProperty)
+    ]
+    return np.dtype(fields)
+
+
+def read_cloud(path: str | os.PathLike) -> PointCloud:
+    """Read the vertex element of a PLY file.
+
+    Elements after the vertex element (usually faces) are not parsed.
+
+    Parameters
+    ----------
+    path : str or path-like
+        An ASCII or binary (either byte order) PLY file with a ``vertex`` element
+        holding scalar ``x``, ``y``, ``z`` properties of any numeric type.
+
+    Returns
+    -------
+    PointCloud
+        ``points`` as (n, 3) float64, ``normals`` as (n, 3) float64 when the file
+        has ``nx, ny, nz``, and the whole vertex element in native byte order.
+
+    Raises
+    ------
+    InputError
+        One line naming the file and the problem: missing, empty, not PLY,
+        malformed header, no vertex element, missing or list-typed coordinate,
+        truncated or malformed data.
+    """
+    path = os.fspath(path)
+    with _open(path) as stream:
+        ply = _parse_header(path, stream)
+        elt = _check_vertex_element(path, ply)
+        start = stream.tell()
+        try:
+            for other in ply.elements:
+                if other.name == "vertex":
+                    break
+                # Rare: elements before the vertex element have to be got past.
+                _skip_element(other, stream, ply)
+            start = stream.tell()
+            data = _read_ascii_fast(elt, stream) if ply.text else None
+            if data is None:
+                stream.seek(start)
+                data = _read_element_plyfile(elt, stream, ply)
+            # Copy out of the memory map, drop list properties, use native byte order.
+            vertex = np.empty(len(data), dtype=_native_scalar_dtype(elt))
+            for name in vertex.dtype.names:
+                vertex[name] = data[name]
+            del data
+        except (plyfile.PlyParseError, UnicodeDecodeError, ValueError, OverflowError) as e:
+            if ply.text and _cut_in_last_line(e, stream, start):
+                raise _fail(path, f"truncated data: {e}") from None
+            raise _data_error(path, e) from None
+        except OSError as e:
+            raise _fail(path, f"cannot read: {e.strerror or e}") from None
+
+    points = np.empty((len(vertex), 3), dtype=np.float64)
+    for k, name in enumerate(COORDINATE_PROPERTIES):
+        points[:, k] = vertex[name]
+
+    names = set(vertex.dtype.names)
+    normals = None
+    present = [n for n in NORMAL_PROPERTIES if n in names]
+    if len(present) == 3:
+        normals = np.empty((len(vertex), 3), dtype=np.float64)
+        for k, name in enumerate(NORMAL_PROPERTIES):
+            normals[:, k] = vertex[name]
+    elif present:
+        logger.warning("%s: vertex element has %s but not all of nx, ny, nz; normals ignored", path, ", ".join(present))
+
+    fmt = "ascii" if ply.text else ("binary_big_endian" if ply.byte_order == ">" else "binary_little_endian")
+    logger.info("%s: read %d points (%s; properties %s)", path, len(points), fmt, ", ".join(vertex.dtype.names))
+    return PointCloud(points=points, normals=normals, vertex=vertex, path=path, format=fmt)

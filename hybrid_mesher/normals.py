@@ -1,0 +1,612 @@
+"""Normal estimation: PCA over k nearest neighbours, then a consistent orientation.
+
+Orientation either faces a viewpoint (the scanner position) or is propagated over the
+k-nearest-neighbour graph along its minimum spanning tree with edge weights
+``1 - |n_i . n_j|`` (Hoppe et al. 1992), so that the sign only ever crosses between
+nearly parallel normals. Each connected piece of the graph is then turned outwards as
+a whole.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from numba import njit
+from scipy.spatial import cKDTree
+
+from .errors import ConfigError, InputError
+
+__all__ = [
+    "pca_normals",
+    "orient_normals_mst",
+    "orient_normals_towards",
+    "estimate_normals",
+]
+
+logger = logging.getLogger(__name__)
+
+#: rows per neighbour query; bounds the query's temporary distance/index arrays
+_CHUNK = 200_000
+#: MST edge weights are quantised to this many levels so that a stable radix argsort
+#: orders them; the key is sqrt(1 - |cos|) ~ angle / sqrt(2), which keeps resolution for
+#: the nearly parallel pairs that decide the tree (one level ~ 0.002 degrees near zero)
+_WEIGHT_LEVELS = np.iinfo(np.uint16).max
+#: a piece is turned outwards by the sign of its flux sum(a_i (p_i - c) . n_i) (3 x its
+#: enclosed volume when closed) when that sum is at least this fraction of sum(a_i |p_i - c|);
+#: otherwise (open, nearly flat pieces) the normal at its highest point is made to face +z
+_FLUX_DECISIVE = 0.01
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"points must be an (n, 3) array, got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise InputError(f"points contain {int((~np.isfinite(p).all(axis=1)).sum())} rows with NaN or inf coordinates")
+    return p
+
+
+def _as_normals(normals: np.ndarray, n: int) -> np.ndarray:
+    v = np.asarray(normals, dtype=np.float64)
+    if v.shape != (n, 3):
+        raise InputError(f"normals must be an ({n}, 3) array matching the points, got shape {v.shape}")
+    if not np.isfinite(v).all():
+        raise InputError(f"normals contain {int((~np.isfinite(v).all(axis=1)).sum())} rows with NaN or inf components")
+    return v
+
+
+def _check_k(k: int) -> int:
+    if int(k) != k or k < 1:
+        raise ConfigError(f"the number of neighbours k must be a positive integer, got {k!r}")
+    return int(k)
+
+
+def _run_blocks(kernel: Callable[[int, int], None], n: int, workers: int) -> None:
+    """Call ``kernel(start, stop)`` over row blocks covering ``range(n)`` on ``workers`` threads.
+
+    The kernels are compiled with ``nogil``, so plain threads run them in parallel;
+    unlike numba's ``parallel=True`` (an OpenMP runtime here) this stays safe in
+    processes forked later and under callers' own thread pools.
+    """
+    threads = (os.cpu_count() or 1) if workers is None or workers < 1 else int(workers)
+    threads = max(1, min(threads, n // 10_000))  # small clouds: not worth a thread
+    bounds = np.linspace(0, n, threads + 1).astype(np.int64)
+    if threads == 1:
+        kernel(0, n)
+        return
+    with ThreadPoolExecutor(threads) as pool:
+        for f in [pool.submit(kernel, int(s), int(e)) for s, e in zip(bounds[:-1], bounds[1:])]:
+            f.result()
+
+
+class _Neighbours:
+    """k-nearest-neighbour table of a cloud, in the kd-tree's leaf order.
+
+    Attributes
+    ----------
+    perm : (n,) intp
+        ``points[perm]`` is the cloud in leaf order: spatially close points are close in
+        memory, which makes every later gather cache friendly (2-3x faster queries).
+    points : (n, 3) float64
+        ``points[perm]``.
+    index : (n, kk) int32 or int64
+        Neighbours of each (reordered) point, itself included, in reordered numbering;
+        ``kk = min(k, n - 1) + 1``.
+    reach : (n,) float64
+        Distance to the farthest of those neighbours (local spacing).
+    """
+
+    def __init__(self, points: np.ndarray, k: int, workers: int) -> None:
+        n = len(points)
+        kk = min(k, n - 1) + 1
+        # a sliding-midpoint tree builds ~2x faster than a median-balanced one and
+        # queries as fast on scan data
+        tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+        self.perm = np.asarray(tree.indices, dtype=np.intp)
+        inverse = np.empty(n, dtype=np.int32 if n < 2**31 else np.int64)
+        inverse[self.perm] = np.arange(n, dtype=inverse.dtype)
+        self.points = points[self.perm]
+        self.index = np.empty((n, kk), dtype=inverse.dtype)
+        self.reach = np.empty(n, dtype=np.float64)
+        ks = np.arange(1, kk + 1)  # a list of k keeps the output 2-D even for kk == 1
+        for s in range(0, n, _CHUNK):
+            e = min(n, s + _CHUNK)
+            d, i = tree.query(self.points[s:e], k=ks, workers=workers)
+            self.index[s:e] = inverse[i]
+            self.reach[s:e] = d[:, -1]
+
+    def scatter(self, values: np.ndarray) -> np.ndarray:
+        """Rows given in leaf order, returned in the caller's point order."""
+        out = np.empty_like(values)
+        out[self.perm] = values
+        return out
+
+
+@njit(cache=True, nogil=True)
+def _smallest_eigenvector(a: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """Unit eigenvector of the smallest eigenvalue of a symmetric 3 x 3 matrix.
+
+    Cyclic Jacobi rotations: unconditionally stable and accurate for the nearly
+    singular matrices of flat neighbourhoods; a zero or rank-deficient matrix still
+    yields an orthonormal basis, so the result is always a unit vector. ``a`` is
+    overwritten, ``v`` is workspace.
+    """
+    for r in range(3):
+        for c in range(3):
+            v[r, c] = 1.0 if r == c else 0.0
+    scale = abs(a[0, 0]) + abs(a[1, 1]) + abs(a[2, 2])
+    for _ in range(32):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        if off <= (1e-36 * scale) * scale or off < 1e-300:
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                apq = a[p, q]
+                if abs(apq) < 1e-300:
+                    continue
+                theta = 0.5 * (a[q, q] - a[p, p]) / apq
+                if abs(theta) > 1e150:
+                    t = 0.5 / theta
+                else:
+                    t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                    if theta < 0:
+                        t = -t
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                tau = s / (1.0 + c)
+                a[p, p] -= t * apq
+                a[q, q] += t * apq
+                a[p, q] = 0.0
+                a[q, p] = 0.0
+                r = 3 - p - q  # the remaining index
+                g = a[r, p]
+                h = a[r, q]
+                a[r, p] = a[p, r] = g - s * (h + g * tau)
+                a[r, q] = a[q, r] = h + s * (g - h * tau)
+                for m in range(3):
+                    g = v[m, p]
+                    h = v[m, q]
+                    v[m, p] = g - s * (h + g * tau)
+                    v[m, q] = h + s * (g - h * tau)
+    best = 0
+    for m in range(1, 3):
+        if a[m, m] < a[best, best]:
+            best = m
+    norm = np.sqrt(v[0, best] ** 2 + v[1, best] ** 2 + v[2, best] ** 2)
+    # deterministic sign: the largest-magnitude component is positive
+    big = 0
+    for m in range(1, 3):
+        if abs(v[m, best]) > abs(v[big, best]):
+            big = m
+    if v[big, best] < 0:
+        norm = -norm
+    for m in range(3):
+        out[m] = v[m, best] / norm
+
+
+@njit(cache=True, nogil=True)
+def _pca_kernel(points: np.ndarray, index: np.ndarray, start: int, stop: int, out: np.ndarray) -> None:
+    """Smallest-eigenvalue eigenvector of each neighbourhood's covariance.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    index : (n, kk) int
+        Neighbourhood of each point (itself included).
+    start, stop : int
+        Rows to compute.
+    out : (n, 3) float64
+        Receives unit normals, largest-magnitude component positive, in rows ``start:stop``.
+    """
+    kk = index.shape[1]
+    a = np.empty((3, 3))
+    v = np.empty((3, 3))
+    for i in range(start, stop):
+        mx = 0.0
+        my = 0.0
+        mz = 0.0
+        for c in range(kk):
+            j = index[i, c]
+            mx += points[j, 0]
+            my += points[j, 1]
+            mz += points[j, 2]
+        mx /= kk
+        my /= kk
+        mz /= kk
+        # two-pass (centred) covariance: no cancellation for clouds far from the origin
+        sxx = sxy = sxz = syy = syz = szz = 0.0
+        for c in range(kk):
+            j = index[i, c]
+            dx = points[j, 0] - mx
+            dy = points[j, 1] - my
+            dz = points[j, 2] - mz
+            sxx += dx * dx
+            sxy += dx * dy
+            sxz += dx * dz
+            syy += dy * dy
+            syz += dy * dz
+            szz += dz * dz
+        a[0, 0] = sxx
+        a[1, 1] = syy
+        a[2, 2] = szz
+        a[0, 1] = a[1, 0] = sxy
+        a[0, 2] = a[2, 0] = sxz
+        a[1, 2] = a[2, 1] = syz
+        _smallest_eigenvector(a, v, out[i])
+
+
+@njit(cache=True, nogil=True)
+def _edge_keys(
+    unit: np.ndarray,
+    index: np.ndarray,
+    levels: int,
+    start: int,
+    stop: int,
+    key: np.ndarray,
+    agree: np.ndarray,
+    keep: np.ndarray,
+) -> None:
+    """Quantised MST weights of the neighbour graph's edges, for rows ``start:stop``.
+
+    Parameters
+    ----------
+    unit : (n, 3) float64
+        Unit (or zero) normals.
+    index : (n, kk) int
+        Neighbour table; edge ``(i, c)`` joins ``i`` and ``index[i, c]``.
+    levels : int
+        Largest key.
+    start, stop : int
+        Rows to compute.
+    key : (n, kk) uint16
+        ``round(sqrt(1 - |n_i . n_j|) * levels)``, monotone in the weight ``1 - |n_i . n_j|``.
+    agree : (n, kk) int8
+        +1 where the two normals point the same way, else -1.
+    keep : (n, kk) bool
+        False for self edges and for the second copy of a mutual pair (kept from
+        the smaller index's row), so each undirected edge is considered once.
+    """
+    kk = index.shape[1]
+    for i in range(start, stop):
+        for c in range(kk):
+            j = index[i, c]
+            use = j != i
+            if use and j < i:
+                for d in range(kk):
+                    if index[j, d] == i:
+                        use = False
+                        break
+            keep[i, c] = use
+            dot = unit[i, 0] * unit[j, 0] + unit[i, 1] * unit[j, 1] + unit[i, 2] * unit[j, 2]
+            w = 1.0 - abs(dot)
+            w = min(max(w, 0.0), 1.0)
+            key[i, c] = np.uint16(np.sqrt(w) * levels + 0.5)
+            agree[i, c] = -1 if dot < 0 else 1
+
+
+def _pca_core(nb: _Neighbours, workers: int) -> np.ndarray:
+    """Unit normals (leaf order) with the deterministic sign."""
+    out = np.empty((len(nb.points), 3))
+    _run_blocks(lambda s, e: _pca_kernel(nb.points, nb.index, s, e, out), len(out), workers)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _find(parent: np.ndarray, parity: np.ndarray, x: int) -> tuple[int, int]:
+    """Root of ``x`` and the sign of ``x`` relative to it, compressing the path."""
+    r = x
+    p = 1
+    while parent[r] != r:
+        p *= parity[r]
+        r = parent[r]
+    y = x
+    py = p
+    while parent[y] != y:
+        nxt = parent[y]
+        pn = py * parity[y]
+        parent[y] = r
+        parity[y] = py
+        y = nxt
+        py = pn
+    return r, p
+
+
+@njit(cache=True, nogil=True)
+def _kruskal_signs(order: np.ndarray, index: np.ndarray, agree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Kruskal's minimum spanning forest with sign-carrying union-find.
+
+    Every accepted edge fixes the relative sign of its two endpoints so that their
+    normals agree; composing those signs along tree paths is exactly the propagation
+    of a traversal from the root, without building the tree.
+
+    Parameters
+    ----------
+    order : (e,) int64
+        Flat edge ids ``i * kk + c`` (edge from ``i`` to ``index[i, c]``), lightest first.
+    index : (n, kk) int
+        Neighbour table.
+    agree : (n, kk) int8
+        +1 where the two normals of an edge already point the same way, else -1.
+
+    Returns
+    -------
+    root : (n,) int64
+        Representative of each point's connected piece.
+    sign : (n,) int8
+        Sign to apply to each normal, relative to its representative.
+    """
+    n, kk = index.shape
+    parent = np.empty(n, dtype=index.dtype)  # int32 when it fits: half the cache misses
+    for x in range(n):
+        parent[x] = x
+    parity = np.ones(n, dtype=np.int8)
+    rank = np.zeros(n, dtype=np.uint8)
+    merges = 0
+    for t in range(order.size):
+        if merges == n - 1:
+            break
+        e = order[t]
+        i = e // kk
+        c = e - i * kk
+        j = index[i, c]
+        if i == j:
+            continue
+        ri, pi = _find(parent, parity, i)
+        rj, pj = _find(parent, parity, j)
+        if ri == rj:
+            continue
+        s = agree[i, c] * pi * pj
+        if rank[ri] < rank[rj]:
+            ri, rj = rj, ri
+        parent[rj] = ri
+        parity[rj] = s
+        if rank[ri] == rank[rj]:
+            rank[ri] += 1
+        merges += 1
+    root = np.empty(n, dtype=np.int64)
+    sign = np.empty(n, dtype=np.int8)
+    for x in range(n):
+        r, p = _find(parent, parity, x)
+        root[x] = r
+        sign[x] = p
+    return root, sign
+
+
+def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """Per point, -1 where its piece must be turned over to face outwards, else +1.
+
+    A piece faces outwards when its area-weighted flux ``sum(a_i (p_i - c) . n_i)`` about
+    its centroid ``c`` is positive (for a closed surface it equals 3 x the enclosed volume,
+    whatever the sampling density: ``a_i ~ reach_i**2`` is the area a point stands for).
+    Open, nearly flat pieces have no decisive flux; their highest point's normal is made
+    to face +z instead (the outward normal at the top of any closed surface is +z too).
+    """
+    n = len(points)
+    a = reach * reach
+    mean_a = a.mean()
+    a += 1e-9 * mean_a if mean_a > 0 else 1.0  # duplicates have zero reach; keep weights positive
+    w = np.bincount(label, a, minlength=n)
+    w[w == 0] = 1.0  # labels that are not representatives
+    centre = np.stack([np.bincount(label, a * points[:, d], minlength=n) / w for d in range(3)], axis=1)
+    r = points - centre[label]
+    flux = np.bincount(label, a * np.einsum("ij,ij->i", r, normals), minlength=n)
+    spread = np.bincount(label, a * np.sqrt(np.einsum("ij,ij->i", r, r)), minlength=n)
+    decisive = np.abs(flux) >= _FLUX_DECISIVE * spread
+    decisive &= spread > 0
+    flip = decisive & (flux < 0)
+    # pieces without a decisive flux: the normal of their highest point decides
+    open_rows = np.flatnonzero(~decisive[label])
+    if len(open_rows):
+        lab = label[open_rows]
+        o = open_rows[np.lexsort((points[open_rows, 2], lab))]  # by piece, then by z
+        last = np.flatnonzero(np.r_[label[o][1:] != label[o][:-1], True])
+        top = o[last]
+        flip[label[top]] = normals[top, 2] < 0
+    return np.where(flip[label], -1.0, 1.0)
+
+
+def _orient_core(nb: _Neighbours, normals: np.ndarray, workers: int) -> np.ndarray:
+    """Signs (+1/-1) making ``normals`` (leaf order) consistent and outward, in leaf order."""
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+    unit = normals / np.where(length > 0, length, 1.0)[:, None]
+    n, kk = nb.index.shape
+    key = np.empty((n, kk), dtype=np.uint16)
+    agree = np.empty((n, kk), dtype=np.int8)
+    keep = np.empty((n, kk), dtype=np.bool_)
+    _run_blocks(lambda s, e: _edge_keys(unit, nb.index, _WEIGHT_LEVELS, s, e, key, agree, keep), n, workers)
+    edges = np.flatnonzero(keep.ravel())
+    # stable argsort of 16-bit keys is a radix sort: linear time, ties in row order,
+    # so the spanning tree (and every result) is reproducible
+    order = edges[np.argsort(key.ravel()[edges], kind="stable")]
+    label, sign = _kruskal_signs(order, nb.index, agree)
+    oriented = unit * sign[:, None]
+    return sign * _outward_flips(nb.points, oriented, label, nb.reach)
+
+
+def pca_normals(points: np.ndarray, k: int = 16, *, workers: int = -1) -> np.ndarray:
+    """Unoriented unit normals by principal component analysis of each neighbourhood.
+
+    The normal of a point is the eigenvector of the smallest eigenvalue of the
+    covariance of the point and its ``k`` nearest neighbours. Its sign is fixed
+    deterministically (largest-magnitude component positive); use
+    :func:`orient_normals_mst` or :func:`orient_normals_towards` to orient it.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Point coordinates.
+    k : int
+        Neighbours besides the point itself; fewer when the cloud has fewer than
+        ``k + 1`` points.
+    workers : int
+        Threads for the neighbour query and the eigen solves; -1 uses all cores.
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit normals. Degenerate neighbourhoods (duplicates, collinear points) give some
+        unit vector orthogonal to whatever spread there is, never NaN.
+
+    Raises
+    ------
+    InputError
+        ``points`` is not (n, 3) or has non-finite coordinates.
+    ConfigError
+        ``k`` is not a positive integer.
+    """
+    p = _as_points(points)
+    k = _check_k(k)
+    if len(p) == 0:
+        return np.zeros((0, 3))
+    t0 = time.perf_counter()
+    nb = _Neighbours(p, k, workers)
+    out = nb.scatter(_pca_core(nb, workers))
+    logger.debug("PCA normals of %d points in %.2f s", len(p), time.perf_counter() - t0)
+    return out
+
+
+def orient_normals_mst(points: np.ndarray, normals: np.ndarray, k: int = 16, *, workers: int = -1) -> np.ndarray:
+    """Flip normals into one consistent, outward-facing orientation.
+
+    Signs are propagated over the k-nearest-neighbour graph along its minimum spanning
+    forest with edge weights ``1 - |n_i . n_j|``. Each connected piece is then turned
+    over as a whole if needed so that it faces outwards: by the sign of its
+    area-weighted flux about its centroid (closed surfaces), else so that the normal at
+    its highest point faces +z (open, flat pieces).
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Point coordinates.
+    normals : (n, 3) float64
+        Normals to orient (any sign; need not be unit length).
+    k : int
+        Neighbours per point in the graph.
+    workers : int
+        Threads for the neighbour query; -1 uses all cores.
+
+    Returns
+    -------
+    (n, 3) float64
+        ``normals`` with some rows negated; lengths are unchanged.
+
+    Raises
+    ------
+    InputError
+        ``points`` or ``normals`` have the wrong shape or non-finite values.
+    ConfigError
+        ``k`` is not a positive integer.
+    """
+    p = _as_points(points)
+    v = _as_normals(normals, len(p))
+    k = _check_k(k)
+    if len(p) == 0:
+        return v.copy()
+    nb = _Neighbours(p, k, workers)
+    return _orient_with(nb, v, workers)
+
+
+def _orient_with(nb: _Neighbours, normals: np.ndarray, workers: int) -> np.ndarray:
+    t0 = time.perf_counter()
+    sign = nb.scatter(_orient_core(nb, normals[nb.perm], workers))
+    logger.debug("oriented %d normals in %.2f s", len(normals), time.perf_counter() - t0)
+    return normals * sign[:, None]
+
+
+def orient_normals_towards(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
+    """Flip normals so that each faces the viewpoint: ``(viewpoint - p) . n >= 0``.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+    viewpoint : (3,) float64
+        Scanner position.
+
+    Returns
+    -------
+    (n, 3) float64
+        ``normals`` with some rows negated.
+
+    Raises
+    ------
+    InputError
+        ``points`` or ``normals`` have the wrong shape or non-finite values.
+    ConfigError
+        ``viewpoint`` is not three finite numbers.
+    """
+    p = _as_points(points)
+    v = _as_normals(normals, len(p))
+    eye = _as_viewpoint(viewpoint)
+    facing = np.einsum("ij,ij->i", eye - p, v)
+    return np.where((facing < 0)[:, None], -v, v)
+
+
+def _as_viewpoint(viewpoint: np.ndarray) -> np.ndarray:
+    eye = np.asarray(viewpoint, dtype=np.float64)
+    if eye.shape != (3,) or not np.isfinite(eye).all():
+        raise ConfigError(f"viewpoint must be three finite numbers X,Y,Z, got {viewpoint!r}")
+    return eye
+
+
+def estimate_normals(
+    points: np.ndarray,
+    k: int = 16,
+    *,
+    viewpoint: np.ndarray | None = None,
+    workers: int = -1,
+) -> np.ndarray:
+    """Oriented unit normals: PCA, then orientation towards ``viewpoint`` or by MST.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Point coordinates.
+    k : int
+        Neighbours besides the point itself, for both PCA and the orientation graph.
+    viewpoint : (3,) float64, optional
+        Scanner position; when given every normal faces it, otherwise orientation is
+        propagated over the neighbour graph and each piece faces outwards
+        (see :func:`orient_normals_mst`).
+    workers : int
+        Threads; -1 uses all cores.
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit normals.
+
+    Raises
+    ------
+    InputError
+        ``points`` is not (n, 3) or has non-finite coordinates.
+    ConfigError
+        ``k`` is not a positive integer or ``viewpoint`` is not three finite numbers.
+    """
+    p = _as_points(points)
+    k = _check_k(k)
+    eye = None if viewpoint is None else _as_viewpoint(viewpoint)
+    if len(p) == 0:
+        return np.zeros((0, 3))
+    t0 = time.perf_counter()
+    nb = _Neighbours(p, k, workers)  # one neighbour table serves PCA and orientation
+    t1 = time.perf_counter()
+    unoriented = _pca_core(nb, workers)
+    t2 = time.perf_counter()
+    if eye is not None:
+        out = orient_normals_towards(p, nb.scatter(unoriented), eye)
+    else:
+        out = nb.scatter(unoriented * _orient_core(nb, unoriented, workers)[:, None])
+    logger.debug(
+        "normals of %d points: neighbours %.2f s, PCA %.2f s, orientation %.2f s",
+        len(p),
+        t1 - t0,
+        t2 - t1,
+        time.perf_counter() - t2,
+    )
+    return out

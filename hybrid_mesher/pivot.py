@@ -1,0 +1,708 @@
+"""Ball pivoting: seed triangles, front propagation by pivoting, passes with growing balls.
+
+The front propagation is inherently sequential (each triangle changes the front the next
+pivot sees), so it runs as one compiled numba kernel per pass. Everything around it (the
+spatial grid, capacities, statistics) is vectorized numpy.
+
+Data structures inside the kernel
+---------------------------------
+* ``faces (F, 3) int32``: output triangles, counter-clockwise seen from the normal side.
+* Edges ``ev (E, 2) int32``: the edge as directed in the first face that used it, with
+  ``eopp (E,)`` that face's third vertex and ``enf (E,)`` the number of faces (1 = front
+  edge, 2 = interior). Each vertex keeps a singly linked list of its incident edges
+  (``vhead (n,)`` and ``enext (E, 2)``), so finding an edge walks a handful of entries.
+* A FIFO ring buffer of front edges to pivot.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .config import TOLERANCES
+
+__all__ = ["PivotPass", "PivotResult", "ball_pivot"]
+
+logger = logging.getLogger(__name__)
+
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class PivotPass:
+    """Statistics of one pivoting pass."""
+
+    diameter: float
+    triangles_added: int
+    seeds: int
+
+
+@dataclass(frozen=True)
+class PivotResult:
+    """Output of :func:`ball_pivot`.
+
+    Attributes
+    ----------
+    faces : (m, 3) int32
+        Triangles (initial faces first), counter-clockwise seen from the normal side.
+    passes : list of PivotPass
+    """
+
+    faces: np.ndarray
+    passes: list[PivotPass]
+
+
+# --------------------------------------------------------------------------- grid
+
+
+@dataclass(frozen=True)
+class _Grid:
+    origin: np.ndarray  # (3,) float64
+    cell: float
+    dims: np.ndarray  # (3,) int64
+    keys: np.ndarray  # (c,) int64 sorted unique cell keys
+    starts: np.ndarray  # (c + 1,) int64 offsets into order
+    order: np.ndarray  # (n,) int64 point indices sorted by cell key
+
+
+def _build_grid(points: np.ndarray, cell: float) -> _Grid:
+    """Uniform grid over the points with cubic cells of side ``cell``."""
+    origin = points.min(axis=0) - cell
+    ijk = np.floor((points - origin) / cell).astype(np.int64)
+    dims = ijk.max(axis=0) + 2
+    keys = ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    uniq, starts = np.unique(sorted_keys, return_index=True)
+    starts = np.append(starts, len(points)).astype(np.int64)
+    return _Grid(origin, float(cell), dims.astype(np.int64), uniq.astype(np.int64), starts, order.astype(np.int64))
+
+
+# --------------------------------------------------------------------------- kernel helpers
+
+
+@numba.njit(cache=True, inline="always")
+def _cell_of(x, y, z, origin, cell):
+    return (
+        np.int64(math.floor((x - origin[0]) / cell)),
+        np.int64(math.floor((y - origin[1]) / cell)),
+        np.int64(math.floor((z - origin[2]) / cell)),
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _cell_range(i, j, k, dims, keys, starts):
+    """Range in ``order`` of the points in cell (i, j, k); empty when out of bounds."""
+    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+        return 0, 0
+    key = i + dims[0] * (j + dims[1] * k)
+    pos = np.searchsorted(keys, key)
+    if pos < keys.shape[0] and keys[pos] == key:
+        return starts[pos], starts[pos + 1]
+    return 0, 0
+
+
+@numba.njit(cache=True, inline="always")
+def _circumcenter(P, i, j, k):
+    """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
+    ax = P[j, 0] - P[i, 0]
+    ay = P[j, 1] - P[i, 1]
+    az = P[j, 2] - P[i, 2]
+    bx = P[k, 0] - P[i, 0]
+    by = P[k, 1] - P[i, 1]
+    bz = P[k, 2] - P[i, 2]
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    n2 = nx * nx + ny * ny + nz * nz
+    a2 = ax * ax + ay * ay + az * az
+    b2 = bx * bx + by * by + bz * bz
+    if n2 <= 1e-24 * a2 * b2 or n2 == 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    # ((|a|^2 b - |b|^2 a) x (a x b)) / (2 |a x b|^2)
+    wx = a2 * bx - b2 * ax
+    wy = a2 * by - b2 * ay
+    wz = a2 * bz - b2 * az
+    cx = (wy * nz - wz * ny) / (2.0 * n2)
+    cy = (wz * nx - wx * nz) / (2.0 * n2)
+    cz = (wx * ny - wy * nx) / (2.0 * n2)
+    r2 = cx * cx + cy * cy + cz * cz
+    return True, P[i, 0] + cx, P[i, 1] + cy, P[i, 2] + cz, r2, nx, ny, nz
+
+
+@numba.njit(cache=True, inline="always")
+def _ball_center(P, i, j, k, radius, side):
+    """Center of the ball of ``radius`` through points i, j, k on the ``side`` (+1/-1) of
+    the oriented normal (pj-pi)x(pk-pi). Returns ok, center, unit normal."""
+    ok, cx, cy, cz, r2, nx, ny, nz = _circumcenter(P, i, j, k)
+    if not ok:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    h2 = radius * radius - r2
+    if h2 < 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+    nx /= nl
+    ny /= nl
+    nz /= nl
+    h = side * math.sqrt(h2)
+    return True, cx + h * nx, cy + h * ny, cz + h * nz, nx, ny, nz
+
+
+@numba.njit(cache=True, inline="always")
+def _find_edge(vhead, ev, enext, a, b):
+    e = vhead[a]
+    while e >= 0:
+        if ev[e, 0] == a:
+            if ev[e, 1] == b:
+                return e
+            e = enext[e, 0]
+        else:
+            if ev[e, 0] == b:
+                return e
+            e = enext[e, 1]
+    return -1
+
+
+@numba.njit(cache=True, inline="always")
+def _on_front(vhead, ev, enext, enf, v):
+    """True when vertex v has an incident edge used by only one face."""
+    e = vhead[v]
+    while e >= 0:
+        if enf[e] == 1:
+            return True
+        e = enext[e, 0] if ev[e, 0] == v else enext[e, 1]
+    return False
+
+
+@numba.njit(cache=True)
+def _new_edge(a, b, opp, ev, eopp, enf, enext, vhead, counters):
+    e = counters[1]
+    counters[1] += 1
+    ev[e, 0] = a
+    ev[e, 1] = b
+    eopp[e] = opp
+    enf[e] = 1
+    enext[e, 0] = vhead[a]
+    vhead[a] = e
+    enext[e, 1] = vhead[b]
+    vhead[b] = e
+    return e
+
+
+@numba.njit(cache=True)
+def _push(queue, inq, counters, e):
+    # counters: [n_faces, n_edges, q_head, q_size]
+    if inq[e]:
+        return
+    cap = queue.shape[0]
+    queue[(counters[2] + counters[3]) % cap] = e
+    counters[3] += 1
+    inq[e] = True
+
+
+@numba.njit(cache=True)
+def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq):
+    """Append triangle (a, b, c); glue to existing front edges, create the others."""
+    f = counters[0]
+    faces[f, 0] = a
+    faces[f, 1] = b
+    faces[f, 2] = c
+    counters[0] += 1
+    for t in range(3):
+        u = a if t == 0 else (b if t == 1 else c)
+        w = b if t == 0 else (c if t == 1 else a)
+        o = c if t == 0 else (a if t == 1 else b)
+        e = _find_edge(vhead, ev, enext, u, w)
+        if e >= 0:
+            enf[e] = 2
+            eopp2[e] = o
+        else:
+            e = _new_edge(u, w, o, ev, eopp, enf, enext, vhead, counters)
+            _push(queue, inq, counters, e)
+
+
+@numba.njit(cache=True, inline="always")
+def _inside_wedge(P, v, p, q, dx, dy, dz):
+    """Does direction d from v point into triangle (v, p, q) (strictly, near its plane)?"""
+    ax = P[p, 0] - P[v, 0]
+    ay = P[p, 1] - P[v, 1]
+    az = P[p, 2] - P[v, 2]
+    bx = P[q, 0] - P[v, 0]
+    by = P[q, 1] - P[v, 1]
+    bz = P[q, 2] - P[v, 2]
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    # a x d and d x b must both point along the face normal
+    s1 = nx * (ay * dz - az * dy) + ny * (az * dx - ax * dz) + nz * (ax * dy - ay * dx)
+    s2 = nx * (dy * bz - dz * by) + ny * (dz * bx - dx * bz) + nz * (dx * by - dy * bx)
+    if s1 <= 0.0 or s2 <= 0.0:
+        return False
+    # only directions close to the face's plane overlap it; steep ones pass above or below
+    nl2 = nx * nx + ny * ny + nz * nz
+    d2 = dx * dx + dy * dy + dz * dz
+    h = nx * dx + ny * dy + nz * dz
+    return h * h < 0.5 * nl2 * d2
+
+
+@numba.njit(cache=True)
+def _sector_free(P, v, w, vhead, ev, eopp, eopp2, enf, enext):
+    """True when the new edge v-w does not run into any face around v."""
+    dx = P[w, 0] - P[v, 0]
+    dy = P[w, 1] - P[v, 1]
+    dz = P[w, 2] - P[v, 2]
+    e = vhead[v]
+    while e >= 0:
+        s = 0 if ev[e, 0] == v else 1
+        # faces (ev0, ev1, eopp) and (ev1, ev0, eopp2), each seen from v as (v, p, q) CCW
+        if s == 0:
+            if _inside_wedge(P, v, ev[e, 1], eopp[e], dx, dy, dz):
+                return False
+            if enf[e] == 2 and _inside_wedge(P, v, eopp2[e], ev[e, 1], dx, dy, dz):
+                return False
+        else:
+            if _inside_wedge(P, v, eopp[e], ev[e, 0], dx, dy, dz):
+                return False
+            if enf[e] == 2 and _inside_wedge(P, v, ev[e, 0], eopp2[e], dx, dy, dz):
+                return False
+        e = enext[e, s]
+    return True
+
+
+@numba.njit(cache=True)
+def _face_allowed(P, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
+    """Can triangle (a, b, k) be added without breaking edge-manifoldness or orientation,
+    and without overlapping the faces around its vertices?
+
+    It contains the directed edges a->b, b->k, k->a; any of them that already exists must be
+    a front edge directed the other way (so the new face glues onto it). Each edge it adds
+    must leave both its vertices through a free sector."""
+    if vhead[k] >= 0 and not _on_front(vhead, ev, enext, enf, k):
+        return False
+    for t in range(3):
+        u = a if t == 0 else (b if t == 1 else k)
+        w = b if t == 0 else (k if t == 1 else a)
+        e = _find_edge(vhead, ev, enext, u, w)
+        if e >= 0:
+            if enf[e] != 1 or ev[e, 0] != w:
+                return False
+        elif vhead[u] >= 0 and vhead[w] >= 0:
+            if not _sector_free(P, u, w, vhead, ev, eopp, eopp2, enf, enext):
+                return False
+            if not _sector_free(P, w, u, vhead, ev, eopp, eopp2, enf, enext):
+                return False
+        elif vhead[u] >= 0:
+            if not _sector_free(P, u, w, vhead, ev, eopp, eopp2, enf, enext):
+                return False
+        elif vhead[w] >= 0:
+            if not _sector_free(P, w, u, vhead, ev, eopp, eopp2, enf, enext):
+                return False
+    return True
+
+
+@numba.njit(cache=True)
+def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, order, side, check_normals, fold_cos, eps):
+    """Pivot the ball around front edge e; return the first point it hits (or -1).
+
+    The edge a->b belongs to face (a, b, c); the new face is (b, a, k). With side=+1 the
+    ball is on the normal side; with side=-1 it rests on the other side and rolls the
+    opposite way (the "rotated" ball)."""
+    a = ev[e, 0]
+    b = ev[e, 1]
+    c = eopp[e]
+    ok, c0x, c0y, c0z, n0x, n0y, n0z = _ball_center(P, a, b, c, radius, side)
+    if not ok:
+        return -1
+    mx = 0.5 * (P[a, 0] + P[b, 0])
+    my = 0.5 * (P[a, 1] + P[b, 1])
+    mz = 0.5 * (P[a, 2] + P[b, 2])
+    ux = P[b, 0] - P[a, 0]
+    uy = P[b, 1] - P[a, 1]
+    uz = P[b, 2] - P[a, 2]
+    ul = math.sqrt(ux * ux + uy * uy + uz * uz)
+    ux = side * ux / ul
+    uy = side * uy / ul
+    uz = side * uz / ul
+    v0x = c0x - mx
+    v0y = c0y - my
+    v0z = c0z - mz
+    reach2 = 4.0 * radius * radius
+    ci, cj, ck = _cell_of(mx, my, mz, origin, cell)
+    best = -1
+    best_angle = 1e300
+    best_agrees = False
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            for dk in range(-1, 2):
+                lo, hi = _cell_range(ci + di, cj + dj, ck + dk, dims, keys, starts)
+                for s in range(lo, hi):
+                    k = order[s]
+                    if k == a or k == b or k == c:
+                        continue
+                    dx = P[k, 0] - mx
+                    dy = P[k, 1] - my
+                    dz = P[k, 2] - mz
+                    if dx * dx + dy * dy + dz * dz > reach2:
+                        continue
+                    ok, c1x, c1y, c1z, n1x, n1y, n1z = _ball_center(P, b, a, k, radius, side)
+                    if not ok:
+                        continue
+                    normals_agree = not check_normals or (
+                        n1x * N[k, 0] + n1y * N[k, 1] + n1z * N[k, 2] > 0.0
+                        and n1x * N[a, 0] + n1y * N[a, 1] + n1z * N[a, 2] > 0.0
+                        and n1x * N[b, 0] + n1y * N[b, 1] + n1z * N[b, 2] > 0.0
+                    )
+                    # never fold back onto the face we pivot from
+                    if n1x * n0x + n1y * n0y + n1z * n0z < fold_cos:
+                        continue
+                    v1x = c1x - mx
+                    v1y = c1y - my
+                    v1z = c1z - mz
+                    sin_t = ux * (v0y * v1z - v0z * v1y) + uy * (v0z * v1x - v0x * v1z) + uz * (v0x * v1y - v0y * v1x)
+                    cos_t = v0x * v1x + v0y * v1y + v0z * v1z
+                    angle = math.atan2(sin_t, cos_t)
+                    if angle < -eps:
+                        angle += 2.0 * math.pi
+                    elif angle < 0.0:
+                        angle = 0.0
+                    if angle < best_angle or (angle == best_angle and k < best):
+                        best_angle = angle
+                        best = k
+                        best_agrees = normals_agree
+    # the first point the ball touches decides; if its normal disagrees the ball is blocked
+    if best >= 0 and not best_agrees:
+        return -1
+    return best
+
+
+@numba.njit(cache=True)
+def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
+    """Close the front at edge e = a->b with a neighbouring front vertex.
+
+    Candidates are x with a front edge b->x and y with a front edge y->a: the triangle
+    (b, a, x) or (b, a, y) then glues onto two front edges at once. It is taken when a ball
+    of ``radius`` fits through it, its normal agrees with the vertex normals and it does not
+    fold back onto the faces it joins. Returns the chosen vertex or -1."""
+    a = ev[e, 0]
+    b = ev[e, 1]
+    c = eopp[e]
+    ok, _, _, _, n0x, n0y, n0z = _ball_center(P, a, b, c, radius, 1.0)
+    if not ok:
+        return -1
+    best = -1
+    best_r2 = 1e300
+    for end in range(2):
+        v = b if end == 0 else a
+        f = vhead[v]
+        while f >= 0:
+            side = 0 if ev[f, 0] == v else 1
+            nxt = enext[f, side]
+            # b->x leaves b (side 0); y->a enters a (side 1)
+            if f != e and enf[f] == 1 and side == end:
+                k = ev[f, 1] if end == 0 else ev[f, 0]
+                ok, _, _, _, r2, nx, ny, nz = _circumcenter(P, b, a, k)
+                # a triangular hole (all three edges on the front) closes whatever its size
+                closes = (_find_edge(vhead, ev, enext, k, a) if end == 0 else _find_edge(vhead, ev, enext, b, k)) >= 0
+                if ok and (r2 <= radius * radius or closes) and (r2 < best_r2 or (r2 == best_r2 and k < best)):
+                    nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+                    nx /= nl
+                    ny /= nl
+                    nz /= nl
+                    sx = N[a, 0] + N[b, 0] + N[k, 0]
+                    sy = N[a, 1] + N[b, 1] + N[k, 1]
+                    sz = N[a, 2] + N[b, 2] + N[k, 2]
+                    # the face on the other glued edge must not fold either
+                    g = eopp[f]
+                    ok2, _, _, _, _, gx, gy, gz = _circumcenter(P, ev[f, 0], ev[f, 1], g)
+                    if ok2:
+                        gl = math.sqrt(gx * gx + gy * gy + gz * gz)
+                        fold2 = (nx * gx + ny * gy + nz * gz) / gl
+                    else:
+                        fold2 = 1.0
+                    if (
+                        nx * sx + ny * sy + nz * sz > 0.0
+                        and nx * n0x + ny * n0y + nz * n0z >= fold_cos
+                        and fold2 >= fold_cos
+                        and _face_allowed(P, b, a, k, vhead, ev, eopp, eopp2, enext, enf)
+                    ):
+                        best = k
+                        best_r2 = r2
+            f = nxt
+    return best
+
+
+@numba.njit(cache=True)
+def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, starts, order, margin):
+    lim = (radius * (1.0 - margin)) ** 2
+    ci, cj, ck = _cell_of(cx, cy, cz, origin, cell)
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            for dk in range(-1, 2):
+                lo, hi = _cell_range(ci + di, cj + dj, ck + dk, dims, keys, starts)
+                for s in range(lo, hi):
+                    q = order[s]
+                    if q == i or q == j or q == k:
+                        continue
+                    dx = P[q, 0] - cx
+                    dy = P[q, 1] - cy
+                    dz = P[q, 2] - cz
+                    if dx * dx + dy * dy + dz * dz < lim:
+                        return False
+    return True
+
+
+@numba.njit(cache=True)
+def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, order, margin, seed_agreement, nb, nbd):
+    """A seed triangle at unused vertex v: two unused neighbours, normals agreeing, an
+    empty ball on the normal side. Returns (v, u, w) counter-clockwise or (-1, -1, -1)."""
+    reach2 = 4.0 * radius * radius
+    ci, cj, ck = _cell_of(P[v, 0], P[v, 1], P[v, 2], origin, cell)
+    count = 0
+    # the neighbourhood's normals must agree with the seed on average (not only its three
+    # vertices), so that a few flipped normals cannot start a whole component inside out
+    rx = 0.0
+    ry = 0.0
+    rz = 0.0
+    n_ref = 0
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            for dk in range(-1, 2):
+                lo, hi = _cell_range(ci + di, cj + dj, ck + dk, dims, keys, starts)
+                for s in range(lo, hi):
+                    q = order[s]
+                    dx = P[q, 0] - P[v, 0]
+                    dy = P[q, 1] - P[v, 1]
+                    dz = P[q, 2] - P[v, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 > reach2:
+                        continue
+                    rx += N[q, 0]
+                    ry += N[q, 1]
+                    rz += N[q, 2]
+                    n_ref += 1
+                    if q == v or vhead[q] >= 0 or d2 == 0.0:
+                        continue
+                    if count < nb.shape[0]:
+                        # insertion into the distance-sorted neighbour list (ties by index)
+                        pos = count
+                        while pos > 0 and (nbd[pos - 1] > d2 or (nbd[pos - 1] == d2 and nb[pos - 1] > q)):
+                            nb[pos] = nb[pos - 1]
+                            nbd[pos] = nbd[pos - 1]
+                            pos -= 1
+                        nb[pos] = q
+                        nbd[pos] = d2
+                        count += 1
+    for x in range(count):
+        for y in range(x + 1, count):
+            u = nb[x]
+            w = nb[y]
+            ok, cx, cy, cz, nx, ny, nz = _ball_center(P, v, u, w, radius, 1.0)
+            if not ok:
+                continue
+            sx = N[v, 0] + N[u, 0] + N[w, 0]
+            sy = N[v, 1] + N[u, 1] + N[w, 1]
+            sz = N[v, 2] + N[u, 2] + N[w, 2]
+            if nx * sx + ny * sy + nz * sz < 0.0:
+                u, w = w, u
+                ok, cx, cy, cz, nx, ny, nz = _ball_center(P, v, u, w, radius, 1.0)
+            if (
+                nx * rx + ny * ry + nz * rz <= seed_agreement * n_ref
+                or nx * N[v, 0] + ny * N[v, 1] + nz * N[v, 2] <= 0.0
+                or nx * N[u, 0] + ny * N[u, 1] + nz * N[u, 2] <= 0.0
+                or nx * N[w, 0] + ny * N[w, 1] + nz * N[w, 2] <= 0.0
+            ):
+                continue
+            if _ball_is_empty(P, cx, cy, cz, radius, v, u, w, origin, cell, dims, keys, starts, order, margin):
+                return v, u, w
+    return -1, -1, -1
+
+
+@numba.njit(cache=True)
+def _run_pass(
+    P,
+    N,
+    radius,
+    origin,
+    cell,
+    dims,
+    keys,
+    starts,
+    order,
+    faces,
+    ev,
+    eopp,
+    eopp2,
+    enf,
+    enext,
+    vhead,
+    counters,
+    queue,
+    inq,
+    rotate,
+    fold_cos,
+    eps,
+    margin,
+    max_neighbors,
+):
+    """One pass at one ball radius: pivot every front edge, then seed new components.
+
+    Returns (triangles added, seeds, status) with status 1 when the preallocated capacity
+    ran out (the caller grows the arrays and starts over)."""
+    n = P.shape[0]
+    start_faces = counters[0]
+    n_seeds = 0
+    nb = np.empty(max_neighbors, dtype=np.int64)
+    nbd = np.empty(max_neighbors, dtype=np.float64)
+    # every current front edge gets another chance with this ball
+    for e in range(counters[1]):
+        if enf[e] == 1:
+            _push(queue, inq, counters, e)
+    seed_cursor = 0
+    while True:
+        while counters[3] > 0:
+            e = queue[counters[2]]
+            counters[2] = (counters[2] + 1) % queue.shape[0]
+            counters[3] -= 1
+            inq[e] = False
+            if enf[e] != 1:
+                continue
+            if counters[0] + 1 > faces.shape[0] or counters[1] + 2 > ev.shape[0]:
+                return counters[0] - start_faces, n_seeds, 1
+            a = ev[e, 0]
+            b = ev[e, 1]
+            k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, order, 1.0, True, fold_cos, eps)
+            if k < 0 and rotate:
+                k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, order, -1.0, False, fold_cos, eps)
+            if k < 0 or not _face_allowed(P, b, a, k, vhead, ev, eopp, eopp2, enext, enf):
+                k = _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos)
+                if k < 0:
+                    continue
+            _add_face(b, a, k, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+        # the front is exhausted: look for a seed among the unused points (grid order keeps
+        # consecutive seeds close together)
+        found = False
+        while seed_cursor < n:
+            v = order[seed_cursor]
+            if vhead[v] < 0:
+                s0, s1, s2 = _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, order, margin, 0.3, nb, nbd)
+                if s0 >= 0:
+                    if counters[0] + 1 > faces.shape[0] or counters[1] + 3 > ev.shape[0]:
+                        return counters[0] - start_faces, n_seeds, 1
+                    _add_face(s0, s1, s2, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+                    n_seeds += 1
+                    found = True
+                    break
+            seed_cursor += 1
+        if not found:
+            break
+    return counters[0] - start_faces, n_seeds, 0
+
+
+@numba.njit(cache=True)
+def _load_faces(init, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq):
+    for f in range(init.shape[0]):
+        _add_face(init[f, 0], init[f, 1], init[f, 2], faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+    # initial faces are given; their edges get pivoted at the start of each pass instead
+    counters[2] = 0
+    counters[3] = 0
+    inq[:] = False
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def ball_pivot(
+    points: np.ndarray,
+    normals: np.ndarray,
+    diameters: list[float],
+    *,
+    initial_faces: np.ndarray | None = None,
+    rotate_ball: bool = True,
+    max_neighbors: int = 64,
+) -> PivotResult:
+    """Mesh points by pivoting balls of the given diameters, one pass each.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Finite point coordinates (best centred near the origin for precision).
+    normals : (n, 3) float64
+        Unit normals, consistently oriented; they decide the seed orientation and reject
+        triangles whose normal disagrees with its vertices'.
+    diameters : list of float
+        Ball diameters of the successive passes, increasing.
+    initial_faces : (f, 3) int, optional
+        Triangles already decided (edge-manifold, consistently oriented); pivoting
+        continues from their boundary.
+    rotate_ball : bool
+        Pivot on the other side of the surface where the normal-side ball reaches nothing.
+    max_neighbors : int
+        Neighbours of a seed candidate considered when looking for a seed triangle.
+
+    Returns
+    -------
+    PivotResult
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    normals = np.ascontiguousarray(normals, dtype=np.float64)
+    n = len(points)
+    init = np.zeros((0, 3), np.int32) if initial_faces is None else np.ascontiguousarray(initial_faces, np.int32)
+    factor = 1.0
+    while True:
+        face_cap = int(factor * (2.2 * n + 64)) + len(init)
+        edge_cap = int(factor * (3.3 * n + 96)) + 3 * len(init)
+        faces = np.empty((face_cap, 3), np.int32)
+        ev = np.empty((edge_cap, 2), np.int32)
+        eopp = np.empty(edge_cap, np.int32)
+        eopp2 = np.full(edge_cap, -1, np.int32)
+        enf = np.zeros(edge_cap, np.int8)
+        enext = np.empty((edge_cap, 2), np.int32)
+        vhead = np.full(n, -1, np.int32)
+        counters = np.zeros(4, np.int64)
+        queue = np.empty(edge_cap, np.int32)
+        inq = np.zeros(edge_cap, np.bool_)
+        _load_faces(init, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+        passes: list[PivotPass] = []
+        overflow = False
+        for d in diameters:
+            radius = 0.5 * float(d)
+            grid = _build_grid(points, 2.0 * radius)
+            added, seeds, status = _run_pass(
+                points,
+                normals,
+                radius,
+                grid.origin,
+                grid.cell,
+                grid.dims,
+                grid.keys,
+                grid.starts,
+                grid.order,
+                faces,
+                ev,
+                eopp,
+                eopp2,
+                enf,
+                enext,
+                vhead,
+                counters,
+                queue,
+                inq,
+                rotate_ball,
+                -0.5,
+                TOLERANCES.angle_epsilon,
+                TOLERANCES.empty_ball_margin,
+                max_neighbors,
+            )
+            if status:
+                overflow = True
+                break
+            passes.append(PivotPass(float(d), int(added), int(seeds)))
+            logger.info("pass diameter %.6g: %d triangles (%d seeds)", d, added, seeds)
+        if not overflow:
+            return PivotResult(faces[: counters[0]].copy(), passes)
+        factor *= 2.0
+        logger.debug("pivot capacity exceeded; retrying with %.0fx capacity", factor)

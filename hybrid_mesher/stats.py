@@ -1,0 +1,280 @@
+"""Run statistics: peak memory of the process tree, CPU, wall and I/O time, and a report."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from types import TracebackType
+
+import psutil
+
+try:  # not on Windows
+    import resource
+except ImportError:  # pragma: no cover
+    resource = None  # type: ignore[assignment]
+
+__all__ = ["PeakMemoryMonitor", "RunTimer", "RunStats", "tree_rss_bytes"]
+
+logger = logging.getLogger(__name__)
+
+_MIB = 2**20
+
+
+def tree_rss_bytes(process: psutil.Process) -> int:
+    """Resident set size of a process plus all its descendants, in bytes.
+
+    Processes that exit while being measured are left out.
+    """
+    try:
+        total = process.memory_info().rss
+        children = process.children(recursive=True)
+    except psutil.Error:
+        return 0
+    for child in children:
+        try:
+            total += child.memory_info().rss
+        except psutil.Error:
+            pass
+    return total
+
+
+def _maxrss_bytes(who: int) -> int:
+    if resource is None:  # pragma: no cover
+        return 0
+    value = resource.getrusage(who).ru_maxrss
+    # kibibytes on Linux and the BSDs, bytes on macOS
+    return int(value) if sys.platform == "darwin" else int(value) * 1024
+
+
+class PeakMemoryMonitor:
+    """Peak resident memory of this process and its children while the block runs.
+
+    A background thread sums the RSS of the process and all its descendants every
+    ``interval`` seconds. On exit ``getrusage`` is read as well: ``RUSAGE_SELF``
+    gives this process's lifetime peak (which may predate the block) and
+    ``RUSAGE_CHILDREN`` the peak of the largest child that has exited and been waited
+    for, which catches short-lived children the sampler missed.
+
+    Parameters
+    ----------
+    interval : float
+        Seconds between samples.
+
+    Attributes
+    ----------
+    sampled_peak_bytes : int
+        Largest sampled sum of RSS over the process tree.
+    maxrss_self_bytes, maxrss_children_bytes : int
+        ``ru_maxrss`` of ``RUSAGE_SELF`` and ``RUSAGE_CHILDREN`` at exit.
+    samples : int
+        Number of samples taken.
+
+    Examples
+    --------
+    ::
+
+        with PeakMemoryMonitor() as mem:
+            run()
+        print(mem.peak_mb)
+    """
+
+    def __init__(self, interval: float = 0.02) -> None:
+        if interval <= 0:
+            raise ValueError(f"interval must be positive, got {interval}")
+        self.interval = interval
+        self.sampled_peak_bytes = 0
+        self.maxrss_self_bytes = 0
+        self.maxrss_children_bytes = 0
+        self.samples = 0
+        self._process = psutil.Process(os.getpid())
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def peak_bytes(self) -> int:
+        """The largest of the sampled tree peak and both ``ru_maxrss`` values."""
+        return max(self.sampled_peak_bytes, self.maxrss_self_bytes, self.maxrss_children_bytes)
+
+    @property
+    def peak_mb(self) -> float:
+        """``peak_bytes`` in mebibytes (2**20 bytes)."""
+        return self.peak_bytes / _MIB
+
+    def sample(self) -> int:
+        """Take one sample now; returns the current tree RSS in bytes."""
+        rss = tree_rss_bytes(self._process)
+        with self._lock:
+            self.samples += 1
+            if rss > self.sampled_peak_bytes:
+                self.sampled_peak_bytes = rss
+        return rss
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            self.sample()
+
+    def __enter__(self) -> PeakMemoryMonitor:
+        self.sample()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="PeakMemoryMonitor", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        self.sample()
+        if resource is not None:
+            self.maxrss_self_bytes = _maxrss_bytes(resource.RUSAGE_SELF)
+            self.maxrss_children_bytes = _maxrss_bytes(resource.RUSAGE_CHILDREN)
+
+
+class RunTimer:
+    """Wall time, CPU time of the process and its children, and time spent in named phases.
+
+    CPU time comes from ``os.times()``: user plus system time of this process and of
+    its children that have exited and been waited for. Phase times (``"read"``,
+    ``"write"``, ...) are wall-clock seconds accumulated inside :meth:`phase` blocks.
+    """
+
+    def __init__(self) -> None:
+        self._wall0 = time.perf_counter()
+        self._cpu0 = self._cpu_now()
+        self.phases: dict[str, float] = {}
+
+    @staticmethod
+    def _cpu_now() -> float:
+        t = os.times()
+        return t.user + t.system + t.children_user + t.children_system
+
+    @property
+    def wall_time_s(self) -> float:
+        """Seconds since the timer was created."""
+        return time.perf_counter() - self._wall0
+
+    @property
+    def cpu_time_s(self) -> float:
+        """CPU seconds (process and waited-for children) since the timer was created."""
+        return self._cpu_now() - self._cpu0
+
+    @contextlib.contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        """Add the wall time of the block to phase ``name``."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - t0)
+
+    def add(self, name: str, seconds: float) -> None:
+        """Add ``seconds`` to phase ``name`` (for time measured elsewhere, e.g. in a worker)."""
+        self.phases[name] = self.phases.get(name, 0.0) + seconds
+
+
+def _version() -> str:
+    from . import __version__  # late: the package imports this module's users
+
+    return __version__
+
+
+@dataclass
+class RunStats:
+    """Statistics of one run, serialisable to JSON.
+
+    Attributes
+    ----------
+    points : int
+        Vertices in the input.
+    points_used : int
+        Vertices that took part in meshing.
+    points_dropped : int
+        Vertices left out (non-finite coordinates, duplicates).
+    triangles : int
+        Faces written.
+    slices : int
+        Spatial slices (1 for an in-core run).
+    diameters : list of float
+        Ball diameters of the pivoting passes.
+    holes_filled : int
+        Boundary loops closed by hole filling.
+    io_time_s : dict of str to float
+        Wall seconds spent reading (``"read"``) and writing (``"write"``).
+    cpu_time_s : float
+        CPU seconds of the process and its children.
+    wall_time_s : float
+    peak_memory_mb : float
+        Peak resident memory of the process tree, in mebibytes (2**20 bytes).
+    version : str
+        hybrid_mesher version.
+    """
+
+    points: int = 0
+    points_used: int = 0
+    points_dropped: int = 0
+    triangles: int = 0
+    slices: int = 1
+    diameters: list[float] = field(default_factory=list)
+    holes_filled: int = 0
+    io_time_s: dict[str, float] = field(default_factory=lambda: {"read": 0.0, "write": 0.0})
+    cpu_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    peak_memory_mb: float = 0.0
+    version: str = field(default_factory=_version)
+
+    @property
+    def faces_per_point(self) -> float:
+        """Triangles per used point (about 2 for a closed, well-sampled surface)."""
+        return self.triangles / self.points_used if self.points_used else 0.0
+
+    def record(self, timer: RunTimer | None = None, monitor: PeakMemoryMonitor | None = None) -> RunStats:
+        """Copy times from ``timer`` and peak memory from ``monitor``; returns ``self``."""
+        if timer is not None:
+            self.wall_time_s = timer.wall_time_s
+            self.cpu_time_s = timer.cpu_time_s
+            self.io_time_s = {"read": timer.phases.get("read", 0.0), "write": timer.phases.get("write", 0.0)}
+        if monitor is not None:
+            self.peak_memory_mb = monitor.peak_mb
+        return self
+
+    def to_dict(self) -> dict:
+        """Plain dict of all fields plus ``faces_per_point``."""
+        d = asdict(self)
+        d["faces_per_point"] = self.faces_per_point
+        return d
+
+    def to_json(self, indent: int | None = 2) -> str:
+        """JSON text of :meth:`to_dict`, keys in field order."""
+        return json.dumps(self.to_dict(), indent=indent)
+
+    def format_report(self) -> str:
+        """A compact two-column text table, one quantity per line."""
+        io = self.io_time_s
+        diam = ", ".join(f"{d:.4g}" for d in self.diameters) or "-"
+        rows = [
+            ("points", f"{self.points:,} (used {self.points_used:,}, dropped {self.points_dropped:,})"),
+            ("triangles", f"{self.triangles:,} ({self.faces_per_point:.2f} per point)"),
+            ("slices", f"{self.slices}"),
+            ("diameters", diam),
+            ("holes filled", f"{self.holes_filled:,}"),
+            ("time", f"wall {self.wall_time_s:.2f} s, cpu {self.cpu_time_s:.2f} s, "
+                     f"read {io.get('read', 0.0):.2f} s, write {io.get('write', 0.0):.2f} s"),
+            ("peak memory", f"{self.peak_memory_mb:.1f} MiB"),
+            ("version", self.version),
+        ]
+        width = max(len(k) for k, _ in rows)
+        return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -1,0 +1,161 @@
+"""Vectorized mesh topology: edges, boundary loops and the invariants the tests assert."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+__all__ = ["MeshReport", "mesh_report", "directed_edges", "boundary_edges", "boundary_loops"]
+
+logger = logging.getLogger(__name__)
+
+
+def directed_edges(faces: np.ndarray) -> np.ndarray:
+    """Directed half-edges of triangles.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+        Triangle vertex indices.
+
+    Returns
+    -------
+    (3m, 2) int64
+        Edge ``k * m + f`` goes from ``faces[f, k]`` to ``faces[f, (k + 1) % 3]``.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+
+
+def _edge_keys(edges: np.ndarray, n_vertices: int) -> np.ndarray:
+    return edges[:, 0] * np.int64(n_vertices) + edges[:, 1]
+
+
+def boundary_edges(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Directed boundary half-edges: those whose undirected edge belongs to one face only.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+    n_vertices : int
+
+    Returns
+    -------
+    (b, 2) int64
+        Half-edges as they appear in their face (so the hole lies on their right).
+    """
+    d = directed_edges(faces)
+    if len(d) == 0:
+        return d
+    key = _edge_keys(np.sort(d, axis=1), n_vertices)
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    return d[counts[inverse] == 1]
+
+
+def boundary_loops(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Label boundary half-edges by connected boundary component.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+    n_vertices : int
+
+    Returns
+    -------
+    edges : (b, 2) int64
+        Boundary half-edges.
+    labels : (b,) int64
+        Component label of each edge, ``0 .. n_loops - 1``.
+    """
+    be = boundary_edges(faces, n_vertices)
+    if len(be) == 0:
+        return be, np.zeros(0, dtype=np.int64)
+    verts, local = np.unique(be, return_inverse=True)
+    local = local.reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(len(verts), len(verts)))
+    _, vertex_label = connected_components(graph, directed=False)
+    return be, vertex_label[local[:, 0]].astype(np.int64)
+
+
+@dataclass(frozen=True)
+class MeshReport:
+    """Topological invariants of a triangle mesh (the same definitions as an independent checker).
+
+    Attributes
+    ----------
+    faces_bad_index : faces with an index outside ``[0, n_vertices)``
+    faces_degenerate : faces that repeat a vertex
+    faces_duplicate : faces that repeat another face's vertex set
+    edges_boundary : undirected edges in exactly one face
+    edges_nonmanifold : undirected edges in more than two faces
+    edges_orientation_conflict : directed edges used by more than one face
+    boundary_loops : connected components of the boundary-edge graph
+    vertices_used : vertices referenced by at least one face
+    """
+
+    faces: int
+    faces_bad_index: int
+    faces_degenerate: int
+    faces_duplicate: int
+    edges_boundary: int
+    edges_nonmanifold: int
+    edges_orientation_conflict: int
+    boundary_loops: int
+    vertices_used: int
+
+    @property
+    def is_clean(self) -> bool:
+        """True for an edge-manifold, consistently oriented mesh without bad, degenerate or repeated faces."""
+        return not (
+            self.faces_bad_index
+            or self.faces_degenerate
+            or self.faces_duplicate
+            or self.edges_nonmanifold
+            or self.edges_orientation_conflict
+        )
+
+
+def mesh_report(faces: np.ndarray, n_vertices: int) -> MeshReport:
+    """Count the topological defects of a triangle mesh.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+    n_vertices : int
+
+    Returns
+    -------
+    MeshReport
+    """
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    bad = ((f < 0) | (f >= n_vertices)).any(axis=1)
+    f = f[~bad]
+    degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    fs = np.sort(f, axis=1)
+    nv = np.int64(max(n_vertices, 1))
+    face_key = (fs[:, 0] * nv + fs[:, 1]) * nv + fs[:, 2]
+    duplicates = len(face_key) - len(np.unique(face_key))
+    d = directed_edges(f)
+    if len(d):
+        _, counts = np.unique(_edge_keys(np.sort(d, axis=1), n_vertices), return_counts=True)
+        _, directed_counts = np.unique(_edge_keys(d, n_vertices), return_counts=True)
+        _, labels = boundary_loops(f, n_vertices)
+        n_loops = int(labels.max()) + 1 if len(labels) else 0
+    else:
+        counts = directed_counts = np.zeros(0, dtype=np.int64)
+        n_loops = 0
+    return MeshReport(
+        faces=int(len(f) + bad.sum()),
+        faces_bad_index=int(bad.sum()),
+        faces_degenerate=int(degenerate.sum()),
+        faces_duplicate=int(duplicates),
+        edges_boundary=int((counts == 1).sum()),
+        edges_nonmanifold=int((counts > 2).sum()),
+        edges_orientation_conflict=int((directed_counts > 1).sum()),
+        boundary_loops=n_loops,
+        vertices_used=int(len(np.unique(f))),
+    )

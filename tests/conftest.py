@@ -1,0 +1,177 @@
+"""Shared fixtures: small synthetic clouds with their true normals, PLY file writers, shared data.
+
+The cloud generators are plain functions (import them with ``from conftest import
+sphere_cloud``) and also reachable through the ``make_cloud`` fixture. Each returns
+``(points, normals)``: ``(n, 3) float64`` coordinates and unit outward normals.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import plyfile
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+#: read-only data shared by the developers' machines; tests that need it skip without it
+SHARED_DATA = Path(os.environ.get("HYBRID_MESHER_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
+EXAMPLE_CLOUD = REPO_ROOT / "examples" / "data" / "bunny_res3.ply"
+
+_GOLDEN = (1.0 + 5.0**0.5) / 2.0
+
+
+def _jitter(points: np.ndarray, normals: np.ndarray, jitter: float, seed: int) -> np.ndarray:
+    """Move points along their normals by up to ``jitter`` (keeps the true normals valid)."""
+    if jitter == 0:
+        return points
+    rng = np.random.default_rng(seed)
+    return points + normals * rng.uniform(-jitter, jitter, size=(len(points), 1))
+
+
+def sphere_cloud(
+    n: int = 500, radius: float = 1.0, center=(0.0, 0.0, 0.0), jitter: float = 0.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Evenly spread points on a sphere (Fibonacci lattice).
+
+    Returns
+    -------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        Outward unit normals.
+    """
+    k = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = 2.0 * np.pi * k / _GOLDEN
+    normals = np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+    points = np.asarray(center, dtype=np.float64) + radius * normals
+    return _jitter(points, normals, jitter * radius, seed), normals
+
+
+def torus_cloud(
+    n_major: int = 48, n_minor: int = 16, major: float = 1.0, minor: float = 0.3, jitter: float = 0.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points on a torus around the z axis, on a staggered (u, v) grid.
+
+    Returns
+    -------
+    points : (n_major * n_minor, 3) float64
+    normals : (n_major * n_minor, 3) float64
+        Outward unit normals (away from the tube's centre circle).
+    """
+    i, j = np.meshgrid(np.arange(n_major), np.arange(n_minor), indexing="ij")
+    u = 2.0 * np.pi * (i + 0.5 * (j % 2)) / n_major
+    v = 2.0 * np.pi * j / n_minor
+    u, v = u.ravel(), v.ravel()
+    normals = np.column_stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)])
+    ring = np.column_stack([major * np.cos(u), major * np.sin(u), np.zeros_like(u)])
+    points = ring + minor * normals
+    return _jitter(points, normals, jitter * minor, seed), normals
+
+
+def plane_grid_cloud(
+    nx: int = 20, ny: int = 20, spacing: float = 1.0, jitter: float = 0.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """A regular grid in the z = 0 plane; ``jitter`` moves points in-plane by up to that fraction of ``spacing``.
+
+    Returns
+    -------
+    points : (nx * ny, 3) float64
+    normals : (nx * ny, 3) float64
+        All ``(0, 0, 1)``.
+    """
+    x, y = np.meshgrid(np.arange(nx) * spacing, np.arange(ny) * spacing, indexing="ij")
+    points = np.column_stack([x.ravel(), y.ravel(), np.zeros(nx * ny)])
+    if jitter:
+        rng = np.random.default_rng(seed)
+        points[:, :2] += rng.uniform(-jitter * spacing, jitter * spacing, size=(len(points), 2))
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    return points, normals
+
+
+CLOUDS: dict[str, Callable[..., tuple[np.ndarray, np.ndarray]]] = {
+    "sphere": sphere_cloud,
+    "torus": torus_cloud,
+    "plane": plane_grid_cloud,
+}
+
+
+def vertex_array(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    *,
+    coord_dtype: str = "f4",
+    extra: dict[str, np.ndarray] | None = None,
+) -> np.ndarray:
+    """A structured vertex array ``x, y, z[, nx, ny, nz][, extra...]`` for writing PLY files."""
+    fields = [(c, coord_dtype) for c in ("x", "y", "z")]
+    if normals is not None:
+        fields += [(c, "f4") for c in ("nx", "ny", "nz")]
+    extra = extra or {}
+    fields += [(name, np.asarray(values).dtype.str) for name, values in extra.items()]
+    v = np.empty(len(points), dtype=fields)
+    for k, c in enumerate(("x", "y", "z")):
+        v[c] = points[:, k]
+    if normals is not None:
+        for k, c in enumerate(("nx", "ny", "nz")):
+            v[c] = normals[:, k]
+    for name, values in extra.items():
+        v[name] = values
+    return v
+
+
+def write_ply_file(
+    path: str | os.PathLike,
+    vertex: np.ndarray,
+    *,
+    text: bool = False,
+    byte_order: str = "<",
+    faces: np.ndarray | None = None,
+) -> Path:
+    """Write a PLY file with plyfile (the reference writer), optionally with a face element."""
+    elements = [plyfile.PlyElement.describe(vertex, "vertex")]
+    if faces is not None:
+        f = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
+        f["vertex_indices"] = faces
+        elements.append(plyfile.PlyElement.describe(f, "face"))
+    plyfile.PlyData(elements, text=text, byte_order=byte_order).write(str(path))
+    return Path(path)
+
+
+@pytest.fixture
+def make_cloud():
+    """``make_cloud(kind, **kwargs) -> (points, normals)`` for kind in ``CLOUDS``."""
+
+    def make(kind: str = "sphere", **kwargs):
+        return CLOUDS[kind](**kwargs)
+
+    return make
+
+
+@pytest.fixture
+def ply_file(tmp_path):
+    """``ply_file(vertex, name="cloud.ply", **write_ply_file_kwargs) -> Path`` in a temporary folder."""
+
+    def make(vertex: np.ndarray, name: str = "cloud.ply", **kwargs) -> Path:
+        return write_ply_file(tmp_path / name, vertex, **kwargs)
+
+    return make
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    """The shared data folder; skips the test when it is not there."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared data not available at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture
+def example_cloud() -> Path:
+    """The small cloud shipped in ``examples/data``."""
+    if not EXAMPLE_CLOUD.is_file():
+        pytest.skip(f"example cloud missing: {EXAMPLE_CLOUD}")
+    return EXAMPLE_CLOUD

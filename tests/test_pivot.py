@@ -1,0 +1,115 @@
+"""Ball pivoting kernel: topology invariants on synthetic clouds, continuation, rotated ball."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import plane_grid_cloud, sphere_cloud, torus_cloud
+from scipy.spatial import cKDTree
+
+from hybrid_mesher.pivot import ball_pivot
+from hybrid_mesher.topology import mesh_report
+
+
+def _spacing(points: np.ndarray) -> float:
+    return float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+
+
+def _diameters(points: np.ndarray) -> list[float]:
+    s = _spacing(points)
+    return [2.0 * s, 3.0 * s, 4.5 * s]
+
+
+def _outward_fraction(points: np.ndarray, faces: np.ndarray, centre=(0.0, 0.0, 0.0)) -> float:
+    a, b, c = (points[faces[:, i]] for i in range(3))
+    normal = np.cross(b - a, c - a)
+    return float(((normal * ((a + b + c) / 3 - centre)).sum(axis=1) > 0).mean())
+
+
+@pytest.mark.parametrize("kind", ["sphere", "torus"])
+def test_closed_surface_is_watertight(kind):
+    points, normals = sphere_cloud(2000) if kind == "sphere" else torus_cloud(72, 24)
+    result = ball_pivot(points, normals, _diameters(points))
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean
+    assert report.edges_boundary == 0
+    assert report.vertices_used == len(points)
+    # a closed oriented surface of genus g has Euler characteristic 2 - 2g
+    edges = report.faces * 3 // 2
+    assert len(points) - edges + report.faces == (2 if kind == "sphere" else 0)
+
+
+def test_faces_counter_clockwise_seen_from_the_normals():
+    points, normals = sphere_cloud(1500)
+    result = ball_pivot(points, normals, _diameters(points))
+    assert _outward_fraction(points, result.faces) == 1.0
+
+
+def test_regular_grid_of_cocircular_points_is_manifold_with_rim_boundary():
+    points, normals = plane_grid_cloud(25, 25, spacing=1.0)
+    result = ball_pivot(points, normals, [2.0, 3.0])
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean
+    assert report.vertices_used == len(points)
+    assert report.boundary_loops == 1
+    from hybrid_mesher.topology import boundary_edges
+
+    rim = (points[:, 0] == 0) | (points[:, 0] == 24) | (points[:, 1] == 0) | (points[:, 1] == 24)
+    assert rim[boundary_edges(result.faces, len(points))].all()
+    # every grid square is split into exactly two triangles
+    assert report.faces == 2 * 24 * 24
+
+
+@pytest.mark.parametrize("flipped_fraction", [0.1, 0.2])
+def test_rotated_ball_covers_flipped_normals(flipped_fraction):
+    points, normals = sphere_cloud(2000)
+    rng = np.random.default_rng(3)
+    bad = normals.copy()
+    bad[rng.random(len(points)) < flipped_fraction] *= -1
+    result = ball_pivot(points, bad, _diameters(points), rotate_ball=True)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean
+    assert report.vertices_used == len(points)
+    assert report.edges_boundary == 0
+    assert _outward_fraction(points, result.faces) == 1.0
+
+
+def test_without_rotation_flipped_normals_leave_gaps():
+    """The rotated ball is what closes the surface: without it the same cloud has holes or unused points."""
+    points, normals = sphere_cloud(2000)
+    rng = np.random.default_rng(3)
+    bad = normals.copy()
+    bad[rng.random(len(points)) < 0.3] *= -1
+    result = ball_pivot(points, bad, _diameters(points), rotate_ball=False)
+    report = mesh_report(result.faces, len(points))
+    assert report.edges_boundary > 0 or report.vertices_used < len(points)
+
+
+def test_pivoting_continues_from_initial_faces():
+    points, normals = sphere_cloud(2000)
+    full = ball_pivot(points, normals, _diameters(points)).faces
+    upper = full[(points[full][:, :, 2] > 0.2).all(axis=1)]
+    result = ball_pivot(points, normals, _diameters(points), initial_faces=upper)
+    np.testing.assert_array_equal(result.faces[: len(upper)], upper)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean and report.edges_boundary == 0
+
+
+def test_growing_ball_closes_sparse_region():
+    # the lower half is sampled at half the density of the upper half
+    points, normals = sphere_cloud(6000)
+    keep = (points[:, 2] > 0) | (np.arange(len(points)) % 2 == 0)
+    points, normals = points[keep], normals[keep]
+    s = _spacing(points)
+    small = mesh_report(ball_pivot(points, normals, [2.0 * s]).faces, len(points))
+    grown = mesh_report(ball_pivot(points, normals, [2.0 * s, 3.0 * s, 4.5 * s]).faces, len(points))
+    assert small.edges_boundary > 0
+    assert grown.is_clean
+    assert grown.edges_boundary < small.edges_boundary
+
+
+def test_deterministic():
+    points, normals = torus_cloud(60, 20, jitter=0.05)
+    a = ball_pivot(points, normals, _diameters(points)).faces
+    b = ball_pivot(points, normals, _diameters(points)).faces
+    np.testing.assert_array_equal(a, b)

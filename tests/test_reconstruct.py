@@ -1,0 +1,145 @@
+"""reconstruct(): the whole in-core method on synthetic clouds, with and without normals."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from conftest import plane_grid_cloud, sphere_cloud, torus_cloud
+from scipy.spatial import cKDTree
+
+from hybrid_mesher import InputError, Settings, reconstruct
+from hybrid_mesher.topology import boundary_edges, mesh_report
+
+
+def _spacing(points: np.ndarray) -> float:
+    return float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+
+
+def density_sphere(n: int = 6000) -> tuple[np.ndarray, np.ndarray]:
+    """A sphere whose sampling density varies smoothly by a factor 4 from pole to pole."""
+    k = np.arange(n) + 0.5
+    z = -1.0 + 2.0 * np.log1p(3.0 * k / n) / np.log(4.0)
+    r = np.sqrt(1.0 - z * z)
+    phi = 2.0 * np.pi * k / ((1.0 + 5.0**0.5) / 2.0)
+    normals = np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+    return normals.copy(), normals
+
+
+def _noisy(cloud: tuple[np.ndarray, np.ndarray], fraction: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    points, normals = cloud
+    rng = np.random.default_rng(7)
+    return points + rng.normal(0.0, fraction * _spacing(points), points.shape), normals
+
+
+CLOSED = {
+    "sphere": lambda: sphere_cloud(3000),
+    "torus": lambda: torus_cloud(96, 32),
+    "sphere-4x-density": lambda: density_sphere(),
+    "sphere-noise": lambda: _noisy(sphere_cloud(3000)),
+    "torus-noise": lambda: _noisy(torus_cloud(96, 32)),
+}
+
+
+@pytest.mark.parametrize("given_normals", [True, False], ids=["true-normals", "no-normals"])
+@pytest.mark.parametrize("name", sorted(CLOSED))
+def test_closed_surfaces_come_out_watertight(name, given_normals):
+    points, normals = CLOSED[name]()
+    result = reconstruct(points, normals if given_normals else None)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean, report
+    assert report.edges_boundary == 0, report
+    assert report.vertices_used == len(points)
+    # every face is counter-clockwise seen from outside (all test surfaces enclose their axis)
+    a, b, c = (points[result.faces[:, i]] for i in range(3))
+    outward = (a + b + c) / 3
+    if name.startswith("torus"):
+        ring = outward.copy()
+        ring[:, 2] = 0
+        ring /= np.linalg.norm(ring, axis=1, keepdims=True)
+        outward = outward - ring
+    assert ((np.cross(b - a, c - a) * outward).sum(axis=1) > 0).all()
+
+
+def test_regular_planar_grid_keeps_only_its_rim():
+    points, normals = plane_grid_cloud(30, 30)
+    for given in (normals, None):
+        result = reconstruct(points, given)
+        report = mesh_report(result.faces, len(points))
+        assert report.is_clean
+        assert report.vertices_used == len(points)
+        rim = (points[:, 0] == 0) | (points[:, 0] == 29) | (points[:, 1] == 0) | (points[:, 1] == 29)
+        be = boundary_edges(result.faces, len(points))
+        assert len(be) == 4 * 29
+        assert rim[be].all()
+
+
+def test_same_input_same_faces():
+    points, _ = _noisy(torus_cloud(60, 20))
+    a = reconstruct(points).faces
+    b = reconstruct(points).faces
+    np.testing.assert_array_equal(a, b)
+
+
+def test_diameter_chosen_from_spacing_is_logged(caplog):
+    points, normals = sphere_cloud(1000)
+    with caplog.at_level(logging.INFO, logger="hybrid_mesher"):
+        result = reconstruct(points, normals)
+    assert result.stats.diameter == pytest.approx(2 * _spacing(points), rel=0.05)
+    assert "chosen from the point spacing" in caplog.text
+    assert [p.diameter for p in result.stats.passes] == pytest.approx(
+        [result.stats.diameter * f for f in (1.0, 1.5, 2.25)]
+    )
+
+
+def test_explicit_diameter_and_growth_schedule():
+    points, normals = sphere_cloud(1000)
+    s = _spacing(points)
+    result = reconstruct(points, normals, diameter=2 * s, settings=Settings(max_diameter=8 * s))
+    diameters = [p.diameter for p in result.stats.passes]
+    assert diameters[0] == pytest.approx(2 * s)
+    assert diameters[-1] == pytest.approx(8 * s)
+    assert all(b <= 1.5 * a * (1 + 1e-9) for a, b in zip(diameters, diameters[1:]))
+
+
+def test_non_finite_points_are_left_out():
+    points, normals = sphere_cloud(1500)
+    points = points.copy()
+    points[[5, 77, 900]] = [np.nan, 0, 0], [np.inf, 1, 1], [0, -np.inf, 0]
+    result = reconstruct(points, normals)
+    used = np.unique(result.faces)
+    assert not np.isin([5, 77, 900], used).any()
+    assert len(used) == len(points) - 3
+
+
+def test_exact_duplicates_are_meshed_once():
+    points, normals = sphere_cloud(1500)
+    doubled = np.vstack([points, points[:100]])
+    result = reconstruct(doubled, np.vstack([normals, normals[:100]]))
+    report = mesh_report(result.faces, len(doubled))
+    assert report.is_clean and report.edges_boundary == 0
+    assert not np.isin(np.arange(1500, 1600), result.faces).any()
+
+
+def test_large_coordinate_offsets_mesh_like_the_origin():
+    points, normals = sphere_cloud(2000, radius=5.0)
+    offset = np.array([515368.0, 4918340.0, 2322.0])
+    near = reconstruct(points, normals).faces
+    far = reconstruct(points + offset, normals).faces
+    np.testing.assert_array_equal(near, far)
+
+
+@pytest.mark.parametrize(
+    "points, message",
+    [
+        (np.zeros((2, 3)), "too few usable points: 1 (at least 3 are needed)"),
+        (np.array([[0.0, 0, 0], [1, 0, 0]]), "too few usable points: 2 (at least 3 are needed)"),
+        (np.array([[np.nan, 0, 0], [1, 0, 0], [0, 1, 0]]), "too few usable points: 2 (at least 3 are needed)"),
+        (np.column_stack([np.arange(10.0), 2 * np.arange(10.0), np.zeros(10)]), "all points are collinear"),
+    ],
+)
+def test_unusable_clouds_raise_input_error(points, message):
+    with pytest.raises(InputError) as info:
+        reconstruct(points)
+    assert str(info.value) == message

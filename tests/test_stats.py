@@ -1,0 +1,130 @@
+"""Peak memory of the process tree, timers and the run-statistics record."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+import hybrid_mesher
+from hybrid_mesher.stats import PeakMemoryMonitor, RunStats, RunTimer, tree_rss_bytes
+
+MB = 2**20
+
+# Allocates and touches 120 MiB, says so, and holds it until its stdin closes.
+CHILD = (
+    "import sys\n"
+    "block = bytearray(b'\\x01') * (120 * 2**20)\n"
+    "print('ready', flush=True)\n"
+    "sys.stdin.read()\n"
+)
+
+
+def test_monitor_sees_child_allocation():
+    with PeakMemoryMonitor(interval=0.01) as mem:
+        baseline = mem.sampled_peak_bytes
+        child = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                 text=True)
+        try:
+            assert child.stdout.readline().strip() == "ready"
+            # sample while the child holds its memory: no reliance on the thread's timing
+            held = mem.sample()
+        finally:
+            child.communicate("")
+    assert child.returncode == 0
+    assert held - baseline >= 100 * MB
+    assert mem.sampled_peak_bytes >= held
+    # the child has exited and been waited for, so RUSAGE_CHILDREN knows its peak too
+    assert mem.maxrss_children_bytes >= 100 * MB
+    assert mem.peak_bytes >= mem.sampled_peak_bytes
+    assert mem.peak_mb == mem.peak_bytes / MB
+    assert mem.samples >= 3  # entry, the explicit one, exit
+
+
+def test_monitor_background_thread_samples():
+    with PeakMemoryMonitor(interval=0.005) as mem:
+        baseline = mem.sampled_peak_bytes
+        block = bytearray(b"\x01") * (50 * MB)
+        # wait (bounded) until the thread, not this test, has recorded the allocation
+        deadline = time.monotonic() + 10
+        while mem.sampled_peak_bytes < baseline + 40 * MB and time.monotonic() < deadline:
+            time.sleep(0.005)
+        seen = mem.sampled_peak_bytes
+        del block
+    assert seen >= baseline + 40 * MB
+    assert mem.maxrss_self_bytes >= 50 * MB
+    assert mem.peak_bytes >= mem.maxrss_self_bytes
+
+
+def test_tree_rss_of_gone_process_is_zero():
+    import psutil
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc = psutil.Process(child.pid)
+    child.wait()
+    assert tree_rss_bytes(proc) == 0
+
+
+def test_monitor_rejects_bad_interval():
+    with pytest.raises(ValueError):
+        PeakMemoryMonitor(interval=0)
+
+
+def test_run_timer_phases():
+    timer = RunTimer()
+    with timer.phase("read"):
+        sum(range(1000))
+    with timer.phase("read"):
+        pass
+    timer.add("write", 1.5)
+    timer.add("write", 0.25)
+    assert set(timer.phases) == {"read", "write"}
+    assert timer.phases["read"] >= 0.0
+    assert timer.phases["write"] == 1.75
+    assert timer.wall_time_s >= timer.phases["read"]
+    assert timer.cpu_time_s >= 0.0
+    with pytest.raises(RuntimeError), timer.phase("fail"):
+        raise RuntimeError
+    assert "fail" in timer.phases  # time is kept when the block raises
+
+
+def test_run_stats_json_and_report():
+    stats = RunStats(points=1000, points_used=990, points_dropped=10, triangles=1980, slices=3,
+                     diameters=[0.048, 0.072], holes_filled=4, io_time_s={"read": 1.25, "write": 0.5},
+                     cpu_time_s=3.0, wall_time_s=2.0, peak_memory_mb=123.45)
+    assert stats.version == hybrid_mesher.__version__
+    assert stats.faces_per_point == 2.0
+    d = json.loads(stats.to_json())
+    assert list(d) == ["points", "points_used", "points_dropped", "triangles", "slices", "diameters",
+                       "holes_filled", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
+                       "faces_per_point"]
+    assert d["io_time_s"] == {"read": 1.25, "write": 0.5}
+    assert d["faces_per_point"] == 2.0
+    assert stats.to_json() == stats.to_json()  # stable text
+    assert stats.format_report().splitlines() == [
+        "points        1,000 (used 990, dropped 10)",
+        "triangles     1,980 (2.00 per point)",
+        "slices        3",
+        "diameters     0.048, 0.072",
+        "holes filled  4",
+        "time          wall 2.00 s, cpu 3.00 s, read 1.25 s, write 0.50 s",
+        "peak memory   123.5 MiB",
+        f"version       {hybrid_mesher.__version__}",
+    ]
+
+
+def test_run_stats_defaults_and_record():
+    stats = RunStats()
+    assert stats.faces_per_point == 0.0
+    assert "diameters     -" in stats.format_report()
+    timer = RunTimer()
+    timer.add("read", 2.0)
+    with PeakMemoryMonitor() as mem:
+        pass
+    assert stats.record(timer, mem) is stats
+    assert stats.io_time_s == {"read": 2.0, "write": 0.0}
+    assert stats.peak_memory_mb == mem.peak_mb > 0
+    assert stats.wall_time_s >= 0 and stats.cpu_time_s >= 0
