@@ -13,6 +13,8 @@ from . import __version__
 from .config import NORMAL_MODES, Settings
 from .errors import ConfigError, HybridMesherError
 from .files import mesh_file
+from .slices import parse_size
+from .streaming import mesh_file_streaming, needs_streaming
 
 __all__ = ["main"]
 
@@ -127,6 +129,21 @@ def _one_line(message: str) -> str:
     show_default=True,
     help="Largest hole, in boundary edges, closed by Delaunay filling; 0 disables filling.",
 )
+@click.option(
+    "--slices",
+    "n_slices",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Stream the cloud in this many spatial slices (out-of-core path).",
+)
+@click.option(
+    "--memory-limit",
+    "memory_limit",
+    type=str,
+    default=None,
+    help="Memory budget such as 512MB or 2GB; slices are sized to fit it "
+    "[default: half the available memory]. Clouds that do not fit are streamed.",
+)
 @click.option("--no-rotate", is_flag=True, help="Do not pivot the ball on the other side of an edge (3D rotation).")
 @click.option("--ascii", "ascii_out", is_flag=True, help="Write ASCII PLY instead of binary little-endian.")
 @click.option("-v", "--verbose", count=True, help="More log output (repeat for more).")
@@ -144,6 +161,8 @@ def main(
     max_hole: int,
     no_rotate: bool,
     ascii_out: bool,
+    n_slices: int | None,
+    memory_limit: str | None,
     verbose: int,
     quiet: int,
 ) -> None:
@@ -164,7 +183,14 @@ def main(
 
     t0 = time.perf_counter()
     try:
-        stats = mesh_file(input_path, output_path, settings, ascii=ascii_out, progress=_progress_logger())
+        limit = parse_size(memory_limit) if memory_limit is not None else None
+        if n_slices is not None or limit is not None or needs_streaming(input_path):
+            stats = mesh_file_streaming(
+                input_path, output_path, settings, n_slices=n_slices, memory_limit=limit, ascii=ascii_out,
+                progress=_progress_logger(),
+            )
+        else:
+            stats = mesh_file(input_path, output_path, settings, ascii=ascii_out, progress=_progress_logger())
     except ConfigError as e:
         raise click.UsageError(_one_line(e), ctx) from None
     except HybridMesherError as e:

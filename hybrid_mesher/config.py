@@ -62,7 +62,7 @@ class Settings:
     normals: str = "auto"
     viewpoint: tuple[float, float, float] | None = None
     normal_neighbors: int = 16
-    max_hole: int = 64
+    max_hole: int = 24
     rotate_ball: bool = True
 
     DEFAULT_MAX_DIAMETER_FACTOR = 2.25

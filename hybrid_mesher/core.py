@@ -195,10 +195,12 @@ def reconstruct(
     if progress:
         progress("normals", 1, 1)
 
-    spacing = estimate_spacing(local)
-    d0 = settings.diameter if settings.diameter is not None else 2.0 * spacing
     if settings.diameter is None:
+        spacing = estimate_spacing(local)
+        d0 = 2.0 * spacing
         logger.info("ball diameter %.6g chosen from the point spacing %.6g", d0, spacing)
+    else:
+        d0 = settings.diameter
     stats.diameter = d0
     diameters = settings.diameters(d0)
 

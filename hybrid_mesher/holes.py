@@ -17,13 +17,20 @@ triangles face the side of the loop's average face normal and none folds back on
 across a loop edge. So filling never creates non-manifold edges, duplicate faces or orientation
 conflicts; a loop that admits no such patch stays open. Outer rims of open surfaces are left
 alone by the normal test (a patch over them would face the wrong way).
+
+Surface lying inside a hole (a fragment the ball left, possibly hanging on the loop by one
+vertex) is not covered: its outer rim becomes an inner border of the Delaunay patch, which joins
+the fragment to the surrounding surface. A hole with surface only partly inside stays open.
+
+``max_hole_edges`` counts boundary edges (about the hole's perimeter in point spacings); the
+command line default is ``Settings.max_hole``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -62,13 +69,17 @@ class HoleFillResult:
     holes_found : int
         Closed boundary loops (simple cycles) in the input mesh, of any size.
     holes_filled : int
-        Loops closed by a patch.
+        Loops closed: by their own patch, or as the outer rim of a fragment lying inside a
+        patched hole (the patch joins the fragment to the surrounding surface).
     points_added : int
         Unreached points that became vertices of a patch.
     faces_added : int
         ``len(faces) - len(input faces)``.
     holes_too_large : int
         Loops left open because they have more than ``max_hole_edges`` edges.
+    patch_labels : (faces_added,) int64
+        For each added face, which patch (``0 .. patches - 1``, in output order) it belongs to;
+        a patch is the whole fill of one hole, to be kept or dropped as a unit.
     """
 
     faces: np.ndarray
@@ -77,6 +88,7 @@ class HoleFillResult:
     points_added: int
     faces_added: int
     holes_too_large: int = 0
+    patch_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 # --------------------------------------------------------------------------------------------
@@ -91,6 +103,7 @@ class _Boundary:
     n_vertices: int
     edge_keys: np.ndarray  # (e,) int64 sorted undirected edge keys lo * n + hi
     b_from: np.ndarray  # (b,) int64 global vertex each boundary half-edge leaves
+    b_to: np.ndarray  # (b,) int64 global vertex it enters
     b_face: np.ndarray  # (b,) int64 face owning it
     b_area: np.ndarray  # (b, 3) float64 area vector (2 * area * unit normal) of that face
     cycle_edges: np.ndarray  # (c,) int64 boundary edge ids, cycles concatenated in walk order
@@ -232,7 +245,8 @@ def _boundary(points: np.ndarray, faces: np.ndarray) -> _Boundary:
     is_boundary = (ucount[uinv] == 1).reshape(3, m)
     if not is_boundary.any():
         empty = np.zeros(0, np.int64)
-        return _Boundary(n, ukeys, empty, empty, np.zeros((0, 3)), empty, np.zeros(1, np.int64), np.zeros(0, bool))
+        no_cycles = np.zeros(1, np.int64), np.zeros(0, bool)
+        return _Boundary(n, ukeys, empty, empty, empty, np.zeros((0, 3)), empty, *no_cycles)
 
     # the walk only turns around boundary vertices: keep the faces touching one
     on_boundary = np.zeros(n, bool)
@@ -274,7 +288,7 @@ def _boundary(points: np.ndarray, faces: np.ndarray) -> _Boundary:
         start_order, lf, lt, b_he.astype(np.int64), he_next, he_twin, he_bid, out_ptr, out_ids,
         np.ascontiguousarray(points[verts]), b_area,
     )
-    return _Boundary(n, ukeys, b_from, b_face, b_area, seq, starts, closed)
+    return _Boundary(n, ukeys, b_from, b_to, b_face, b_area, seq, starts, closed)
 
 
 def _check_inputs(points, normals, faces, unreached):
@@ -331,39 +345,63 @@ def boundary_cycles(points: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
 
 
 @numba.njit(cache=True)
+def _segments_touch(ax, ay, bx, by, cx, cy, dx, dy, tol):
+    """Do the closed segments a-b and c-d share a point? (orientations below ``tol`` count as 0)"""
+    if max(ax, bx) < min(cx, dx) or max(cx, dx) < min(ax, bx):
+        return False
+    if max(ay, by) < min(cy, dy) or max(cy, dy) < min(ay, by):
+        return False
+    d1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+    d2 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+    d3 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
+    d4 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
+    d1 = 0.0 if abs(d1) < tol else d1
+    d2 = 0.0 if abs(d2) < tol else d2
+    d3 = 0.0 if abs(d3) < tol else d3
+    d4 = 0.0 if abs(d4) < tol else d4
+    if d1 * d2 > 0.0 or d3 * d4 > 0.0:
+        return False
+    if d1 == 0.0 and d2 == 0.0 and d3 == 0.0 and d4 == 0.0:
+        # collinear: they touch only if their extents overlap along the line
+        if abs(bx - ax) + abs(dx - cx) >= abs(by - ay) + abs(dy - cy):
+            return not (max(ax, bx) <= min(cx, dx) or max(cx, dx) <= min(ax, bx))
+        return not (max(ay, by) <= min(cy, dy) or max(cy, dy) <= min(ay, by))
+    return True
+
+
+@numba.njit(cache=True)
 def _polygon_is_simple(p, tol):
     """True when no two non-adjacent edges of the closed polygon ``p`` (k, 2) touch or cross."""
     k = p.shape[0]
     for i in range(k):
-        ax, ay = p[i, 0], p[i, 1]
-        bx, by = p[(i + 1) % k, 0], p[(i + 1) % k, 1]
+        i1 = (i + 1) % k
         for j in range(i + 2, k):
             if i == 0 and j == k - 1:
                 continue
-            cx, cy = p[j, 0], p[j, 1]
-            dx, dy = p[(j + 1) % k, 0], p[(j + 1) % k, 1]
-            if max(ax, bx) < min(cx, dx) or max(cx, dx) < min(ax, bx):
-                continue
-            if max(ay, by) < min(cy, dy) or max(cy, dy) < min(ay, by):
-                continue
-            d1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-            d2 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
-            d3 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
-            d4 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
-            d1 = 0.0 if abs(d1) < tol else d1
-            d2 = 0.0 if abs(d2) < tol else d2
-            d3 = 0.0 if abs(d3) < tol else d3
-            d4 = 0.0 if abs(d4) < tol else d4
-            if d1 * d2 <= 0.0 and d3 * d4 <= 0.0:
-                if d1 == 0.0 and d2 == 0.0 and d3 == 0.0 and d4 == 0.0:
-                    # collinear: they touch only if their extents overlap along the line
-                    if abs(bx - ax) + abs(dx - cx) >= abs(by - ay) + abs(dy - cy):
-                        if max(ax, bx) <= min(cx, dx) or max(cx, dx) <= min(ax, bx):
-                            continue
-                    elif max(ay, by) <= min(cy, dy) or max(cy, dy) <= min(ay, by):
-                        continue
+            j1 = (j + 1) % k
+            if _segments_touch(p[i, 0], p[i, 1], p[i1, 0], p[i1, 1], p[j, 0], p[j, 1], p[j1, 0], p[j1, 1], tol):
                 return False
     return True
+
+
+@numba.njit(cache=True)
+def _polygons_touch(p, pid, q, qid, tol):
+    """True when an edge of the closed polygon ``p`` touches an edge of ``q`` (both (k, 2)),
+    except edges that share an end vertex (same id in ``pid`` and ``qid``) there."""
+    for i in range(p.shape[0]):
+        i1 = (i + 1) % p.shape[0]
+        for j in range(q.shape[0]):
+            j1 = (j + 1) % q.shape[0]
+            if pid[i] == qid[j] or pid[i] == qid[j1] or pid[i1] == qid[j] or pid[i1] == qid[j1]:
+                continue  # adjacent through a shared vertex: simplicity at that vertex is checked apart
+            if _segments_touch(p[i, 0], p[i, 1], p[i1, 0], p[i1, 1], q[j, 0], q[j, 1], q[j1, 0], q[j1, 1], tol):
+                return True
+    return False
+
+
+def _area2(p: np.ndarray) -> float:
+    """Twice the signed area of the closed polygon ``p`` (k, 2); positive when counter-clockwise."""
+    return float((p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]).sum())
 
 
 @numba.njit(cache=True)
@@ -506,6 +544,7 @@ class _Filler:
     def __init__(self, points, normals, faces, boundary: _Boundary, unreached):
         self.points = points
         self.normals = normals
+        self.b = boundary
         self.n = np.int64(max(len(points), 1))
         self.edge_keys = boundary.edge_keys
         self.added_edges: set[int] = set()
@@ -518,6 +557,26 @@ class _Filler:
             self.free_idx = np.zeros(0, np.int64)
         self.taken = np.zeros(len(self.free_idx), bool)
         self.tree = cKDTree(points[self.free_idx]) if len(self.free_idx) else None
+        # Surface lying inside a hole (a fragment, an island) has an outer rim: a loop running
+        # against its faces. Index the vertices of such rims and of open chains, each with the
+        # summed area vector of its boundary edges' faces.
+        seq, starts = boundary.cycle_edges, boundary.cycle_starts
+        lengths = np.diff(starts)
+        if len(seq):
+            pf, pt = points[boundary.b_from[seq]], points[boundary.b_to[seq]]
+            newell = -np.add.reduceat(np.cross(pf, pt), starts[:-1], axis=0)  # of the reversed loops
+            outer = (newell * np.add.reduceat(boundary.b_area[seq], starts[:-1], axis=0)).sum(axis=1) <= 0
+            outer |= ~boundary.cycle_closed
+        else:
+            outer = np.zeros(0, bool)
+        on_rim = np.repeat(outer, lengths)
+        rim_edges = seq[on_rim]
+        self.rim_from = boundary.b_from[rim_edges]
+        self.rim_cycle = np.repeat(np.arange(len(lengths)), lengths)[on_rim]
+        self.rim_idx, inv = np.unique(self.rim_from, return_inverse=True)
+        self.rim_dir = np.zeros((len(self.rim_idx), 3))
+        np.add.at(self.rim_dir, inv, boundary.b_area[rim_edges])
+        self.rim_tree = cKDTree(points[self.rim_idx]) if len(self.rim_idx) else None
 
     # --- mesh edge index ---------------------------------------------------------------------
 
@@ -539,9 +598,9 @@ class _Filler:
 
     # --- patch checks ------------------------------------------------------------------------
 
-    def patch_problem(self, tris, loop, nref, rim_normals) -> str | None:
-        """Why ``tris`` is not an oriented disk bounded by the reversed loop that fits the
-        mesh, or None when it is."""
+    def patch_problem(self, tris, e_from, e_to, nref, rim_normals, n_islands=0) -> str | None:
+        """Why ``tris`` is not an oriented disk with ``n_islands`` holes, bordered exactly by the
+        reversed loop edges ``e_from -> e_to``, that fits the mesh; None when it is."""
         if len(tris) == 0:
             return "empty patch"
         tn = _triangle_normals(self.points, tris)
@@ -556,11 +615,11 @@ class _Filler:
                                        return_inverse=True, return_counts=True)
         if len(np.unique(dkey)) != len(dkey) or (ucount > 2).any():
             return "patch not an oriented manifold"
-        rev = np.roll(loop, -1) * n + loop  # loop edge i reversed: loop[i+1] -> loop[i]
+        rev = e_to * n + e_from
         border = dkey[ucount[uinv] == 1]
         if len(border) != len(rev) or not np.array_equal(np.sort(border), np.sort(rev)):
             return "patch border is not the loop"
-        if len(np.unique(tris)) - len(ukey) + len(tris) != 1:  # Euler characteristic of a disk
+        if len(np.unique(tris)) - len(ukey) + len(tris) != 1 - n_islands:  # Euler characteristic
             return "patch not a disk"
         inner = ukey[ucount == 2]
         if self.edges_exist(inner // n, inner % n).any():
@@ -573,43 +632,85 @@ class _Filler:
             return "patch folds back onto a neighbouring face"
         return None
 
-    # --- unreached points ----------------------------------------------------------------------
+    # --- what lies inside a loop ---------------------------------------------------------------
 
-    def candidates(self, centre, radius, n, basis, poly2):
+    def _near_plane(self, tree, idx, loop, centre, radius, n):
+        """Positions in ``idx`` of the points near the loop's plane and sphere, loop excluded."""
+        near = np.asarray(
+            tree.query_ball_point(centre, radius * math.hypot(1.0, PLANE_DISTANCE_FACTOR), return_sorted=True),
+            dtype=np.int64,
+        )
+        near = near[~np.isin(idx[near], loop)]
+        return near[np.abs((self.points[idx[near]] - centre) @ n) <= PLANE_DISTANCE_FACTOR * radius]
+
+    def candidates(self, loop, centre, radius, n, basis, poly2):
         """Free unreached points inside the projected loop and near its plane."""
         if self.tree is None:
             return np.zeros(0, np.int64), np.zeros((0, 2))
-        near = np.asarray(
-            self.tree.query_ball_point(centre, radius * math.hypot(1.0, PLANE_DISTANCE_FACTOR), return_sorted=True),
-            dtype=np.int64,
-        )
+        near = self._near_plane(self.tree, self.free_idx, loop, centre, radius, n)
         near = near[~self.taken[near]]
-        x = self.points[self.free_idx[near]] - centre
-        keep = np.abs(x @ n) <= PLANE_DISTANCE_FACTOR * radius
         if self.normals is not None:
-            keep &= self.normals[self.free_idx[near]] @ n > 0  # not the far side of a thin part
-        near, x = near[keep], x[keep]
-        q2 = x @ basis.T
+            near = near[self.normals[self.free_idx[near]] @ n > 0]  # not the far side of a thin part
+        q2 = (self.points[self.free_idx[near]] - centre) @ basis.T
         inside = _points_in_polygon(q2, poly2)
         return near[inside], q2[inside]
 
+    def islands(self, loop, centre, radius, n, basis, poly2, tol):
+        """Outer rims of surface lying inside the projected loop, near its plane and facing its
+        way: a list of (cycle id, vertices (k,), 2-D polygon (k, 2)), or None when such a rim is
+        only partly inside, shares more than one vertex with the loop or touches another rim
+        (the loop cannot be patched)."""
+        if self.rim_tree is None:
+            return []
+        near = self._near_plane(self.rim_tree, self.rim_idx, loop, centre, radius, n)
+        near = near[self.rim_dir[near] @ n > 0]
+        hit = near[_points_in_polygon((self.points[self.rim_idx[near]] - centre) @ basis.T, poly2)]
+        out = []
+        b = self.b
+        for c in np.unique(self.rim_cycle[np.isin(self.rim_from, self.rim_idx[hit])]).tolist():
+            if not b.cycle_closed[c]:
+                return None
+            v = b.b_from[b.cycle_edges[b.cycle_starts[c] : b.cycle_starts[c + 1]]]
+            x = self.points[v] - centre
+            q = x @ basis.T
+            shared = np.isin(v, loop)  # an island may hang on the loop by one vertex
+            if shared.sum() > 1 or any(np.isin(v, o[1]).any() for o in out):
+                return None
+            if (np.abs(x @ n) > PLANE_DISTANCE_FACTOR * radius).any():
+                return None
+            if not _points_in_polygon(q[~shared], poly2).all():
+                return None
+            if _area2(q) <= 0 or not _polygon_is_simple(q, tol) or _polygons_touch(q, v, poly2, loop, tol):
+                return None
+            if any(_polygons_touch(q, v, o[2], o[1], tol) for o in out):
+                return None
+            out.append((c, v, q))
+        return out
+
     # --- one loop ------------------------------------------------------------------------------
 
-    def delaunay_patch(self, loop, poly2, cand_pos, q2):
-        pts2 = np.concatenate([poly2, q2])
+    def delaunay_patch(self, ids, pts2, poly2, island_polys, cand_pos, q2):
+        """Triangles of the Delaunay triangulation of the loop (and island) vertices ``ids`` at
+        ``pts2`` plus candidates, inside the loop and outside the islands; None if qhull fails."""
+        ids, first = np.unique(ids, return_index=True)  # a vertex shared with an island once
+        pts = np.concatenate([pts2[first], q2])
         try:
-            simplices = Delaunay(pts2).simplices
+            simplices = Delaunay(pts).simplices
         except (QhullError, ValueError):
             return None
-        cen = pts2[simplices].mean(axis=1)
-        s = simplices[_points_in_polygon(cen, poly2)]
-        a, b, c = pts2[s[:, 0]], pts2[s[:, 1]], pts2[s[:, 2]]
+        cen = pts[simplices].mean(axis=1)
+        keep = _points_in_polygon(cen, poly2)
+        for isl in island_polys:
+            keep &= ~_points_in_polygon(cen, isl)
+        s = simplices[keep]
+        a, b, c = pts[s[:, 0]], pts[s[:, 1]], pts[s[:, 2]]
         cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
         s = np.where((cross < 0)[:, None], s[:, [0, 2, 1]], s)  # CCW in the plane = facing the normal
-        return np.concatenate([loop, self.free_idx[cand_pos]])[s]
+        return np.concatenate([ids, self.free_idx[cand_pos]])[s]
 
     def fill(self, loop, nref, rim_normals):
-        """Patch of one loop: (triangles (t, 3), candidate positions used) or the reason for none."""
+        """Patch one loop: (triangles (t, 3), candidate positions used, island cycle ids closed
+        with it), or the reason why it stays open."""
         p = self.points[loop]
         k = len(loop)
         nref_len = np.linalg.norm(nref)
@@ -624,16 +725,33 @@ class _Filler:
         radius = float(np.linalg.norm(p - centre, axis=1).max())
         _, vec = np.linalg.eigh(np.cov((p - centre).T))
         n_pca = vec[:, 0] if vec[:, 0] @ nref >= 0 else -vec[:, 0]
-        planes = [n_pca] if abs(n_pca @ nref) > 0.999 else [n_pca, nref]
         tol = 1e-12 * radius * radius
-        problem = "projected loop not simple"
-        for n in planes:
+        plane = None
+        for n in [n_pca] if abs(n_pca @ nref) > 0.999 else [n_pca, nref]:
             basis = _plane_basis(n)
             poly2 = (p - centre) @ basis.T
-            area2 = (poly2[:, 0] * np.roll(poly2[:, 1], -1) - np.roll(poly2[:, 0], -1) * poly2[:, 1]).sum()
-            if area2 >= 0 or not _polygon_is_simple(poly2, tol):
-                continue  # the loop must run clockwise (hole on its right) and not overlap itself
-            cand_pos, q2 = self.candidates(centre, radius, n, basis, poly2)
+            # the loop must run clockwise (hole on its right) and not overlap itself
+            if _area2(poly2) < 0 and _polygon_is_simple(poly2, tol):
+                plane = n, basis, poly2
+                break
+        if plane is None:  # no simple projection: the island test still needs one
+            n, basis = nref, _plane_basis(nref)
+            poly2 = (p - centre) @ basis.T
+        else:
+            n, basis, poly2 = plane
+        islands = self.islands(loop, centre, radius, n, basis, poly2, tol)
+        if islands is None or (islands and plane is None):
+            return "other surface inside the loop"
+        e_from = np.concatenate([loop] + [v for _, v, _ in islands])
+        e_to = np.concatenate([np.roll(loop, -1)] + [np.roll(v, -1) for _, v, _ in islands])
+        rims = np.concatenate([rim_normals] + [_unit(self._rim_area(c)) for c, _, _ in islands])
+        problem = "projected loop not simple"
+        if plane is not None:
+            island_polys = [q for _, _, q in islands]
+            cand_pos, q2 = self.candidates(loop, centre, radius, n, basis, poly2)
+            for q in island_polys:  # points covered by an island are not in the hole
+                outside = ~_points_in_polygon(q2, q)
+                cand_pos, q2 = cand_pos[outside], q2[outside]
             attempts = [(cand_pos, q2)]
             if len(cand_pos):
                 # points inside an edge's diametral circle can keep Delaunay from using that edge
@@ -642,13 +760,18 @@ class _Filler:
                 if enc.any() and not enc.all():
                     attempts.append((cand_pos[~enc], q2[~enc]))
                 attempts.append((cand_pos[:0], q2[:0]))
+            pts2 = np.concatenate([poly2] + island_polys)
             for cp, q in attempts:
-                tris = self.delaunay_patch(loop, poly2, cp, q)
-                problem = "Delaunay failed" if tris is None else self.patch_problem(tris, loop, nref, rim_normals)
+                tris = self.delaunay_patch(e_from, pts2, poly2, island_polys, cp, q)
+                if tris is None:
+                    problem = "Delaunay failed"
+                else:
+                    problem = self.patch_problem(tris, e_from, e_to, nref, rims, len(islands))
                 if problem is None:
                     used = np.isin(self.free_idx[cp], tris)
-                    return tris, cp[used]
-            break
+                    return tris, cp[used], [c for c, _, _ in islands]
+        if islands:
+            return f"Delaunay: {problem}; the fallback cannot keep the surface inside the loop"
         if k > MAX_DP_EDGES:
             return f"Delaunay: {problem}; too long for the minimum-area triangulation"
         ii, jj = np.triu_indices(k, 2)
@@ -663,10 +786,13 @@ class _Filler:
         if len(local) == 0:
             return f"Delaunay: {problem}; no minimum-area triangulation within the constraints"
         tris = loop[local]
-        dp_problem = self.patch_problem(tris, loop, nref, rim_normals)
+        dp_problem = self.patch_problem(tris, e_from, e_to, nref, rim_normals)
         if dp_problem is not None:
             return f"Delaunay: {problem}; minimum-area triangulation: {dp_problem}"
-        return tris, np.zeros(0, np.int64)
+        return tris, np.zeros(0, np.int64), []
+
+    def _rim_area(self, c: int) -> np.ndarray:
+        return self.b.b_area[self.b.cycle_edges[self.b.cycle_starts[c] : self.b.cycle_starts[c + 1]]]
 
 
 def _fill_triangles(points, b: _Boundary, edges: np.ndarray, filler: _Filler) -> np.ndarray:
@@ -729,10 +855,10 @@ def fill_holes(
     closed = b.cycle_closed
     holes_found = int(closed.sum())
     eligible = closed & (sizes >= 3) & (sizes <= max_hole_edges)
-    too_large = int((closed & (sizes > max_hole_edges)).sum())
     patches: dict[int, np.ndarray] = {}
     filler = _Filler(points, normals, faces, b, unreached) if eligible.any() else None
     points_added = 0
+    joined: set[int] = set()  # outer rims of fragments inside a hole, closed by that hole's patch
 
     if filler is not None:
         # three-edge loops without unreached points nearby: one triangle each, tested at once
@@ -767,25 +893,31 @@ def fill_holes(
             if isinstance(result, str):
                 logger.debug("hole %d (%d edges at vertex %d) left open: %s", i, sizes[i], loop[0], result)
                 continue
-            tris, used = result
+            tris, used, islands = result
             filler.accept(tris, used)
             points_added += len(used)
             patches[i] = tris
+            handled.update(islands)
+            joined.update(islands)
 
+    too_large = closed & (sizes > max_hole_edges)
+    too_large[list(joined)] = False
     new = [patches[i] for i in sorted(patches)]
     out = np.concatenate([faces] + new).astype(np.int64, copy=False) if new else faces.copy()
+    labels = np.repeat(np.arange(len(new), dtype=np.int64), [len(t) for t in new])
     faces_added = len(out) - len(faces)
     logger.info(
         "hole filling: %d boundary loops, %d within %d edges, %d filled with %d faces, %d unreached points inserted",
-        holes_found, int(eligible.sum()), max_hole_edges, len(patches), faces_added, points_added,
+        holes_found, int(eligible.sum()), max_hole_edges, len(patches) + len(joined), faces_added, points_added,
     )
     if int((~closed).sum()):
         logger.info("hole filling: %d boundary chains could not be closed into loops", int((~closed).sum()))
     return HoleFillResult(
         faces=out,
         holes_found=holes_found,
-        holes_filled=len(patches),
+        holes_filled=len(patches) + len(joined),
         points_added=points_added,
         faces_added=faces_added,
-        holes_too_large=too_large,
+        holes_too_large=int(too_large.sum()),
+        patch_labels=labels,
     )

@@ -1,10 +1,10 @@
 """Normal estimation: PCA over k nearest neighbours, then a consistent orientation.
 
 Orientation either faces a viewpoint (the scanner position) or is propagated over the
-k-nearest-neighbour graph along its minimum spanning tree with edge weights
-``1 - |n_i . n_j|`` (Hoppe et al. 1992), so that the sign only ever crosses between
-nearly parallel normals. Each connected piece of the graph is then turned outwards as
-a whole.
+k-nearest-neighbour graph along its minimum spanning tree (Hoppe et al. 1992), so that
+the sign only crosses between nearly parallel normals of neighbours that lie side by
+side on the surface. Each connected piece of the graph is then turned outwards as a
+whole.
 """
 
 from __future__ import annotations
@@ -33,13 +33,16 @@ logger = logging.getLogger(__name__)
 #: rows per neighbour query; bounds the query's temporary distance/index arrays
 _CHUNK = 200_000
 #: MST edge weights are quantised to this many levels so that a stable radix argsort
-#: orders them; the key is sqrt(1 - |cos|) ~ angle / sqrt(2), which keeps resolution for
-#: the nearly parallel pairs that decide the tree (one level ~ 0.002 degrees near zero)
+#: orders them; the key is sqrt(weight), ~ angle / 2 for nearly parallel side-by-side
+#: pairs, which keeps resolution where the tree is decided (one level ~ 0.002 degrees)
 _WEIGHT_LEVELS = np.iinfo(np.uint16).max
 #: a piece is turned outwards by the sign of its flux sum(a_i (p_i - c) . n_i) (3 x its
 #: enclosed volume when closed) when that sum is at least this fraction of sum(a_i |p_i - c|);
 #: otherwise (open, nearly flat pieces) the normal at its highest point is made to face +z
 _FLUX_DECISIVE = 0.01
+#: points whose k-th neighbour is farther than this many times the median such distance
+#: are outliers to the outward test (4x spacing = 16x density contrast still counts)
+_OUTLIER_REACH = 4.0
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -70,7 +73,7 @@ def _run_blocks(kernel: Callable[[int, int], None], n: int, workers: int) -> Non
     """Call ``kernel(start, stop)`` over row blocks covering ``range(n)`` on ``workers`` threads.
 
     The kernels are compiled with ``nogil``, so plain threads run them in parallel;
-    unlike numba's ``parallel=True`` (an OpenMP runtime here) this stays safe in
+    unlike numba's ``parallel=True`` (an OpenMP or TBB runtime) this stays safe in
     processes forked later and under callers' own thread pools.
     """
     threads = (os.cpu_count() or 1) if workers is None or workers < 1 else int(workers)
@@ -105,7 +108,7 @@ class _Neighbours:
         n = len(points)
         kk = min(k, n - 1) + 1
         # a sliding-midpoint tree builds ~2x faster than a median-balanced one and
-        # queries as fast on scan data
+        # queries about as fast on surface samples
         tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
         self.perm = np.asarray(tree.indices, dtype=np.intp)
         inverse = np.empty(n, dtype=np.int32 if n < 2**31 else np.int64)
@@ -242,6 +245,7 @@ def _pca_kernel(points: np.ndarray, index: np.ndarray, start: int, stop: int, ou
 
 @njit(cache=True, nogil=True)
 def _edge_keys(
+    points: np.ndarray,
     unit: np.ndarray,
     index: np.ndarray,
     levels: int,
@@ -253,8 +257,17 @@ def _edge_keys(
 ) -> None:
     """Quantised MST weights of the neighbour graph's edges, for rows ``start:stop``.
 
+    The weight of edge ``(i, j)`` with unit direction ``d`` is
+    ``(1 - |n_i . n_j| + |n_i . d| |n_j . d|) / 2``: Hoppe's ``1 - |n_i . n_j|``, plus a
+    penalty for edges that run along both normals. Such edges jump across a thin gap
+    between two sheets (a fold, the two sides of a thin part), where the normals are
+    parallel but must point opposite ways; with the plain weight they cost nothing
+    and flip whole regions (Happy Buddha res3 scan: 59% of normals agree with its mesh
+    without the penalty, 99% with it).
+
     Parameters
     ----------
+    points : (n, 3) float64
     unit : (n, 3) float64
         Unit (or zero) normals.
     index : (n, kk) int
@@ -264,7 +277,7 @@ def _edge_keys(
     start, stop : int
         Rows to compute.
     key : (n, kk) uint16
-        ``round(sqrt(1 - |n_i . n_j|) * levels)``, monotone in the weight ``1 - |n_i . n_j|``.
+        ``round(sqrt(weight) * levels)``, monotone in the weight.
     agree : (n, kk) int8
         +1 where the two normals point the same way, else -1.
     keep : (n, kk) bool
@@ -283,10 +296,50 @@ def _edge_keys(
                         break
             keep[i, c] = use
             dot = unit[i, 0] * unit[j, 0] + unit[i, 1] * unit[j, 1] + unit[i, 2] * unit[j, 2]
-            w = 1.0 - abs(dot)
+            dx = points[j, 0] - points[i, 0]
+            dy = points[j, 1] - points[i, 1]
+            dz = points[j, 2] - points[i, 2]
+            length2 = dx * dx + dy * dy + dz * dz
+            across = 0.0  # duplicates: no direction, no penalty
+            if length2 > 0:
+                ai = unit[i, 0] * dx + unit[i, 1] * dy + unit[i, 2] * dz
+                aj = unit[j, 0] * dx + unit[j, 1] * dy + unit[j, 2] * dz
+                across = abs(ai * aj) / length2
+            w = 0.5 * (1.0 - abs(dot) + across)
             w = min(max(w, 0.0), 1.0)
             key[i, c] = np.uint16(np.sqrt(w) * levels + 0.5)
             agree[i, c] = -1 if dot < 0 else 1
+
+
+@njit(cache=True, nogil=True)
+def _sorted_edges(key: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Flat ids of the kept edges, by increasing key, ties by id (a stable counting sort).
+
+    Parameters
+    ----------
+    key : (n, kk) uint16
+    keep : (n, kk) bool
+
+    Returns
+    -------
+    (e,) int64
+        Flat edge ids ``i * kk + c``.
+    """
+    flat_key = key.ravel()
+    flat_keep = keep.ravel()
+    start = np.zeros(65537, dtype=np.int64)
+    for e in range(flat_key.size):
+        if flat_keep[e]:
+            start[np.int64(flat_key[e]) + 1] += 1
+    for b in range(65536):
+        start[b + 1] += start[b]
+    order = np.empty(start[65536], dtype=np.int64)
+    for e in range(flat_key.size):
+        if flat_keep[e]:
+            b = np.int64(flat_key[e])
+            order[start[b]] = e
+            start[b] += 1
+    return order
 
 
 def _pca_core(nb: _Neighbours, workers: int) -> np.ndarray:
@@ -385,9 +438,13 @@ def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, r
     whatever the sampling density: ``a_i ~ reach_i**2`` is the area a point stands for).
     Open, nearly flat pieces have no decisive flux; their highest point's normal is made
     to face +z instead (the outward normal at the top of any closed surface is +z too).
+    Isolated outliers, whose reach (and lever arm) would let one point outvote a whole
+    surface, take no part in either rule.
     """
     n = len(points)
-    a = reach * reach
+    typical = np.median(reach)
+    inlier = reach <= _OUTLIER_REACH * typical if typical > 0 else np.ones(n, dtype=bool)
+    a = np.where(inlier, reach * reach, 0.0)
     mean_a = a.mean()
     a += 1e-9 * mean_a if mean_a > 0 else 1.0  # duplicates have zero reach; keep weights positive
     w = np.bincount(label, a, minlength=n)
@@ -399,11 +456,12 @@ def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, r
     decisive = np.abs(flux) >= _FLUX_DECISIVE * spread
     decisive &= spread > 0
     flip = decisive & (flux < 0)
-    # pieces without a decisive flux: the normal of their highest point decides
+    # pieces without a decisive flux: the normal of their highest inlier decides
     open_rows = np.flatnonzero(~decisive[label])
     if len(open_rows):
         lab = label[open_rows]
-        o = open_rows[np.lexsort((points[open_rows, 2], lab))]  # by piece, then by z
+        # by piece, then inliers after outliers, then by z: each piece's last row is its top
+        o = open_rows[np.lexsort((points[open_rows, 2], inlier[open_rows], lab))]
         last = np.flatnonzero(np.r_[label[o][1:] != label[o][:-1], True])
         top = o[last]
         flip[label[top]] = normals[top, 2] < 0
@@ -418,11 +476,12 @@ def _orient_core(nb: _Neighbours, normals: np.ndarray, workers: int) -> np.ndarr
     key = np.empty((n, kk), dtype=np.uint16)
     agree = np.empty((n, kk), dtype=np.int8)
     keep = np.empty((n, kk), dtype=np.bool_)
-    _run_blocks(lambda s, e: _edge_keys(unit, nb.index, _WEIGHT_LEVELS, s, e, key, agree, keep), n, workers)
-    edges = np.flatnonzero(keep.ravel())
-    # stable argsort of 16-bit keys is a radix sort: linear time, ties in row order,
-    # so the spanning tree (and every result) is reproducible
-    order = edges[np.argsort(key.ravel()[edges], kind="stable")]
+    _run_blocks(
+        lambda s, e: _edge_keys(nb.points, unit, nb.index, _WEIGHT_LEVELS, s, e, key, agree, keep), n, workers
+    )
+    # a stable counting sort: linear time, ties in row order, so the spanning tree
+    # (and every result) is reproducible
+    order = _sorted_edges(key, keep)
     label, sign = _kruskal_signs(order, nb.index, agree)
     oriented = unit * sign[:, None]
     return sign * _outward_flips(nb.points, oriented, label, nb.reach)
@@ -474,7 +533,9 @@ def orient_normals_mst(points: np.ndarray, normals: np.ndarray, k: int = 16, *, 
     """Flip normals into one consistent, outward-facing orientation.
 
     Signs are propagated over the k-nearest-neighbour graph along its minimum spanning
-    forest with edge weights ``1 - |n_i . n_j|``. Each connected piece is then turned
+    forest with edge weights ``1 - |n_i . n_j|`` (Hoppe et al. 1992) plus a penalty for
+    edges that run along both normals (they cross a gap between two sheets rather than
+    follow the surface). Each connected piece is then turned
     over as a whole if needed so that it faces outwards: by the sign of its
     area-weighted flux about its centroid (closed surfaces), else so that the normal at
     its highest point faces +z (open, flat pieces).

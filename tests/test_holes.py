@@ -85,6 +85,34 @@ def assert_clean(faces, n, boundary=0):
     return rep
 
 
+def max_fans_per_vertex(faces, n):
+    """Largest number of edge-connected face fans around one vertex (1 on a manifold)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = len(faces)
+    corner_vertex = faces.T.ravel()  # corner k * m + f sits at faces[f, k]
+    links = []
+    for k in range(3):  # the edge (k, k+1) of face f links the corners at both its ends to the twin face
+        links.append(np.c_[faces[:, k], faces[:, (k + 1) % 3], np.arange(m), np.full(m, k)])
+    e = np.concatenate(links)
+    key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+    order = np.argsort(key, kind="stable")
+    same = key[order][1:] == key[order][:-1]
+    a, b = e[order][:-1][same], e[order][1:][same]
+    rows, cols = [], []
+    for end in (0, 1):
+        v = a[:, end]
+        ka = np.argmax(faces[a[:, 2]] == v[:, None], axis=1)
+        kb = np.argmax(faces[b[:, 2]] == v[:, None], axis=1)
+        rows.append(ka * m + a[:, 2])
+        cols.append(kb * m + b[:, 2])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    _, label = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(3 * m, 3 * m)))
+    fans = np.bincount(np.unique(corner_vertex * (3 * m) + label) // (3 * m), minlength=n)
+    return int(fans.max())
+
+
 def ordered_fan(faces, v):
     """Faces around vertex v of a closed oriented mesh, in order, rotated to start at v."""
     around = [f for f in faces.tolist() if v in f]
@@ -131,9 +159,11 @@ def test_loops_touching_at_one_vertex_are_split_and_both_filled(sphere):
     loops = boundary_cycles(p, cut)
     assert sorted(len(c) for c in loops) == [4, 4]
     assert all(v in c for c in loops)
+    assert max_fans_per_vertex(cut, len(p)) == 2
     res = fill_holes(p, p, cut, max_hole_edges=8, unreached=None)
     assert res.holes_found == 2 and res.holes_filled == 2
     assert_clean(res.faces, len(p))
+    assert max_fans_per_vertex(res.faces, len(p)) == 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -148,9 +178,12 @@ def test_small_holes_with_orphaned_points_close_onto_the_sphere(sphere):
     res = fill_holes(p, p, cut, max_hole_edges=64, unreached=orphans)
     assert np.array_equal(res.faces[: len(cut)], cut)
     assert (res.holes_found, res.holes_filled, res.points_added) == (3, 3, int(orphans.sum()))
-    assert res.faces_added == len(res.faces) - len(cut)
+    assert res.faces_added == len(res.faces) - len(cut) == len(res.patch_labels)
+    assert np.array_equal(np.unique(res.patch_labels), [0, 1, 2])
+    assert (np.diff(res.patch_labels) >= 0).all()
     rep = assert_clean(res.faces, len(p))
     assert rep.vertices_used == len(p)
+    assert max_fans_per_vertex(res.faces, len(p)) == 1
     new = res.faces[len(cut) :]
     assert np.abs(np.linalg.norm(p[new].mean(axis=1), axis=1) - 1).max() < 0.02
     # consistently outward like the rest of the sphere
@@ -240,6 +273,47 @@ def test_far_side_and_outside_points_are_not_inserted():
     used = np.unique(res.faces)
     assert not np.isin(len(p) + np.arange(3), used).any()
     assert res.points_added == int(unreached[: len(p)].sum())
+
+
+@pytest.mark.parametrize("touching", [False, True])
+def test_fragment_inside_a_hole_is_joined_not_covered(touching):
+    p, f = grid_mesh(13)
+    rim = mesh_report(f, len(p)).edges_boundary
+    h = 1 / 6
+    cut = f[~(np.abs(p[f][:, :, :2]) < 0.25).all(axis=(1, 2))]  # the square hole [-h, h]^2
+    orphans = ~np.isin(np.arange(len(p)), cut)
+    # a one-triangle fragment in the hole, floating or hanging on the loop vertex (-h, 0)
+    if touching:
+        v = int(np.flatnonzero(np.isclose(p[:, 0], -h) & np.isclose(p[:, 1], 0))[0])
+        extra = np.array([[0.0, -0.05, 0.0], [0.0, 0.05, 0.0]])
+        fragment = [[v, len(p), len(p) + 1]]
+    else:
+        extra = np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.0, 0.05, 0.0]])
+        fragment = [[len(p), len(p) + 1, len(p) + 2]]
+    points = np.r_[p, extra]
+    faces = np.r_[cut, fragment]
+    unreached = np.r_[orphans, np.zeros(len(extra), bool)]
+    res = fill_holes(points, np.tile([0.0, 0.0, 1.0], (len(points), 1)), faces, max_hole_edges=20, unreached=unreached)
+    assert (res.holes_found, res.holes_filled) == (3, 2)  # the hole and the fragment's rim
+    assert res.points_added == 0  # the orphan at the centre lies under the fragment
+    assert_clean(res.faces, len(points), boundary=rim)
+    assert max_fans_per_vertex(res.faces, len(points)) == 1
+    new = res.faces[len(faces) :]
+    n = np.cross(points[new[:, 1]] - points[new[:, 0]], points[new[:, 2]] - points[new[:, 0]])
+    assert (n[:, 2] > 0).all()
+    area = 0.5 * np.linalg.norm(n, axis=1).sum()
+    frag = points[fragment[0]]
+    assert area == pytest.approx((2 * h) ** 2 - 0.5 * np.cross(frag[1] - frag[0], frag[2] - frag[0])[2])
+
+
+def test_fragment_across_the_loop_keeps_the_hole_open():
+    p, f = grid_mesh(13)
+    cut = f[~(np.abs(p[f][:, :, :2]) < 0.25).all(axis=(1, 2))]
+    extra = np.array([[0.0, 0.0, 0.0], [0.4, 0.0, 0.0], [0.0, 0.03, 0.0]])  # reaches out over the rim
+    points = np.r_[p, extra]
+    faces = np.r_[cut, [[len(p), len(p) + 1, len(p) + 2]]]
+    res = fill_holes(points, None, faces, max_hole_edges=20, unreached=None)
+    assert res.holes_filled == 0
 
 
 @pytest.mark.parametrize("amplitude", [1.0, 4.0])

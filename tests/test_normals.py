@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import plyfile
 import pytest
+from conftest import SHARED_DATA
 
 from hybrid_mesher.errors import ConfigError, InputError
 from hybrid_mesher.normals import (
@@ -209,6 +211,15 @@ def test_orient_mst_handles_several_components_and_tiny_ones():
     np.testing.assert_array_equal(np.abs(out), np.abs(given))
 
 
+@pytest.mark.parametrize("stray_normal", [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+def test_a_stray_point_does_not_outvote_the_surface(stray_normal):
+    # a stray point far out in the plane: its normal is unrelated to the plane's, and its
+    # reach and lever arm are huge; it must not decide which way the plane faces
+    p = np.concatenate([plane_grid(), [[100.0, 1.5, 0.0]]])
+    given = np.concatenate([np.tile([0.0, 0.0, -1.0], (len(p) - 1, 1)), [stray_normal]])
+    assert np.all(orient_normals_mst(p, random_flips(given))[:-1, 2] == 1.0)
+
+
 def test_open_plane_is_oriented_up():
     p = plane_grid()
     down = np.tile([0.0, 0.0, -1.0], (len(p), 1))
@@ -220,6 +231,31 @@ def test_open_height_field_is_oriented_up():
     p = plane_grid(40, 0.05)
     p[:, 2] = 0.2 * np.sin(3 * p[:, 0]) * np.cos(2 * p[:, 1])
     assert np.all(estimate_normals(p)[:, 2] > 0)
+
+
+@pytest.mark.parametrize(
+    "name, least",
+    [
+        ("bunny/bun_zipper_res2.ply", 0.995),
+        # robe folds: sheets a spacing or two apart, the case the gap penalty is for
+        ("happy_buddha/happy_vrip_res3.ply", 0.97),
+    ],
+)
+def test_scans_agree_with_their_mesh_normals(name, least):
+    path = SHARED_DATA / name
+    if not path.exists():
+        pytest.skip(f"shared data not available: {path}")
+    ply = plyfile.PlyData.read(str(path))
+    v = ply["vertex"]
+    p = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
+    faces = np.vstack(ply["face"].data["vertex_indices"]).astype(np.int64)
+    fn = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
+    truth = np.zeros_like(p)
+    for c in range(3):
+        np.add.at(truth, faces[:, c], fn)  # area-weighted vertex normals of the reference mesh
+    used = np.linalg.norm(truth, axis=1) > 0
+    n = estimate_normals(p)
+    assert outward_fraction(n[used], truth[used]) >= least
 
 
 # --------------------------------------------------------------------------- viewpoint

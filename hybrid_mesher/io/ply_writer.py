@@ -269,6 +269,14 @@ class PlyMeshWriter:
             self._write(rec.view(np.uint8))
         self.faces_written += len(faces)
 
+    def flush(self) -> None:
+        """Push what was written so far to the temporary file (so a long run shows progress on disk)."""
+        self._check_open()
+        try:
+            self._file.flush()
+        except OSError as e:
+            raise self._error(e) from None
+
     def close(self) -> None:
         """Patch the face count, flush, and rename the temporary file to ``path``.
 

@@ -1,0 +1,833 @@
+"""Benchmark ``hybrid-mesh`` against the ball pivoting of Open3D and PyMeshLab.
+
+Every tool runs in its own subprocess, one after the other, on the same clouds:
+
+* ``hybrid``: the ``hybrid-mesh`` command, end to end (interpreter start included),
+  with ``--diameter 2r``;
+* ``open3d``: Open3D's ``create_from_point_cloud_ball_pivoting`` with radii
+  ``[r, 2r, 4r]``, after ``estimate_normals`` + ``orient_normals_consistent_tangent_plane``
+  when the cloud has no normals;
+* ``meshlab``: PyMeshLab's ``generate_surface_reconstruction_ball_pivoting``, run
+  three times with ball radius ``r``, ``2r`` and ``4r`` (each pass keeps the faces of
+  the previous one), after ``compute_normal_for_point_clouds`` when the cloud has no
+  normals.
+
+``r`` is 1.5 times the median nearest-neighbour distance of the cloud, rounded to
+two significant digits (1.5 mm on the Stanford Bunny). The parent samples the RSS
+of the child's whole process tree every 20 ms (psutil) and reads the child's
+``ru_maxrss`` when it reaps it (``os.wait4``, the per-child form of
+``getrusage(RUSAGE_CHILDREN)``). Each output is then checked by ``meshcheck.py --json``.
+
+Open3D and PyMeshLab are imported only inside the peer subprocesses; a peer that is
+not installed is skipped. Examples::
+
+    python examples/benchmark.py --clouds bunny,200k,200k-normals --markdown docs/benchmarks.md
+    python examples/benchmark.py --clouds 1m --tools hybrid,meshlab --timeout 900
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.metadata
+import importlib.util
+import json
+import logging
+import os
+import platform
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+# Only the standard library at module level: the peer runners execute this file in
+# their subprocess, and their time and memory should be those of the peer alone.
+
+logger = logging.getLogger("benchmark")
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SHARED_DATA = Path(os.environ.get("HYBRID_MESHER_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
+DEFAULT_CACHE = Path("/tmp/hybrid_mesher_bench")
+DEFAULT_MESHCHECK = SHARED_DATA.parent / "tools" / "meshcheck.py"
+
+#: the real scans: name -> path below the shared data folder
+REAL_CLOUDS = {
+    "bunny": "bunny/bun_zipper.ply",
+    "lidar": "lidar_lone_star/lone-star_local_f32.ply",
+}
+#: small cloud for the unmeasured warm-up runs
+WARMUP_CLOUD = REPO_ROOT / "examples" / "data" / "bunny_res3.ply"
+DEFAULT_CLOUDS = "bunny,lidar,1m,1m-normals,10m"
+TOOLS = ("hybrid", "open3d", "meshlab")
+#: tool -> module that must be importable for the tool to run
+PEER_MODULES = {"open3d": "open3d", "meshlab": "pymeshlab"}
+#: the peers' ball radii, as multiples of the smallest one
+RADIUS_STEPS = (1.0, 2.0, 4.0)
+RESULT_MARKER = "BENCH_RESULT "
+#: meshcheck fields collected for the table
+CHECK_FIELDS = (
+    "faces",
+    "vertices",
+    "edges_boundary",
+    "edges_nonmanifold",
+    "edges_orientation_conflict",
+    "boundary_loops",
+    "vertices_used_fraction",
+)
+_MIB = 2**20
+_SYNTHETIC = re.compile(r"(\d+(?:\.\d+)?[km]?)(-normals)?", re.IGNORECASE)
+
+
+# ---------------------------------------------------------------------------------
+# peer runners (executed in the subprocess: ``benchmark.py _peer TOOL ...``)
+# ---------------------------------------------------------------------------------
+
+
+def _emit(result: dict[str, Any]) -> None:
+    print(RESULT_MARKER + json.dumps(result), flush=True)
+
+
+def _peer_open3d(args: argparse.Namespace) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    import open3d as o3d
+
+    res: dict[str, Any] = {"import_s": time.perf_counter() - t_start}
+    t0 = time.perf_counter()
+    pcd = o3d.io.read_point_cloud(args.input)
+    res["read_s"] = time.perf_counter() - t0
+    res["points"] = len(pcd.points)
+    if len(pcd.points) == 0:
+        raise SystemExit(f"{args.input}: Open3D read no points")
+    if args.normals == "estimate" or not pcd.has_normals():
+        t = time.perf_counter()
+        pcd.estimate_normals(search_param=o3d.geometry.KDTreeSearchParamKNN(knn=args.k))
+        res["normals_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pcd.orient_normals_consistent_tangent_plane(args.k)
+        res["orient_s"] = time.perf_counter() - t
+        res["normals_source"] = "estimated"
+    else:
+        res["normals_source"] = "input"
+    radii = o3d.utility.DoubleVector(args.radii)
+    t = time.perf_counter()
+    mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, radii)
+    res["reconstruct_s"] = time.perf_counter() - t
+    res["triangles"] = len(mesh.triangles)
+    t = time.perf_counter()
+    ok = o3d.io.write_triangle_mesh(
+        args.output, mesh, write_ascii=False, compressed=False, write_vertex_colors=False, write_triangle_uvs=False
+    )
+    res["write_s"] = time.perf_counter() - t
+    if not ok:
+        raise SystemExit(f"{args.output}: Open3D could not write the mesh")
+    res["total_s"] = time.perf_counter() - t0
+    return res
+
+
+def _peer_meshlab(args: argparse.Namespace) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    import pymeshlab
+
+    res: dict[str, Any] = {"import_s": time.perf_counter() - t_start}
+    # PureValue was called AbsoluteValue before pymeshlab 2023.12
+    absolute = getattr(pymeshlab, "PureValue", None) or getattr(pymeshlab, "AbsoluteValue")
+    t0 = time.perf_counter()
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(args.input)
+    m = ms.current_mesh()
+    if m.face_number() > 0:
+        # MeshLab computes vertex normals from the faces of a mesh file (the bunny
+        # is one): keep the points only, and their normals only if the file has them.
+        kwargs = {"vertex_matrix": m.vertex_matrix()}
+        if args.normals == "input":
+            kwargs["v_normals_matrix"] = m.vertex_normal_matrix()
+        ms.clear()
+        ms.add_mesh(pymeshlab.Mesh(**kwargs))
+        res["faces_dropped"] = True
+    res["read_s"] = time.perf_counter() - t0
+    res["points"] = ms.current_mesh().vertex_number()
+    if args.normals == "estimate":
+        t = time.perf_counter()
+        # one filter estimates and orients (no separate orientation step)
+        ms.compute_normal_for_point_clouds(k=args.k, smoothiter=0)
+        res["normals_s"] = time.perf_counter() - t
+        res["normals_source"] = "estimated"
+    else:
+        res["normals_source"] = "input"
+    t = time.perf_counter()
+    for radius in args.radii:
+        # deletefaces=False: each larger ball continues from the previous faces
+        ms.generate_surface_reconstruction_ball_pivoting(ballradius=absolute(radius), deletefaces=False)
+    res["reconstruct_s"] = time.perf_counter() - t
+    res["triangles"] = ms.current_mesh().face_number()
+    t = time.perf_counter()
+    ms.save_current_mesh(args.output, binary=True, save_vertex_color=False, save_vertex_quality=False)
+    res["write_s"] = time.perf_counter() - t
+    res["total_s"] = time.perf_counter() - t0
+    return res
+
+
+_PEERS = {"open3d": _peer_open3d, "meshlab": _peer_meshlab}
+
+
+def _peer_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="benchmark.py _peer")
+    parser.add_argument("tool", choices=sorted(_PEERS))
+    parser.add_argument("input")
+    parser.add_argument("output")
+    parser.add_argument("--radii", required=True, type=lambda s: [float(v) for v in s.split(",")])
+    parser.add_argument("--normals", choices=("input", "estimate"), required=True)
+    parser.add_argument("--k", type=int, default=16)
+    args = parser.parse_args(argv)
+    _emit(_PEERS[args.tool](args))
+    return 0
+
+
+# ---------------------------------------------------------------------------------
+# measuring a subprocess
+# ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Measured:
+    """One subprocess run: how it ended, its wall time and its peak memory."""
+
+    status: str  # "ok", "failed", "crashed", "timeout"
+    returncode: int | None
+    wall_s: float
+    peak_rss_bytes: int  # largest sampled RSS sum over the process tree
+    maxrss_bytes: int  # ru_maxrss of the reaped child
+    samples: int
+    stdout_path: str
+    stderr_path: str
+
+    def stderr_tail(self, lines: int = 1) -> str:
+        try:
+            text = Path(self.stderr_path).read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return " | ".join(text[-lines:])
+
+
+def _kill_tree(pid: int) -> None:
+    import psutil
+
+    try:
+        children = psutil.Process(pid).children(recursive=True)
+    except psutil.Error:
+        children = []
+    try:
+        os.killpg(pid, signal.SIGKILL)  # the child leads its own session and group
+    except OSError:
+        pass
+    for child in children:  # in case one left the group
+        try:
+            child.kill()
+        except psutil.Error:
+            pass
+
+
+def run_measured(
+    cmd: list[str], log_stem: Path, *, timeout: float, interval: float = 0.02, env: dict[str, str] | None = None
+) -> Measured:
+    """Run ``cmd``, sampling its process tree's RSS every ``interval`` s; kill it after ``timeout`` s.
+
+    Standard output and error go to ``<log_stem>.out`` and ``<log_stem>.err``.
+    """
+    import psutil
+
+    from hybrid_mesher.stats import tree_rss_bytes
+
+    out_path, err_path = log_stem.with_suffix(".out"), log_stem.with_suffix(".err")
+    logger.info("$ %s", shlex.join(cmd))
+    with open(out_path, "wb") as out, open(err_path, "wb") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, start_new_session=True, env=env)
+        try:
+            root = psutil.Process(proc.pid)
+            peak, samples, timed_out = 0, 0, False
+            while True:
+                peak = max(peak, tree_rss_bytes(root))
+                samples += 1
+                pid, wstatus, usage = os.wait4(proc.pid, os.WNOHANG)
+                if pid:
+                    break
+                if time.perf_counter() - t0 > timeout:
+                    timed_out = True
+                    _kill_tree(proc.pid)
+                    pid, wstatus, usage = os.wait4(proc.pid, 0)
+                    break
+                time.sleep(interval)
+        except BaseException:
+            _kill_tree(proc.pid)
+            proc.wait()
+            raise
+        wall = time.perf_counter() - t0
+    code = os.waitstatus_to_exitcode(wstatus)
+    proc.returncode = code  # reaped here: keep Popen from waiting again
+    if timed_out:
+        status = "timeout"
+    elif code == 0:
+        status = "ok"
+    elif code < 0:
+        status = "crashed"
+    else:
+        status = "failed"
+    maxrss = usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024)
+    return Measured(status, code, wall, peak, maxrss, samples, str(out_path), str(err_path))
+
+
+# ---------------------------------------------------------------------------------
+# clouds
+# ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Cloud:
+    name: str
+    path: Path | None
+    points: int = 0
+    has_normals: bool = False
+    spacing: float = 0.0
+    radius: float = 0.0
+    problem: str = ""
+
+    @property
+    def radii(self) -> list[float]:
+        return [_round_sig(self.radius * s, 6) for s in RADIUS_STEPS]
+
+
+def _round_sig(value: float, digits: int) -> float:
+    return float(f"{value:.{digits}g}")
+
+
+def _clouds_module():
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import clouds
+
+    return clouds
+
+
+def median_spacing(path: Path, *, max_points: int = 2_000_000, queries: int = 200_000) -> tuple[int, bool, float]:
+    """Point count, presence of normals and median nearest-neighbour distance of a PLY cloud.
+
+    Clouds of more than ``max_points`` are measured on the contiguous block of
+    ``max_points`` in the middle of the file (on a Fibonacci-lattice sphere that is
+    an equatorial band; on a scan, a run of neighbouring scan lines), querying its
+    middle half only, so that the block's own border does not count.
+    """
+    import numpy as np
+    import plyfile
+    from scipy.spatial import cKDTree
+
+    vertex = plyfile.PlyData.read(str(path), mmap="r")["vertex"]
+    names = vertex.data.dtype.names
+    n = len(vertex.data)
+    has_normals = all(c in names for c in ("nx", "ny", "nz"))
+    lo, hi = 0, n
+    if n > max_points:
+        lo = (n - max_points) // 2
+        hi = lo + max_points
+    block = np.column_stack([np.asarray(vertex.data[c][lo:hi], dtype=np.float64) for c in ("x", "y", "z")])
+    block = block[np.isfinite(block).all(axis=1)]
+    m = len(block)
+    q = block[m // 4 : m - m // 4] if n > max_points else block
+    q = q[:: max(1, len(q) // queries)]
+    dist = cKDTree(block).query(q, k=2, workers=-1)[0][:, 1]
+    return n, has_normals, float(np.median(dist))
+
+
+def prepare_clouds(names: list[str], cache: Path, data: Path, radius_factor: float) -> list[Cloud]:
+    out = []
+    for name in names:
+        key = name.lower()
+        if key in REAL_CLOUDS:
+            path = data / REAL_CLOUDS[key]
+            if not path.is_file():
+                out.append(Cloud(name, None, problem=f"missing: {path}"))
+                continue
+        else:
+            m = _SYNTHETIC.fullmatch(key)
+            clouds = _clouds_module()
+            n = clouds.parse_count(m.group(1))
+            t = time.perf_counter()
+            path = clouds.ensure_bumpy_sphere(cache, n, normals=bool(m.group(2)))
+            logger.info("%s: %s ready in %.1f s", name, path, time.perf_counter() - t)
+        n, has_normals, spacing = median_spacing(path)
+        radius = _round_sig(radius_factor * spacing, 2)
+        out.append(Cloud(name, path, n, has_normals, spacing, radius))
+        logger.info("%s: %d points, normals %s, spacing %.4g, r %.4g", name, n, has_normals, spacing, radius)
+    return out
+
+
+# ---------------------------------------------------------------------------------
+# running the tools
+# ---------------------------------------------------------------------------------
+
+
+def _hybrid_command() -> list[str]:
+    exe = shutil.which("hybrid-mesh")
+    return [exe] if exe else [sys.executable, "-m", "hybrid_mesher"]
+
+
+def tool_command(tool: str, cloud: Cloud, output: Path, args: argparse.Namespace) -> list[str]:
+    if tool == "hybrid":
+        diameter = f"{2 * cloud.radius:.6g}"
+        # -v adds the line with the read / reconstruct / write times (stderr only)
+        cmd = _hybrid_command() + [str(cloud.path), "-o", str(output), "--diameter", diameter, "-v"]
+        return cmd + shlex.split(args.hybrid_args)
+    return [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "_peer",
+        tool,
+        str(cloud.path),
+        str(output),
+        "--radii",
+        ",".join(f"{r:.6g}" for r in cloud.radii),
+        "--normals",
+        "input" if cloud.has_normals else "estimate",
+        "--k",
+        str(args.normal_k),
+    ]
+
+
+def _parse_peer_result(stdout_path: str) -> dict[str, Any]:
+    try:
+        lines = Path(stdout_path).read_text(errors="replace").splitlines()
+    except OSError:
+        return {}
+    for line in reversed(lines):
+        if line.startswith(RESULT_MARKER):
+            return json.loads(line[len(RESULT_MARKER) :])
+    return {}
+
+
+_SUMMARY = re.compile(r": (\d+) points.*?, (\d+) triangles, ([0-9.]+) s\s*$")
+#: the -v line with the stage times, e.g. "(read 0.01 s, reconstruct 0.45 s, write 0.00 s)"
+_STAGES = re.compile(r"\(read ([0-9.]+) s, reconstruct ([0-9.]+) s, write ([0-9.]+) s\)\s*$")
+
+
+def _parse_hybrid_summary(stderr_path: str) -> dict[str, Any]:
+    try:
+        lines = Path(stderr_path).read_text(errors="replace").splitlines()
+    except OSError:
+        return {}
+    out: dict[str, Any] = {}
+    for line in reversed(lines):
+        m = _SUMMARY.search(line)
+        if m and "total_s" not in out:
+            out.update(points=int(m.group(1)), triangles=int(m.group(2)), total_s=float(m.group(3)))
+        m = _STAGES.search(line)
+        if m and "reconstruct_s" not in out:
+            out.update(read_s=float(m.group(1)), reconstruct_s=float(m.group(2)), write_s=float(m.group(3)))
+    return out
+
+
+def meshcheck(mesh: Path, log_stem: Path, args: argparse.Namespace) -> dict[str, Any]:
+    run = run_measured([sys.executable, str(args.meshcheck), str(mesh), "--json"], log_stem, timeout=args.check_timeout)
+    if run.status != "ok":
+        return {"check_status": run.status, "check_error": run.stderr_tail()}
+    try:
+        report = json.loads(Path(run.stdout_path).read_text().strip().splitlines()[-1])
+    except (ValueError, IndexError) as e:
+        return {"check_status": "failed", "check_error": f"unreadable meshcheck output: {e}"}
+    out = {k: report.get(k) for k in CHECK_FIELDS}
+    out["check_status"] = "ok"
+    out["check_s"] = round(run.wall_s, 3)
+    return out
+
+
+def warm_up(args: argparse.Namespace) -> None:
+    """Run each tool once, unmeasured, on the small example cloud.
+
+    The first run after an install compiles and caches ``hybrid_mesher``'s numba
+    kernels (several seconds) and loads the peers' libraries from disk; neither
+    belongs in the measurements.
+    """
+    path = WARMUP_CLOUD
+    if not path.is_file():
+        path = _clouds_module().ensure_bumpy_sphere(args.cache, 2000, normals=False)
+    n, has_normals, spacing = median_spacing(path)
+    cloud = Cloud("warmup", path, n, has_normals, spacing, _round_sig(args.radius_factor * spacing, 2))
+    folder = args.cache / "warmup"
+    folder.mkdir(parents=True, exist_ok=True)
+    for tool in args.tools:
+        module = PEER_MODULES.get(tool)
+        if module and importlib.util.find_spec(module) is None:
+            continue
+        cmd = tool_command(tool, cloud, folder / f"{tool}.ply", args)
+        run = run_measured(cmd, folder / tool, timeout=args.timeout)
+        logger.info("warm-up %s: %s in %.2f s", tool, run.status, run.wall_s)
+        if run.status != "ok":
+            print(f"warning: warm-up run of {tool} {run.status}: {run.stderr_tail()}", file=sys.stderr)
+
+
+def run_one(tool: str, cloud: Cloud, args: argparse.Namespace) -> dict[str, Any]:
+    row: dict[str, Any] = {"cloud": cloud.name, "points": cloud.points, "tool": tool}
+    module = PEER_MODULES.get(tool)
+    if module and importlib.util.find_spec(module) is None:
+        row.update(status="skipped", note=f"{module} not installed")
+        return row
+    out_dir, log_dir = args.cache / "out", args.cache / "logs"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    output = out_dir / f"{cloud.name}.{tool}.ply"
+    output.unlink(missing_ok=True)  # never check a stale mesh
+    cmd = tool_command(tool, cloud, output, args)
+    row["command"] = shlex.join(cmd)
+    run = run_measured(cmd, log_dir / f"{cloud.name}.{tool}", timeout=args.timeout)
+    row.update(
+        status=run.status,
+        returncode=run.returncode,
+        wall_s=round(run.wall_s, 3),
+        peak_mb=round(run.peak_rss_bytes / _MIB, 1),
+        maxrss_mb=round(run.maxrss_bytes / _MIB, 1),
+        rss_samples=run.samples,
+    )
+    inner = _parse_hybrid_summary(run.stderr_path) if tool == "hybrid" else _parse_peer_result(run.stdout_path)
+    for key in ("total_s", "import_s", "read_s", "normals_s", "orient_s", "reconstruct_s", "write_s"):
+        if key in inner:
+            row[key] = round(float(inner[key]), 3)
+    for key in ("triangles", "normals_source", "faces_dropped"):
+        if key in inner:
+            row[key] = inner[key]
+    if run.status == "timeout":
+        row["note"] = f"killed after {args.timeout:g} s"
+    elif run.status != "ok":
+        what = f"signal {-run.returncode}" if run.status == "crashed" else f"exit {run.returncode}"
+        row["note"] = f"{what}: {run.stderr_tail()}"[:300]
+    if run.status == "ok" and not output.is_file():
+        row.update(status="failed", note="no output file")
+    if row["status"] == "ok":
+        row.update(meshcheck(output, log_dir / f"{cloud.name}.{tool}.meshcheck", args))
+        if args.delete_outputs:
+            output.unlink(missing_ok=True)
+    print(_console_line(row), flush=True)
+    return row
+
+
+# ---------------------------------------------------------------------------------
+# reporting
+# ---------------------------------------------------------------------------------
+
+COLUMNS = [
+    ("cloud", "cloud"),
+    ("tool", "tool"),
+    ("status", "status"),
+    ("wall_s", "wall s"),
+    ("total_s", "in-process s"),
+    ("normals_s", "normals s"),
+    ("orient_s", "orient s"),
+    ("reconstruct_s", "reconstruct s"),
+    ("peak_mb", "peak MB"),
+    ("maxrss_mb", "maxrss MB"),
+    ("faces", "triangles"),
+    ("edges_boundary", "boundary edges"),
+    ("boundary_loops", "boundary loops"),
+    ("edges_nonmanifold", "non-manifold edges"),
+    ("edges_orientation_conflict", "orientation conflicts"),
+    ("vertices_used_fraction", "vertices used"),
+]
+
+
+def _cell(row: dict[str, Any], key: str) -> str:
+    value = row.get(key)
+    if key == "faces" and value is None:
+        value = row.get("triangles")
+    if value is None:
+        return "-"
+    if key == "status" and value != "ok" and row.get("note"):
+        return f"{value} ({row['note']})" if value == "skipped" else str(value)
+    if isinstance(value, float):
+        if key == "vertices_used_fraction":
+            return f"{value:.4f}"
+        return f"{value:.2f}" if key.endswith("_s") else f"{value:.0f}"
+    if isinstance(value, int) and key != "returncode":
+        return f"{value:,}"
+    return str(value)
+
+
+def _console_line(row: dict[str, Any]) -> str:
+    return "  ".join(f"{label}={_cell(row, key)}" for key, label in COLUMNS)
+
+
+def text_table(rows: list[dict[str, Any]]) -> str:
+    header = [label for _, label in COLUMNS]
+    body = [[_cell(r, key) for key, _ in COLUMNS] for r in rows]
+    widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(header)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(b, widths)) for b in body]
+    return "\n".join(lines)
+
+
+def markdown_table(header: list[str], body: list[list[str]], right: set[int] = frozenset()) -> str:
+    align = ["---:" if i in right else "---" for i in range(len(header))]
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(align) + " |"]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    return "\n".join(lines)
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def machine_info() -> dict[str, str]:
+    import psutil
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = os.getloadavg() if hasattr(os, "getloadavg") else ()
+    return {
+        "CPU": cpu,
+        "cores": f"{psutil.cpu_count(logical=True)} logical, {psutil.cpu_count(logical=False)} physical",
+        "RAM": f"{psutil.virtual_memory().total / 2**30:.1f} GiB",
+        "OS": platform.platform(),
+        "Python": platform.python_version(),
+        "numpy": _version("numpy"),
+        "scipy": _version("scipy"),
+        "numba": _version("numba"),
+        "hybrid-mesher": _version("hybrid-mesher"),
+        "open3d": _version("open3d"),
+        "pymeshlab": _version("pymeshlab"),
+        "load average at start (1/5/15 min)": " / ".join(f"{v:.2f}" for v in load) or "unknown",
+    }
+
+
+_METHOD = """\
+## Method
+
+Each tool runs in its own subprocess, one run at a time, on the same PLY file.
+
+- **hybrid**: the `hybrid-mesh` command end to end, interpreter start and imports
+  included, with `--diameter 2r` (the ball diameter equal to the peers' smallest ball).
+  Normals are the file's when it has them, otherwise the command estimates them.
+- **open3d**: `open3d.io.read_point_cloud`; when the file has no normals,
+  `estimate_normals(KDTreeSearchParamKNN(k))` then
+  `orient_normals_consistent_tangent_plane(k)`; then
+  `TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, [r, 2r, 4r])`; then
+  `write_triangle_mesh` (binary).
+- **meshlab**: PyMeshLab `load_new_mesh` (a file that also holds faces, like the
+  bunny, is reduced to its points, since MeshLab would otherwise derive normals from
+  those faces); when the file has no normals, `compute_normal_for_point_clouds(k)`
+  (estimates and orients in one filter); then
+  `generate_surface_reconstruction_ball_pivoting` three times with ball radius `r`,
+  `2r` and `4r` (default clustering 20 % and crease angle 90 degrees; each pass
+  keeps the faces of the previous one); then `save_current_mesh` (binary).
+
+`r` is 1.5 times the cloud's median nearest-neighbour distance, rounded to two
+significant digits (1.5 mm on the bunny). `k` is the number of neighbours for normal
+estimation (16, as `hybrid-mesh` uses).
+
+Columns:
+
+- **wall s**: wall time of the subprocess, from start to exit (interpreter start,
+  imports, reading, meshing, writing), measured by the parent.
+- **in-process s**: reading + normals + meshing + writing, measured inside the
+  process (for `hybrid-mesh`, the time printed in its summary line).
+- **normals s**, **orient s**: normal estimation and orientation (peers only, and
+  only when the file has no normals; MeshLab does both in one filter).
+- **BPA s**: the ball-pivoting call(s) alone (peers only).
+- **peak MB**: largest sum of RSS over the subprocess and its descendants, sampled
+  every 20 ms with psutil. **maxrss MB**: the child's `ru_maxrss` (from `wait4`),
+  a cross-check that catches peaks between two samples. Both include the interpreter
+  and the imported libraries (Open3D alone takes some 100-200 MB).
+- **triangles** ... **vertices used**: from `meshcheck.py --json` on the output:
+  `faces`, `edges_boundary`, `boundary_loops`, `edges_nonmanifold` (edges in more
+  than two faces), `edges_orientation_conflict` (directed edges used twice) and
+  `vertices_used_fraction` (vertices in at least one face).
+"""
+
+
+def write_markdown(
+    path: Path, rows: list[dict[str, Any]], clouds: list[Cloud], info: dict[str, str], command: str, args
+) -> None:
+    parts = ["# Benchmarks", ""]
+    if args.note:
+        parts += [f"**{args.note}**", ""]
+    parts += [
+        "`hybrid-mesh` against the ball pivoting of Open3D and PyMeshLab on the same clouds.",
+        "Regenerate this page with the command below (add clouds with `--clouds`, e.g.",
+        f"`--clouds {DEFAULT_CLOUDS}`, the default).",
+        "",
+        "## Run",
+        "",
+        "```sh",
+        command,
+        "```",
+        "",
+        f"Date: {time.strftime('%Y-%m-%d %H:%M %Z')}.",
+        "",
+        markdown_table(["machine", ""], [[k, v] for k, v in info.items()]),
+        "",
+        "## Clouds and parameters",
+        "",
+    ]
+    body = []
+    for c in clouds:
+        if c.path is None:
+            body.append([c.name, c.problem, "-", "-", "-", "-", "-", "-"])
+            continue
+        try:
+            shown = str(c.path.relative_to(SHARED_DATA))
+        except ValueError:
+            shown = c.path.name
+        body.append(
+            [
+                c.name,
+                f"`{shown}`",
+                f"{c.points:,}",
+                "yes" if c.has_normals else "no",
+                f"{c.spacing:.4g}",
+                f"{c.radius:.4g}",
+                ", ".join(f"{r:.4g}" for r in c.radii),
+                f"{2 * c.radius:.4g}",
+            ]
+        )
+    parts += [
+        markdown_table(
+            ["cloud", "file", "points", "normals", "median spacing", "r", "peer radii", "hybrid --diameter"],
+            body,
+            right={2, 4, 5, 7},
+        ),
+        "",
+        "Synthetic clouds (`200k`, `1m`, ...) are a bumpy sphere of radius 1 (`examples/clouds.py`:",
+        "a Fibonacci lattice with a small deterministic jitter, radius varying by up to 6 %),",
+        "float32 binary PLY, with exact normals in the `-normals` variants.",
+        "",
+        "## Results",
+        "",
+        markdown_table(
+            [label for _, label in COLUMNS],
+            [[_cell(r, key) for key, _ in COLUMNS] for r in rows],
+            right=set(range(3, len(COLUMNS))),
+        ),
+        "",
+    ]
+    notes = [r for r in rows if r.get("status") not in ("ok", "skipped") and r.get("note")]
+    notes += [r for r in rows if r.get("check_status") not in (None, "ok")]
+    if notes:
+        parts += ["Failures:", ""]
+        for r in notes:
+            text = r.get("note") or f"meshcheck {r.get('check_status')}: {r.get('check_error', '')}"
+            parts.append(f"- {r['cloud']} / {r['tool']}: {r['status']}: {text}")
+        parts.append("")
+    if args.hybrid_args:
+        parts += [f"Extra `hybrid-mesh` options: `{args.hybrid_args}`.", ""]
+    parts += [_METHOD]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(parts))
+
+
+# ---------------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------------
+
+
+def _split_list(text: str, allowed: tuple[str, ...] | None, what: str) -> list[str]:
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"no {what} given")
+    for item in items:
+        if allowed is not None and item not in allowed:
+            raise argparse.ArgumentTypeError(f"unknown {what} {item!r} (choose from {', '.join(allowed)})")
+        if allowed is None and item.lower() not in REAL_CLOUDS and not _SYNTHETIC.fullmatch(item):
+            raise argparse.ArgumentTypeError(
+                f"unknown cloud {item!r}: {', '.join(REAL_CLOUDS)}, or a synthetic count like 200k, 1m, 10m-normals"
+            )
+    return items
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description="Benchmark hybrid-mesh against Open3D and PyMeshLab ball pivoting.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--clouds",
+        default=DEFAULT_CLOUDS,
+        type=lambda s: _split_list(s, None, "cloud"),
+        help="comma-separated: bunny, lidar, and synthetic bumpy spheres given by their point count "
+        "(200k, 1m, 10m; add -normals for the variant with exact normals)",
+    )
+    p.add_argument(
+        "--tools", default=",".join(TOOLS), type=lambda s: _split_list(s, TOOLS, "tool"), help="tools to run"
+    )
+    p.add_argument("--timeout", type=float, default=1800.0, help="seconds per run before the process tree is killed")
+    p.add_argument("--check-timeout", type=float, default=1800.0, help="seconds per meshcheck run")
+    p.add_argument("--hybrid-args", default="", help="extra hybrid-mesh options, as one shell-quoted string")
+    p.add_argument("--radius-factor", type=float, default=1.5, help="peers' smallest ball radius / median spacing")
+    p.add_argument("--normal-k", type=int, default=16, help="neighbours for the peers' normal estimation")
+    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="synthetic clouds, outputs and logs")
+    p.add_argument("--data", type=Path, default=SHARED_DATA, help="folder of the real scans")
+    p.add_argument("--meshcheck", type=Path, default=DEFAULT_MESHCHECK, help="mesh checker script")
+    p.add_argument("--markdown", type=Path, help="write the report as a markdown page")
+    p.add_argument("--json", type=Path, help="write all measurements as JSON")
+    p.add_argument("--note", default="", help="a line shown in bold at the top of the markdown page")
+    p.add_argument(
+        "--no-warmup", action="store_true", help="skip the unmeasured first run of each tool on a tiny cloud"
+    )
+    p.add_argument("--delete-outputs", action="store_true", help="remove each output mesh once checked")
+    p.add_argument("-v", "--verbose", action="store_true", help="log the commands and progress")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["_peer"]:
+        return _peer_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
+    if not args.meshcheck.is_file():
+        print(f"error: meshcheck not found: {args.meshcheck}", file=sys.stderr)
+        return 2
+    args.cache.mkdir(parents=True, exist_ok=True)
+    command = "python " + shlex.join([os.path.relpath(__file__, os.getcwd())] + argv)
+    info = machine_info()
+    clouds = prepare_clouds(args.clouds, args.cache, args.data, args.radius_factor)
+    if not args.no_warmup:
+        warm_up(args)
+    rows: list[dict[str, Any]] = []
+    for cloud in clouds:
+        if cloud.path is None:
+            print(f"{cloud.name}: {cloud.problem}", file=sys.stderr)
+            rows += [{"cloud": cloud.name, "tool": t, "status": "skipped", "note": cloud.problem} for t in args.tools]
+            continue
+        for tool in args.tools:
+            rows.append(run_one(tool, cloud, args))
+    print()
+    print(text_table(rows))
+    if args.json:
+        args.json.write_text(
+            json.dumps(
+                {
+                    "command": command,
+                    "machine": info,
+                    "clouds": [dataclasses.asdict(c) | {"path": str(c.path), "radii": c.radii} for c in clouds],
+                    "runs": rows,
+                },
+                indent=1,
+            )
+        )
+    if args.markdown:
+        write_markdown(args.markdown, rows, clouds, info, command, args)
+        print(f"\nwrote {args.markdown}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

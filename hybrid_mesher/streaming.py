@@ -1,0 +1,432 @@
+"""Out-of-core meshing: spatial slices with overlap bands, seam stitching, incremental output.
+
+The file is read in passes over fixed-size chunks (bounds, a spacing sample, bucketing
+into per-slice temporary files, copying vertices to the output); then the slices are
+meshed one after the other, each holding only its core and its overlap bands.
+
+Stitching. Slice ``i`` starts from the faces already written that lie in its range
+(``initial_faces``), so pivoting continues across the seam from a decided mesh instead
+of meeting an independent one. It writes the new faces whose centroid lies before the
+end of its core (and not deep inside the previous slice's band, where its own context is
+incomplete); faces beyond its core are left to the next slice, which rebuilds them from
+the written ones. Every written face was decided together with every earlier written
+face it can touch, so the union is edge-manifold and consistently oriented.
+
+Normals estimated per slice are turned, per connected neighbourhood component, to agree
+with the normals the previous slice gave the points both slices hold.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from . import core, normals as normals_module
+from .holes import fill_holes
+from .config import Settings
+from .errors import ConfigError, InputError, OutputError
+from .io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource, xyz
+from .io.ply_writer import PlyMeshWriter
+from .slices import (
+    SlicePlan,
+    bucket_points,
+    default_memory_limit,
+    load_slice,
+    plan_slices_from_histogram,
+    scan_bounds,
+    slice_workspace,
+)
+from .stats import PeakMemoryMonitor, RunTimer
+
+__all__ = ["StreamStats", "mesh_file_streaming", "needs_streaming", "estimate_spacing_streaming", "mesh_slice", "BYTES_PER_POINT"]
+
+logger = logging.getLogger(__name__)
+
+#: peak memory per point held in a slice while it is meshed (points, normals, neighbour
+#: search, pivoting state, hole filling), measured on closed surfaces and scans
+BYTES_PER_POINT = 700
+#: memory the interpreter, numpy, scipy and the compiled kernels take before any data
+BASELINE_BYTES = 220 * 2**20
+#: points sampled (evenly through the file) to estimate the spacing
+SPACING_SAMPLE = 200_000
+
+ProgressCallback = Callable[[str, int, int], None]
+
+
+@dataclass
+class StreamStats:
+    """What one streamed run did."""
+
+    points: int = 0
+    points_dropped: int = 0
+    points_used: int = 0
+    triangles: int = 0
+    slices: int = 0
+    diameter: float = 0.0
+    diameters: list[float] = field(default_factory=list)
+    holes_filled: int = 0
+    io_time_s: dict[str, float] = field(default_factory=dict)
+    cpu_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    peak_memory_mb: float = 0.0
+    slice_points: list[int] = field(default_factory=list)
+
+    @property
+    def faces_per_point(self) -> float:
+        return self.triangles / self.points_used if self.points_used else 0.0
+
+
+def estimate_spacing_streaming(source: PlyVertexSource, n_finite: int, chunk_points: int = DEFAULT_CHUNK_POINTS) -> float:
+    """Point spacing from an even subsample of the file, scaled back to the full density.
+
+    On a surface the nearest-neighbour distance grows as the square root of the thinning,
+    so the median distance in a sample of ``m`` of ``n`` points is scaled by
+    ``sqrt(m / n)``.
+
+    Parameters
+    ----------
+    source : PlyVertexSource
+    n_finite : int
+        Points with finite coordinates in the file.
+
+    Returns
+    -------
+    float
+    """
+    stride = max(1, n_finite // SPACING_SAMPLE)
+    parts = []
+    for start, chunk in source.iter_chunks(chunk_points):
+        pts = xyz(chunk)
+        # rows start, start + 1, ... ; keep those whose global index is a multiple of stride
+        first = (-start) % stride
+        pts = pts[first::stride]
+        parts.append(pts[np.isfinite(pts).all(axis=1)])
+    sample = np.unique(np.concatenate(parts), axis=0)
+    if len(sample) < 2:
+        raise InputError(f"{source.name}: too few usable points: {len(sample)} (at least 3 are needed)")
+    d, _ = cKDTree(sample).query(sample, k=2, workers=-1)
+    nn = d[:, 1][d[:, 1] > 0]
+    if len(nn) == 0:
+        raise InputError(f"{source.name}: all points are identical")
+    return float(np.median(nn) * np.sqrt(len(sample) / max(n_finite, 1)))
+
+
+def _component_labels(points: np.ndarray, k: int) -> np.ndarray:
+    """Connected components of the symmetric k-nearest-neighbour graph."""
+    k = int(min(k, len(points) - 1))
+    _, idx = cKDTree(points).query(points, k=k + 1, workers=-1)
+    rows = np.repeat(np.arange(len(points)), k)
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, idx[:, 1:].ravel())), shape=(len(points),) * 2)
+    return connected_components(graph, directed=False)[1]
+
+
+def slice_normals(
+    points: np.ndarray,
+    k: int,
+    shared_index: np.ndarray,
+    shared_normals: np.ndarray,
+    viewpoint: np.ndarray | None = None,
+) -> np.ndarray:
+    """Estimate and orient the normals of one slice consistently with its predecessor.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    k : int
+        Neighbours for PCA and orientation.
+    shared_index : (s,) int64
+        Rows of ``points`` the previous slice also held.
+    shared_normals : (s, 3) float64
+        The normals the previous slice gave them.
+    viewpoint : (3,) float64, optional
+        Orient towards this point instead.
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    estimated = normals_module.estimate_normals(points, k=k, viewpoint=viewpoint)
+    if viewpoint is not None or len(shared_index) == 0:
+        return estimated
+    labels = _component_labels(points, k)
+    agree = np.einsum("ij,ij->i", estimated[shared_index], shared_normals)
+    votes = np.bincount(labels[shared_index], weights=np.sign(agree), minlength=labels.max() + 1)
+    flip = votes < 0
+    if flip.any():
+        estimated[flip[labels]] *= -1.0
+        logger.debug("turned %d neighbourhood components to match the previous slice", int(flip.sum()))
+    return estimated
+
+
+def mesh_slice(
+    points: np.ndarray,
+    normals: np.ndarray,
+    initial_faces: np.ndarray,
+    settings: Settings,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mesh one slice: a pure function of its points, normals, decided faces and settings.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        The slice's core and overlap points.
+    normals : (n, 3) float64
+    initial_faces : (f, 3) int
+        Faces already decided, as rows of ``points``.
+    settings : Settings
+        With ``diameter`` set (the same for every slice).
+
+    Returns
+    -------
+    pivoted : (m, 3) int64
+        New faces from ball pivoting (the initial ones are not repeated), as rows of ``points``.
+    patches : (p, 3) int64
+        Hole-filling faces.
+    patch_label : (p,) int64
+        Which hole each patch face closes; a hole's patch is written whole or not at all.
+    """
+    result = core.reconstruct(points, normals, settings=replace(settings, max_hole=0), initial_faces=initial_faces)
+    faces = result.faces.astype(np.int64)
+    n_init = len(initial_faces)
+    if n_init and not np.array_equal(faces[:n_init], initial_faces):
+        raise AssertionError("initial faces were not kept in front of the result")
+    empty = np.zeros((0, 3), np.int64)
+    if settings.max_hole == 0 or len(faces) == 0:
+        return faces[n_init:], empty, np.zeros(0, np.int64)
+    used = np.zeros(len(points), bool)
+    used[faces.ravel()] = True
+    filled = fill_holes(points, result.normals, faces, max_hole_edges=settings.max_hole, unreached=~used)
+    patches = np.asarray(filled.faces[len(faces):], np.int64)
+    if len(patches) == 0:
+        return faces[n_init:], empty, np.zeros(0, np.int64)
+    # patch faces of one hole are connected through shared vertices
+    m = len(patches)
+    graph = coo_matrix(
+        (np.ones(3 * m), (np.repeat(np.arange(m), 3), patches.ravel())), shape=(m, len(points))
+    ).tocsr()
+    _, label = connected_components(graph @ graph.T, directed=False)
+    return faces[n_init:], patches, label.astype(np.int64)
+
+
+def needs_streaming(input_path: str | Path, memory_limit: int | None = None) -> bool:
+    """True when meshing the whole file in memory would exceed the memory budget.
+
+    Parameters
+    ----------
+    input_path : path
+        A PLY file (only its header is read).
+    memory_limit : int, optional
+        Bytes; default :func:`~hybrid_mesher.slices.default_memory_limit`.
+    """
+    try:
+        n = PlyVertexSource(input_path).n_vertices
+    except InputError:
+        return False  # the in-core reader reports the problem
+    limit = memory_limit if memory_limit is not None else default_memory_limit()
+    return BASELINE_BYTES + n * BYTES_PER_POINT > limit
+
+
+def _remap_output(global_index: np.ndarray, nonfinite: np.ndarray) -> np.ndarray:
+    """Output vertex rows of input rows, given the sorted input rows that are not written."""
+    return global_index - np.searchsorted(nonfinite, global_index, side="right")
+
+
+def mesh_file_streaming(
+    input_path: str | Path,
+    output_path: str | Path,
+    settings: Settings | None = None,
+    *,
+    n_slices: int | None = None,
+    memory_limit: int | None = None,
+    ascii: bool = False,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    progress: ProgressCallback | None = None,
+    after_slice: Callable[[int], None] | None = None,
+) -> StreamStats:
+    """Mesh a PLY point cloud into a PLY mesh without holding the whole cloud in memory.
+
+    Parameters
+    ----------
+    input_path, output_path : path
+    settings : Settings, optional
+    n_slices : int, optional
+        Force this many slices; otherwise the memory limit decides.
+    memory_limit : int, optional
+        Bytes the run may use; default :func:`~hybrid_mesher.slices.default_memory_limit`.
+    ascii : bool
+        Write ASCII PLY.
+    chunk_points : int
+        Rows read per chunk in every pass.
+    progress : callable(stage, done, total), optional
+    after_slice : callable(slice index), optional
+        Called after each slice's faces are appended (for tests and progress bars).
+
+    Returns
+    -------
+    StreamStats
+
+    Raises
+    ------
+    InputError, OutputError, ConfigError
+    """
+    settings = settings or Settings()
+    timer = RunTimer()
+    stats = StreamStats()
+    in_path, out_path = Path(input_path), Path(output_path)
+    try:
+        if out_path.resolve() == in_path.resolve():
+            raise OutputError(f"{output_path}: output path is the input file")
+    except OSError:
+        pass
+    with PeakMemoryMonitor() as monitor:
+        with timer.phase("read"):
+            source = PlyVertexSource(input_path)
+            bounds = scan_bounds(source, chunk_points)
+        stats.points = bounds.n_points
+        stats.points_dropped = bounds.n_nonfinite
+        if bounds.n_finite < 3:
+            raise InputError(f"{source.name}: too few usable points: {bounds.n_finite} (at least 3 are needed)")
+        if settings.diameter is None:
+            with timer.phase("read"):
+                spacing = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
+            settings = replace(settings, diameter=2.0 * spacing)
+            logger.info("ball diameter %.6g chosen from the point spacing %.6g", settings.diameter, spacing)
+        diameters = settings.diameters(settings.diameter)
+        stats.diameter = settings.diameter
+        stats.diameters = diameters
+        # the band must hold every point a seam triangle's ball can touch, plus the
+        # neighbourhoods of the normals near the seam
+        overlap = 3.0 * diameters[-1]
+        limit = memory_limit if memory_limit is not None else default_memory_limit()
+        if n_slices is None and limit <= BASELINE_BYTES:
+            raise ConfigError(
+                f"--memory-limit of {limit} bytes is too small: the program itself needs about "
+                f"{BASELINE_BYTES // 2**20} MiB"
+            )
+        plan = plan_slices_from_histogram(
+            bounds,
+            n_slices=n_slices,
+            memory_limit_bytes=None if n_slices else limit - BASELINE_BYTES,
+            bytes_per_point=BYTES_PER_POINT,
+            overlap=overlap,
+        )
+        stats.slices = plan.n_slices
+        logger.info("%d slices along %s, overlap %.6g", plan.n_slices, "xyz"[plan.axis], overlap)
+        with slice_workspace(out_path.parent if str(out_path.parent) else None) as work:
+            with timer.phase("read"):
+                files = bucket_points(source, plan, work, chunk_points)
+                nonfinite = _nonfinite_rows(source, chunk_points) if bounds.n_nonfinite else np.zeros(0, np.int64)
+            writer = PlyMeshWriter(out_path, source.vertex_dtype, bounds.n_finite, ascii=ascii)
+            with writer:
+                with timer.phase("write"):
+                    for _, chunk in source.iter_chunks(chunk_points):
+                        if bounds.n_nonfinite:
+                            ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
+                            chunk = chunk[ok]
+                        writer.write_vertices(chunk)
+                _mesh_slices(plan, files, settings, writer, nonfinite, stats, timer, progress, after_slice)
+            stats.triangles = writer.faces_written
+    stats.wall_time_s = timer.wall_time_s
+    stats.cpu_time_s = timer.cpu_time_s
+    stats.io_time_s = {"read": timer.phases.get("read", 0.0), "write": timer.phases.get("write", 0.0)}
+    stats.peak_memory_mb = monitor.peak_bytes / 2**20
+    logger.info(
+        "%s: %d points, %d triangles, %d slices, peak %.0f MB", output_path, stats.points, stats.triangles,
+        stats.slices, stats.peak_memory_mb,
+    )
+    return stats
+
+
+def _nonfinite_rows(source: PlyVertexSource, chunk_points: int) -> np.ndarray:
+    rows = []
+    for start, chunk in source.iter_chunks(chunk_points):
+        ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
+        rows.append(start + np.flatnonzero(~ok))
+    return np.concatenate(rows).astype(np.int64)
+
+
+def _mesh_slices(plan: SlicePlan, files, settings, writer, nonfinite, stats, timer, progress, after_slice) -> None:
+    # faces written so far that may still touch a later slice, in input rows
+    seam_faces = np.zeros((0, 3), np.int64)
+    seam_face_lo = np.zeros(0)  # their smallest vertex coordinate along the axis
+    # normals the previous slice decided for points the next one also holds
+    shared_rows = np.zeros(0, np.int64)
+    shared_normals = np.zeros((0, 3))
+    used = np.zeros(stats.points, bool)
+    fill_settings = settings
+    viewpoint = None if settings.viewpoint is None else np.asarray(settings.viewpoint, np.float64)
+    for i, slice_file in enumerate(files):
+        t0 = time.perf_counter()
+        with timer.phase("read"):
+            data = load_slice(slice_file)
+        stats.slice_points.append(len(data.global_index))
+        lo, hi = plan.core_range(i)
+        ext_lo, ext_hi = plan.extended_range(i)
+        if len(data.global_index) < 3:
+            continue
+        rows, pts = data.global_index, data.points
+        # normals: given, or estimated here and matched to the previous slice across the seam
+        if data.normals is not None and settings.normals != "estimate":
+            nrm = data.normals.astype(np.float64)
+        else:
+            pos = np.searchsorted(rows, shared_rows)
+            pos_ok = pos < len(rows)
+            pos_ok[pos_ok] &= rows[pos[pos_ok]] == shared_rows[pos_ok]
+            nrm = slice_normals(pts, settings.normal_neighbors, pos[pos_ok], shared_normals[pos_ok], viewpoint)
+        # decided faces whose vertices this slice holds, as local rows
+        if len(seam_faces):
+            loc = np.searchsorted(rows, seam_faces)
+            loc = np.minimum(loc, len(rows) - 1)
+            present = (rows[loc] == seam_faces).all(axis=1)
+            initial = loc[present]
+        else:
+            initial = np.zeros((0, 3), np.int64)
+        pivoted, patches, patch_label = mesh_slice(pts, nrm, initial, fill_settings)
+        # write what this slice owns: centroids before the end of its core, and not in the
+        # outer half of the band behind it, where this slice lacks context
+        last = i == plan.n_slices - 1
+        window_lo = lo - 0.5 * plan.overlap if i else -np.inf
+        c = pts[pivoted].mean(axis=1)[:, plan.axis]
+        keep = (c >= window_lo) & ((c < hi) | last)
+        # a hole's patch goes out whole when all its vertices are in the window
+        if len(patches):
+            vc = pts[patches][:, :, plan.axis]
+            inside = ((vc >= window_lo) & ((vc < hi) | last)).all(axis=1)
+            whole = np.bincount(patch_label, weights=~inside, minlength=patch_label.max() + 1) == 0
+            stats.holes_filled += int(len(np.unique(patch_label[whole[patch_label]])))
+            new_faces = np.concatenate([pivoted[keep], patches[whole[patch_label]]])
+        else:
+            new_faces = pivoted[keep]
+        keep = np.ones(len(new_faces), bool)
+        out_faces = rows[new_faces]
+        with timer.phase("write"):
+            writer.write_faces(_remap_output(out_faces, nonfinite))
+            writer.flush()
+        if progress:
+            progress("slices", i + 1, plan.n_slices)
+        # keep the written faces that reach into the next slice's range
+        if not last:
+            next_lo = plan.extended_range(i + 1)[0]
+            face_lo = pts[new_faces][:, :, plan.axis].min(axis=1)
+            reach = face_lo >= next_lo - plan.overlap
+            seam_faces = np.concatenate([seam_faces[seam_face_lo >= next_lo - plan.overlap], out_faces[reach]])
+            seam_face_lo = np.concatenate([seam_face_lo[seam_face_lo >= next_lo - plan.overlap], face_lo[reach]])
+            shared = pts[:, plan.axis] >= next_lo
+            shared_rows, shared_normals = rows[shared], nrm[shared]
+        used[out_faces.ravel()] = True
+        logger.info(
+            "slice %d/%d: %d points (%d in core), %d faces written, %.2f s",
+            i + 1, plan.n_slices, len(rows), int(data.in_core.sum()), int(keep.sum()), time.perf_counter() - t0,
+        )
+        del data, pts, nrm, new_faces, pivoted, patches
+        if after_slice:
+            after_slice(i)
+    stats.points_used = int(used.sum())

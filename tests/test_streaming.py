@@ -1,0 +1,123 @@
+"""Streaming path: slice counts agree, seams are clean, output is incremental and atomic."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import sphere_cloud, torus_cloud, vertex_array, write_ply_file
+from plyfile import PlyData
+
+from hybrid_mesher import Settings
+from hybrid_mesher.streaming import estimate_spacing_streaming, mesh_file_streaming
+from hybrid_mesher.io.chunked import PlyVertexSource
+from hybrid_mesher.topology import mesh_report
+
+
+def _faces(path: Path) -> tuple[int, np.ndarray]:
+    ply = PlyData.read(str(path))
+    return len(ply["vertex"]), np.vstack(ply["face"]["vertex_indices"]).astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def torus_file(tmp_path_factory) -> Path:
+    # a long torus, so slices along x cut it many times
+    points, normals = torus_cloud(160, 24)
+    points[:, 0] *= 2.0
+    path = tmp_path_factory.mktemp("stream") / "torus.ply"
+    return write_ply_file(path, vertex_array(points))
+
+
+@pytest.mark.parametrize("n_slices", [1, 3, 6])
+def test_slices_give_a_clean_mesh_like_one_slice(torus_file, tmp_path, n_slices):
+    out = tmp_path / f"out{n_slices}.ply"
+    stats = mesh_file_streaming(torus_file, out, Settings(), n_slices=n_slices)
+    assert stats.slices == n_slices
+    n, faces = _faces(out)
+    report = mesh_report(faces, n)
+    assert report.is_clean, report
+    one = tmp_path / "one.ply"
+    mesh_file_streaming(torus_file, one, Settings(), n_slices=1)
+    n1, faces1 = _faces(one)
+    ref = mesh_report(faces1, n1)
+    assert report.edges_boundary <= 1.02 * ref.edges_boundary + 10
+    assert abs(report.faces - ref.faces) <= 0.005 * ref.faces
+    assert report.vertices_used >= ref.vertices_used - 2
+
+
+def test_streamed_normals_stay_oriented_across_seams(torus_file, tmp_path):
+    out = tmp_path / "out.ply"
+    mesh_file_streaming(torus_file, out, Settings(), n_slices=5)
+    ply = PlyData.read(str(out))
+    v = ply["vertex"]
+    p = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
+    f = np.vstack(ply["face"]["vertex_indices"])
+    a, b, c = p[f[:, 0]], p[f[:, 1]], p[f[:, 2]]
+    centre = (a + b + c) / 3
+    ring = centre * [0.5, 1.0, 0.0]
+    ring /= np.linalg.norm(ring, axis=1, keepdims=True)
+    outward = centre * [0.5, 1.0, 1.0] - ring
+    n = np.cross(b - a, c - a) * [0.5, 1.0, 1.0]
+    # every face agrees with one orientation: all outward or all inward
+    agree = (n * outward).sum(axis=1) > 0
+    assert agree.all() or (~agree).all()
+
+
+def test_spacing_estimate_from_a_sample_matches_full_cloud(tmp_path):
+    points, _ = sphere_cloud(20000)
+    path = write_ply_file(tmp_path / "s.ply", vertex_array(points))
+    from hybrid_mesher.core import estimate_spacing
+
+    full = estimate_spacing(points)
+    sampled = estimate_spacing_streaming(PlyVertexSource(path), len(points), chunk_points=3000)
+    assert sampled == pytest.approx(full, rel=0.15)
+
+
+def test_output_grows_while_slices_are_written(torus_file, tmp_path):
+    out = tmp_path / "out.ply"
+    sizes = []
+
+    def after_slice(i):
+        temps = [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+        assert len(temps) == 1 and not out.exists()
+        sizes.append(temps[0].stat().st_size)
+
+    mesh_file_streaming(torus_file, out, Settings(), n_slices=4, after_slice=after_slice)
+    assert len(sizes) == 4
+    assert all(b > a for a, b in zip(sizes, sizes[1:]))
+    assert out.stat().st_size >= sizes[-1]
+
+
+def test_interrupted_run_leaves_nothing_behind(torus_file, tmp_path):
+    out = tmp_path / "out.ply"
+
+    def interrupt(i):
+        if i == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        mesh_file_streaming(torus_file, out, Settings(), n_slices=4, after_slice=interrupt)
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_non_finite_points_are_not_written(tmp_path):
+    points, _ = sphere_cloud(3000)
+    points = points.copy()
+    points[[10, 2000]] = np.nan
+    path = write_ply_file(tmp_path / "s.ply", vertex_array(points))
+    out = tmp_path / "o.ply"
+    stats = mesh_file_streaming(path, out, Settings(), n_slices=2)
+    n, faces = _faces(out)
+    assert n == 2998 and stats.points_dropped == 2
+    report = mesh_report(faces, n)
+    assert report.is_clean and report.faces_bad_index == 0
+    assert report.edges_boundary <= 12
+
+
+def test_same_input_same_bytes(torus_file, tmp_path):
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    mesh_file_streaming(torus_file, a, Settings(), n_slices=3)
+    mesh_file_streaming(torus_file, b, Settings(), n_slices=3)
+    assert a.read_bytes() == b.read_bytes()
