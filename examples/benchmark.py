@@ -809,6 +809,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for tool in args.tools:
             rows.append(run_one(tool, cloud, args))
+    if hasattr(os, "getloadavg"):
+        info["load average at end (1/5/15 min)"] = " / ".join(f"{v:.2f}" for v in os.getloadavg())
     print()
     print(text_table(rows))
     if args.json:

@@ -3,8 +3,8 @@
 Orientation either faces a viewpoint (the scanner position) or is propagated over the
 k-nearest-neighbour graph along its minimum spanning tree (Hoppe et al. 1992), so that
 the sign only crosses between nearly parallel normals of neighbours that lie side by
-side on the surface. Each connected piece of the graph is then turned outwards as a
-whole.
+side on the surface. Each connected piece of the graph is then turned as a whole so
+that the normals at its top face up: outwards for a closed surface.
 """
 
 from __future__ import annotations
@@ -36,13 +36,6 @@ _CHUNK = 200_000
 #: orders them; the key is sqrt(weight), ~ angle / 2 for nearly parallel side-by-side
 #: pairs, which keeps resolution where the tree is decided (one level ~ 0.002 degrees)
 _WEIGHT_LEVELS = np.iinfo(np.uint16).max
-#: a piece is turned outwards by the sign of its flux sum(a_i (p_i - c) . n_i) (3 x its
-#: enclosed volume when closed) when that sum is at least this fraction of sum(a_i |p_i - c|);
-#: otherwise (open, nearly flat pieces) the normal at its highest point is made to face +z
-_FLUX_DECISIVE = 0.01
-#: points whose k-th neighbour is farther than this many times the median such distance
-#: are outliers to the outward test (4x spacing = 16x density contrast still counts)
-_OUTLIER_REACH = 4.0
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -100,8 +93,6 @@ class _Neighbours:
     index : (n, kk) int32 or int64
         Neighbours of each (reordered) point, itself included, in reordered numbering;
         ``kk = min(k, n - 1) + 1``.
-    reach : (n,) float64
-        Distance to the farthest of those neighbours (local spacing).
     """
 
     def __init__(self, points: np.ndarray, k: int, workers: int) -> None:
@@ -115,13 +106,11 @@ class _Neighbours:
         inverse[self.perm] = np.arange(n, dtype=inverse.dtype)
         self.points = points[self.perm]
         self.index = np.empty((n, kk), dtype=inverse.dtype)
-        self.reach = np.empty(n, dtype=np.float64)
         ks = np.arange(1, kk + 1)  # a list of k keeps the output 2-D even for kk == 1
         for s in range(0, n, _CHUNK):
             e = min(n, s + _CHUNK)
-            d, i = tree.query(self.points[s:e], k=ks, workers=workers)
+            _, i = tree.query(self.points[s:e], k=ks, workers=workers)
             self.index[s:e] = inverse[i]
-            self.reach[s:e] = d[:, -1]
 
     def scatter(self, values: np.ndarray) -> np.ndarray:
         """Rows given in leaf order, returned in the caller's point order."""
@@ -430,42 +419,36 @@ def _kruskal_signs(order: np.ndarray, index: np.ndarray, agree: np.ndarray) -> t
     return root, sign
 
 
-def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, reach: np.ndarray) -> np.ndarray:
-    """Per point, -1 where its piece must be turned over to face outwards, else +1.
+def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, m: int) -> np.ndarray:
+    """Per point, -1 where its piece must be turned over, else +1.
 
-    A piece faces outwards when its area-weighted flux ``sum(a_i (p_i - c) . n_i)`` about
-    its centroid ``c`` is positive (for a closed surface it equals 3 x the enclosed volume,
-    whatever the sampling density: ``a_i ~ reach_i**2`` is the area a point stands for).
-    Open, nearly flat pieces have no decisive flux; their highest point's normal is made
-    to face +z instead (the outward normal at the top of any closed surface is +z too).
-    Isolated outliers, whose reach (and lever arm) would let one point outvote a whole
-    surface, take no part in either rule.
+    Each piece is turned so that the normals of its ``m`` highest points face up (+z)
+    on balance: the outward normal at the top of a closed surface is +z, and up is the
+    outer side of terrain and of open scans seen from above. A vote rather than the
+    single highest point, so that one noisy normal cannot decide.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float64
+        Normals consistently signed within each piece.
+    label : (n,) int
+        Piece of each point.
+    m : int
+        Points that vote per piece.
+
+    Returns
+    -------
+    (n,) float64
     """
     n = len(points)
-    typical = np.median(reach)
-    inlier = reach <= _OUTLIER_REACH * typical if typical > 0 else np.ones(n, dtype=bool)
-    a = np.where(inlier, reach * reach, 0.0)
-    mean_a = a.mean()
-    a += 1e-9 * mean_a if mean_a > 0 else 1.0  # duplicates have zero reach; keep weights positive
-    w = np.bincount(label, a, minlength=n)
-    w[w == 0] = 1.0  # labels that are not representatives
-    centre = np.stack([np.bincount(label, a * points[:, d], minlength=n) / w for d in range(3)], axis=1)
-    r = points - centre[label]
-    flux = np.bincount(label, a * np.einsum("ij,ij->i", r, normals), minlength=n)
-    spread = np.bincount(label, a * np.sqrt(np.einsum("ij,ij->i", r, r)), minlength=n)
-    decisive = np.abs(flux) >= _FLUX_DECISIVE * spread
-    decisive &= spread > 0
-    flip = decisive & (flux < 0)
-    # pieces without a decisive flux: the normal of their highest inlier decides
-    open_rows = np.flatnonzero(~decisive[label])
-    if len(open_rows):
-        lab = label[open_rows]
-        # by piece, then inliers after outliers, then by z: each piece's last row is its top
-        o = open_rows[np.lexsort((points[open_rows, 2], inlier[open_rows], lab))]
-        last = np.flatnonzero(np.r_[label[o][1:] != label[o][:-1], True])
-        top = o[last]
-        flip[label[top]] = normals[top, 2] < 0
-    return np.where(flip[label], -1.0, 1.0)
+    o = np.lexsort((points[:, 2], label))  # grouped by piece, then by height
+    lab = label[o]
+    last = np.r_[np.flatnonzero(lab[1:] != lab[:-1]), n - 1]  # each piece's top row in o
+    piece_of_row = np.repeat(np.arange(len(last)), np.diff(np.r_[-1, last]))
+    below_top = last[piece_of_row] - np.arange(n)
+    voters = o[below_top < m]
+    vote = np.bincount(label[voters], normals[voters, 2], minlength=n)
+    return np.where(vote[label] < 0, -1.0, 1.0)
 
 
 def _orient_core(nb: _Neighbours, normals: np.ndarray, workers: int) -> np.ndarray:
@@ -484,7 +467,7 @@ def _orient_core(nb: _Neighbours, normals: np.ndarray, workers: int) -> np.ndarr
     order = _sorted_edges(key, keep)
     label, sign = _kruskal_signs(order, nb.index, agree)
     oriented = unit * sign[:, None]
-    return sign * _outward_flips(nb.points, oriented, label, nb.reach)
+    return sign * _outward_flips(nb.points, oriented, label, kk)
 
 
 def pca_normals(points: np.ndarray, k: int = 16, *, workers: int = -1) -> np.ndarray:
@@ -535,10 +518,9 @@ def orient_normals_mst(points: np.ndarray, normals: np.ndarray, k: int = 16, *, 
     Signs are propagated over the k-nearest-neighbour graph along its minimum spanning
     forest with edge weights ``1 - |n_i . n_j|`` (Hoppe et al. 1992) plus a penalty for
     edges that run along both normals (they cross a gap between two sheets rather than
-    follow the surface). Each connected piece is then turned
-    over as a whole if needed so that it faces outwards: by the sign of its
-    area-weighted flux about its centroid (closed surfaces), else so that the normal at
-    its highest point faces +z (open, flat pieces).
+    follow the surface). Each connected piece is then turned over as a whole if needed
+    so that the normals at its top face up (+z): outwards for closed surfaces, up for
+    terrain and open scans.
 
     Parameters
     ----------

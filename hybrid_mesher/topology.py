@@ -136,9 +136,10 @@ def mesh_report(faces: np.ndarray, n_vertices: int) -> MeshReport:
     f = f[~bad]
     degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
     fs = np.sort(f, axis=1)
-    nv = np.int64(max(n_vertices, 1))
-    face_key = (fs[:, 0] * nv + fs[:, 1]) * nv + fs[:, 2]
-    duplicates = len(face_key) - len(np.unique(face_key))
+    # rows compared whole: a packed integer key would overflow beyond ~2 million vertices
+    order = np.lexsort(fs.T[::-1])
+    sorted_rows = fs[order]
+    duplicates = int((sorted_rows[1:] == sorted_rows[:-1]).all(axis=1).sum()) if len(fs) > 1 else 0
     d = directed_edges(f)
     if len(d):
         _, counts = np.unique(_edge_keys(np.sort(d, axis=1), n_vertices), return_counts=True)

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 from scipy.spatial import ConvexHull, Delaunay
 
 from hybrid_mesher.errors import ConfigError, InputError
 from hybrid_mesher.holes import _dp_triangulation, boundary_cycles, fill_holes
 from hybrid_mesher.topology import directed_edges, mesh_report
 
-SHARED_BUNNY = Path("/work/shared/data/bunny/bun_zipper_res3.ply")
+SHARED_BUNNY = SHARED_DATA / "bunny" / "bun_zipper_res3.ply"
 
 
 # ----------------------------------------------------------------------------------------------

@@ -213,8 +213,8 @@ def test_orient_mst_handles_several_components_and_tiny_ones():
 
 @pytest.mark.parametrize("stray_normal", [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
 def test_a_stray_point_does_not_outvote_the_surface(stray_normal):
-    # a stray point far out in the plane: its normal is unrelated to the plane's, and its
-    # reach and lever arm are huge; it must not decide which way the plane faces
+    # a stray point far out in the plane, with a normal unrelated to the plane's, must
+    # not decide which way the plane faces
     p = np.concatenate([plane_grid(), [[100.0, 1.5, 0.0]]])
     given = np.concatenate([np.tile([0.0, 0.0, -1.0], (len(p) - 1, 1)), [stray_normal]])
     assert np.all(orient_normals_mst(p, random_flips(given))[:-1, 2] == 1.0)

@@ -113,3 +113,11 @@ def test_deterministic():
     a = ball_pivot(points, normals, _diameters(points)).faces
     b = ball_pivot(points, normals, _diameters(points)).faces
     np.testing.assert_array_equal(a, b)
+
+
+def test_duplicate_faces_counted_beyond_two_million_vertices():
+    from hybrid_mesher.topology import mesh_report
+
+    big = 3_000_000
+    faces = np.array([[0, 1, 2], [2, 1, 0], [big, big + 1, big + 2], [big + 2, big, big + 1], [1, 2, 3]])
+    assert mesh_report(faces, big + 10).faces_duplicate == 2
