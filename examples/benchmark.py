@@ -307,7 +307,9 @@ def _round_sig(value: float, digits: int) -> float:
 
 
 def _clouds_module():
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    here = str(Path(__file__).resolve().parent)
+    if here not in sys.path:
+        sys.path.insert(0, here)
     import clouds
 
     return clouds
@@ -546,7 +548,7 @@ def _cell(row: dict[str, Any], key: str) -> str:
         return f"{value} ({row['note']})" if value == "skipped" else str(value)
     if isinstance(value, float):
         if key == "vertices_used_fraction":
-            return f"{value:.4f}"
+            return f"{value:.6f}"
         return f"{value:.2f}" if key.endswith("_s") else f"{value:.0f}"
     if isinstance(value, int) and key != "returncode":
         return f"{value:,}"
@@ -566,7 +568,7 @@ def text_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def markdown_table(header: list[str], body: list[list[str]], right: set[int] = frozenset()) -> str:
+def markdown_table(header: list[str], body: list[list[str]], right: frozenset[int] | set[int] = frozenset()) -> str:
     align = ["---:" if i in right else "---" for i in range(len(header))]
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(align) + " |"]
     lines += ["| " + " | ".join(row) + " |" for row in body]
@@ -614,8 +616,14 @@ _METHOD = """\
 Each tool runs in its own subprocess, one run at a time, on the same PLY file.
 
 - **hybrid**: the `hybrid-mesh` command end to end, interpreter start and imports
-  included, with `--diameter 2r` (the ball diameter equal to the peers' smallest ball).
-  Normals are the file's when it has them, otherwise the command estimates them.
+  included, with `--diameter 2r` (its first ball is the peers' smallest ball) and
+  `-v` (for the stage times). Its passes grow the ball up to its default
+  `--max-diameter` (2.25 times `--diameter`, a radius of 2.25 r), while the peers'
+  largest ball has radius 4 r; give `--hybrid-args` to change that. Normals are the
+  file's when it has them, otherwise the command estimates them. Each tool first runs
+  once, unmeasured, on `examples/data/bunny_res3.ply`, so that `hybrid-mesh`'s
+  compiled kernels are cached and the libraries are in the page cache, as in any
+  run after the first.
 - **open3d**: `open3d.io.read_point_cloud`; when the file has no normals,
   `estimate_normals(KDTreeSearchParamKNN(k))` then
   `orient_normals_consistent_tangent_plane(k)`; then
@@ -639,13 +647,16 @@ Columns:
   imports, reading, meshing, writing), measured by the parent.
 - **in-process s**: reading + normals + meshing + writing, measured inside the
   process (for `hybrid-mesh`, the time printed in its summary line).
-- **normals s**, **orient s**: normal estimation and orientation (peers only, and
-  only when the file has no normals; MeshLab does both in one filter).
-- **BPA s**: the ball-pivoting call(s) alone (peers only).
+- **normals s**, **orient s**: the peers' normal estimation and orientation, only
+  when the file has no normals (MeshLab does both in one filter).
+- **reconstruct s**: for the peers, the ball-pivoting call(s) alone; for
+  `hybrid-mesh`, its `reconstruct` stage (from the `-v` output), which also holds its
+  normal estimation when the file has no normals, and the hole filling.
 - **peak MB**: largest sum of RSS over the subprocess and its descendants, sampled
   every 20 ms with psutil. **maxrss MB**: the child's `ru_maxrss` (from `wait4`),
   a cross-check that catches peaks between two samples. Both include the interpreter
-  and the imported libraries (Open3D alone takes some 100-200 MB).
+  and the imported libraries, which dominate on small clouds (on a 20k-point cloud
+  about 190 MB for `hybrid-mesh`, 250 MB for Open3D and 90 MB for PyMeshLab).
 - **triangles** ... **vertices used**: from `meshcheck.py --json` on the output:
   `faces`, `edges_boundary`, `boundary_loops`, `edges_nonmanifold` (edges in more
   than two faces), `edges_orientation_conflict` (directed edges used twice) and
@@ -745,10 +756,16 @@ def _split_list(text: str, allowed: tuple[str, ...] | None, what: str) -> list[s
     for item in items:
         if allowed is not None and item not in allowed:
             raise argparse.ArgumentTypeError(f"unknown {what} {item!r} (choose from {', '.join(allowed)})")
-        if allowed is None and item.lower() not in REAL_CLOUDS and not _SYNTHETIC.fullmatch(item):
-            raise argparse.ArgumentTypeError(
-                f"unknown cloud {item!r}: {', '.join(REAL_CLOUDS)}, or a synthetic count like 200k, 1m, 10m-normals"
-            )
+        if allowed is None and item.lower() not in REAL_CLOUDS:
+            m = _SYNTHETIC.fullmatch(item)
+            try:
+                if not m:
+                    raise ValueError("not a count")
+                _clouds_module().parse_count(m.group(1))
+            except ValueError:
+                raise argparse.ArgumentTypeError(
+                    f"unknown cloud {item!r}: {', '.join(REAL_CLOUDS)}, or a synthetic count like 200k, 1m, 10m-normals"
+                ) from None
     return items
 
 

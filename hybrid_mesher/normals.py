@@ -32,8 +32,8 @@ logger = logging.getLogger(__name__)
 
 #: rows per neighbour query; bounds the query's temporary distance/index arrays
 _CHUNK = 200_000
-#: MST edge weights are quantised to this many levels so that a stable radix argsort
-#: orders them; the key is sqrt(weight), ~ angle / 2 for nearly parallel side-by-side
+#: MST edge weights are quantised to this many levels so that a linear-time counting
+#: sort orders them; the key is sqrt(weight), ~ angle / 2 for nearly parallel side-by-side
 #: pairs, which keeps resolution where the tree is decided (one level ~ 0.002 degrees)
 _WEIGHT_LEVELS = np.iinfo(np.uint16).max
 
@@ -531,7 +531,7 @@ def orient_normals_mst(points: np.ndarray, normals: np.ndarray, k: int = 16, *, 
     k : int
         Neighbours per point in the graph.
     workers : int
-        Threads for the neighbour query; -1 uses all cores.
+        Threads for the neighbour query and the edge weights; -1 uses all cores.
 
     Returns
     -------

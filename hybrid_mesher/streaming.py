@@ -44,7 +44,7 @@ from .slices import (
     scan_bounds,
     slice_workspace,
 )
-from .stats import PeakMemoryMonitor, RunTimer
+from .stats import PeakMemoryMonitor, RunStats, RunTimer
 
 __all__ = ["StreamStats", "mesh_file_streaming", "needs_streaming", "estimate_spacing_streaming", "mesh_slice", "BYTES_PER_POINT"]
 
@@ -62,26 +62,19 @@ ProgressCallback = Callable[[str, int, int], None]
 
 
 @dataclass
-class StreamStats:
-    """What one streamed run did."""
+class StreamStats(RunStats):
+    """What one streamed run did: :class:`~hybrid_mesher.stats.RunStats` plus the slice sizes.
 
-    points: int = 0
-    points_dropped: int = 0
-    points_used: int = 0
-    triangles: int = 0
-    slices: int = 0
+    Attributes
+    ----------
+    diameter : float
+        Initial ball diameter.
+    slice_points : list of int
+        Points (core and overlap) held by each slice.
+    """
+
     diameter: float = 0.0
-    diameters: list[float] = field(default_factory=list)
-    holes_filled: int = 0
-    io_time_s: dict[str, float] = field(default_factory=dict)
-    cpu_time_s: float = 0.0
-    wall_time_s: float = 0.0
-    peak_memory_mb: float = 0.0
     slice_points: list[int] = field(default_factory=list)
-
-    @property
-    def faces_per_point(self) -> float:
-        return self.triangles / self.points_used if self.points_used else 0.0
 
 
 def estimate_spacing_streaming(source: PlyVertexSource, n_finite: int, chunk_points: int = DEFAULT_CHUNK_POINTS) -> float:
@@ -332,12 +325,9 @@ def mesh_file_streaming(
                             ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
                             chunk = chunk[ok]
                         writer.write_vertices(chunk)
-                _mesh_slices(plan, files, settings, writer, nonfinite, stats, timer, progress, after_slice)
+                _mesh_slices(source.name, plan, files, settings, writer, nonfinite, stats, timer, progress, after_slice)
             stats.triangles = writer.faces_written
-    stats.wall_time_s = timer.wall_time_s
-    stats.cpu_time_s = timer.cpu_time_s
-    stats.io_time_s = {"read": timer.phases.get("read", 0.0), "write": timer.phases.get("write", 0.0)}
-    stats.peak_memory_mb = monitor.peak_bytes / 2**20
+    stats.record(timer, monitor)
     logger.info(
         "%s: %d points, %d triangles, %d slices, peak %.0f MB", output_path, stats.points, stats.triangles,
         stats.slices, stats.peak_memory_mb,
@@ -353,7 +343,7 @@ def _nonfinite_rows(source: PlyVertexSource, chunk_points: int) -> np.ndarray:
     return np.concatenate(rows).astype(np.int64)
 
 
-def _mesh_slices(plan: SlicePlan, files, settings, writer, nonfinite, stats, timer, progress, after_slice) -> None:
+def _mesh_slices(name: str, plan: SlicePlan, files, settings, writer, nonfinite, stats, timer, progress, after_slice) -> None:
     # faces written so far that may still touch a later slice, in input rows
     seam_faces = np.zeros((0, 3), np.int64)
     seam_face_lo = np.zeros(0)  # their smallest vertex coordinate along the axis
@@ -361,6 +351,7 @@ def _mesh_slices(plan: SlicePlan, files, settings, writer, nonfinite, stats, tim
     shared_rows = np.zeros(0, np.int64)
     shared_normals = np.zeros((0, 3))
     used = np.zeros(stats.points, bool)
+    failures: list[str] = []
     fill_settings = settings
     viewpoint = None if settings.viewpoint is None else np.asarray(settings.viewpoint, np.float64)
     for i, slice_file in enumerate(files):
@@ -389,7 +380,14 @@ def _mesh_slices(plan: SlicePlan, files, settings, writer, nonfinite, stats, tim
             initial = loc[present]
         else:
             initial = np.zeros((0, 3), np.int64)
-        pivoted, patches, patch_label = mesh_slice(pts, nrm, initial, fill_settings)
+        try:
+            pivoted, patches, patch_label = mesh_slice(pts, nrm, initial, fill_settings)
+        except InputError as e:
+            # a degenerate slice (collinear or duplicate points) yields no faces; the run
+            # fails only when no slice can be meshed
+            logger.debug("slice %d/%d not meshed: %s", i + 1, plan.n_slices, e)
+            failures.append(str(e))
+            continue
         # write what this slice owns: centroids before the end of its core, and not in the
         # outer half of the band behind it, where this slice lacks context
         last = i == plan.n_slices - 1
@@ -430,3 +428,5 @@ def _mesh_slices(plan: SlicePlan, files, settings, writer, nonfinite, stats, tim
         if after_slice:
             after_slice(i)
     stats.points_used = int(used.sum())
+    if failures and not used.any():
+        raise InputError(f"{name}: {failures[-1]}")

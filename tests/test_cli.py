@@ -255,3 +255,28 @@ def test_end_to_end_example_cloud(tmp_path, example_cloud):
     report = mesh_report(faces, len(vertex))
     assert report.is_clean, report
     assert report.vertices_used > 0.95 * len(vertex)
+
+
+@pytest.mark.parametrize(
+    "points, problem",
+    [
+        (np.array([[0.0, 0, 0], [1, 0, 0]]), "too few usable points: 2 (at least 3 are needed)"),
+        (np.zeros((5, 3)), "too few usable points: 1 (at least 3 are needed)"),
+        (np.array([[np.nan, 0, 0], [1, 0, 0], [0, 1, 0]]), "too few usable points: 2 (at least 3 are needed)"),
+        (np.column_stack([np.arange(6.0), np.zeros(6), np.zeros(6)]), "all points are collinear"),
+    ],
+)
+@pytest.mark.parametrize("streamed", [False, True], ids=["in-core", "streamed"])
+def test_unusable_point_sets_end_with_one_line_error(tmp_path, points, problem, streamed):
+    from click.testing import CliRunner
+
+    from hybrid_mesher.cli import main as cli_main
+
+    src = write_ply_file(tmp_path / "few.ply", vertex_array(points))
+    out = tmp_path / "out.ply"
+    args = [str(src), "-o", str(out)] + (["--slices", "2"] if streamed else [])
+    result = CliRunner().invoke(cli_main, args)
+    assert result.exit_code == 1
+    assert result.output.strip().splitlines()[-1] == f"Error: {src}: {problem}"
+    assert "Traceback" not in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["few.ply"]
