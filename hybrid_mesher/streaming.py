@@ -316,15 +316,18 @@ def mesh_file_streaming(
         with slice_workspace(out_path.parent if str(out_path.parent) else None) as work:
             with timer.phase("read"):
                 files = bucket_points(source, plan, work, chunk_points)
-                nonfinite = _nonfinite_rows(source, chunk_points) if bounds.n_nonfinite else np.zeros(0, np.int64)
             writer = PlyMeshWriter(out_path, source.vertex_dtype, bounds.n_finite, ascii=ascii)
             with writer:
+                # the vertex copy also collects the rows that are not written, for face remapping
+                skipped = []
                 with timer.phase("write"):
-                    for _, chunk in source.iter_chunks(chunk_points):
+                    for start, chunk in source.iter_chunks(chunk_points):
                         if bounds.n_nonfinite:
                             ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
+                            skipped.append(start + np.flatnonzero(~ok))
                             chunk = chunk[ok]
                         writer.write_vertices(chunk)
+                nonfinite = np.concatenate(skipped).astype(np.int64) if skipped else np.zeros(0, np.int64)
                 _mesh_slices(source.name, plan, files, settings, writer, nonfinite, stats, timer, progress, after_slice)
             stats.triangles = writer.faces_written
     stats.record(timer, monitor)
@@ -333,14 +336,6 @@ def mesh_file_streaming(
         stats.slices, stats.peak_memory_mb,
     )
     return stats
-
-
-def _nonfinite_rows(source: PlyVertexSource, chunk_points: int) -> np.ndarray:
-    rows = []
-    for start, chunk in source.iter_chunks(chunk_points):
-        ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
-        rows.append(start + np.flatnonzero(~ok))
-    return np.concatenate(rows).astype(np.int64)
 
 
 def _mesh_slices(name: str, plan: SlicePlan, files, settings, writer, nonfinite, stats, timer, progress, after_slice) -> None:
