@@ -361,12 +361,16 @@ def _find(parent: np.ndarray, parity: np.ndarray, x: int) -> tuple[int, int]:
 
 
 @njit(cache=True, nogil=True)
-def _kruskal_signs(order: np.ndarray, index: np.ndarray, agree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _kruskal_signs(
+    order: np.ndarray, index: np.ndarray, agree: np.ndarray, fixed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Kruskal's minimum spanning forest with sign-carrying union-find.
 
     Every accepted edge fixes the relative sign of its two endpoints so that their
     normals agree; composing those signs along tree paths is exactly the propagation
-    of a traversal from the root, without building the tree.
+    of a traversal from the root, without building the tree. Points with a prescribed
+    sign are joined into one piece before any edge, with those signs: the orientation
+    then spreads out from them as if they were one root.
 
     Parameters
     ----------
@@ -376,6 +380,8 @@ def _kruskal_signs(order: np.ndarray, index: np.ndarray, agree: np.ndarray) -> t
         Neighbour table.
     agree : (n, kk) int8
         +1 where the two normals of an edge already point the same way, else -1.
+    fixed : (n,) int8
+        Prescribed sign of each normal, or 0 where it is free.
 
     Returns
     -------
@@ -391,6 +397,16 @@ def _kruskal_signs(order: np.ndarray, index: np.ndarray, agree: np.ndarray) -> t
     parity = np.ones(n, dtype=np.int8)
     rank = np.zeros(n, dtype=np.uint8)
     merges = 0
+    first = -1
+    for x in range(n):
+        if fixed[x] != 0:
+            if first < 0:
+                first = x
+                rank[x] = 1
+            else:
+                parent[x] = first
+                parity[x] = fixed[x] * fixed[first]
+                merges += 1
     for t in range(order.size):
         if merges == n - 1:
             break
@@ -453,9 +469,14 @@ def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, m
     return np.where(vote[label] < 0, -1.0, 1.0)
 
 
-def _orient_core(nb: _Neighbours, normals: np.ndarray, workers: int) -> tuple[np.ndarray, np.ndarray]:
+def _orient_core(
+    nb: _Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Signs (+1/-1) making ``normals`` (leaf order) consistent and outward, and the
-    piece (connected part of the neighbour graph) of each point, both in leaf order."""
+    piece (connected part of the neighbour graph) of each point, both in leaf order.
+
+    ``fixed`` ((n,) int8, leaf order, optional) prescribes the sign of some normals (0
+    elsewhere): the piece they join keeps those signs instead of facing outwards."""
     length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
     unit = normals / np.where(length > 0, length, 1.0)[:, None]
     n, kk = nb.index.shape
@@ -470,10 +491,18 @@ def _orient_core(nb: _Neighbours, normals: np.ndarray, workers: int) -> tuple[np
     like = np.empty(0, np.int32 if n * kk < 2**31 else np.int64)
     order = _sorted_edges(key, keep, like)
     del key, keep
-    label, sign = _kruskal_signs(order, nb.index, agree)
+    if fixed is None:
+        fixed = np.zeros(n, np.int8)
+    label, sign = _kruskal_signs(order, nb.index, agree, fixed)
     del order
     oriented = unit * sign[:, None]
-    return sign * _outward_flips(nb.points, oriented, label, kk), label
+    flips = _outward_flips(nb.points, oriented, label, kk)
+    prescribed = np.flatnonzero(fixed)
+    if len(prescribed):
+        first = prescribed[0]
+        joined = label == label[first]
+        flips[joined] = float(fixed[first] * sign[first])
+    return sign * flips, label
 
 
 def pca_normals(points: np.ndarray, k: int = 16, *, workers: int = -1) -> np.ndarray:
@@ -518,7 +547,14 @@ def pca_normals(points: np.ndarray, k: int = 16, *, workers: int = -1) -> np.nda
     return out
 
 
-def orient_normals_mst(points: np.ndarray, normals: np.ndarray, k: int = 16, *, workers: int = -1) -> np.ndarray:
+def orient_normals_mst(
+    points: np.ndarray,
+    normals: np.ndarray,
+    k: int = 16,
+    *,
+    workers: int = -1,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
     """Flip normals into one consistent, outward-facing orientation.
 
     Signs are propagated over the k-nearest-neighbour graph along its minimum spanning
@@ -538,6 +574,11 @@ def orient_normals_mst(points: np.ndarray, normals: np.ndarray, k: int = 16, *, 
         Neighbours per point in the graph.
     workers : int
         Threads for the neighbour query and the edge weights; -1 uses all cores.
+    reference : ((f,) int, (f, 3) float64), optional
+        Rows of ``points`` whose orientation is already decided, and a normal for each
+        giving its side (a neighbouring slice's, say). Those rows face their reference
+        normal, and the orientation spreads from them over the piece they belong to,
+        so that it continues a neighbour's without a seam; other pieces face outwards.
 
     Returns
     -------
@@ -556,13 +597,24 @@ def orient_normals_mst(points: np.ndarray, normals: np.ndarray, k: int = 16, *, 
     k = _check_k(k)
     if len(p) == 0:
         return v.copy()
+    fixed = None if reference is None else _prescribed_signs(v, np.asarray(reference[0], np.int64), reference[1])
     nb = _Neighbours(p, k, workers)
-    return _orient_with(nb, v, workers)
+    return _orient_with(nb, v, workers, None if fixed is None else fixed[nb.perm])
 
 
-def _orient_with(nb: _Neighbours, normals: np.ndarray, workers: int) -> np.ndarray:
+def _prescribed_signs(normals: np.ndarray, rows: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(n,) int8: the sign turning each of ``normals[rows]`` towards its reference, else 0.
+
+    A reference at right angles to the normal (or zero) gives no side and leaves it free."""
+    side = np.einsum("ij,ij->i", normals[rows], np.asarray(reference, np.float64))
+    fixed = np.zeros(len(normals), np.int8)
+    fixed[rows] = np.sign(side).astype(np.int8)
+    return fixed
+
+
+def _orient_with(nb: _Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None) -> np.ndarray:
     t0 = time.perf_counter()
-    sign = nb.scatter(_orient_core(nb, normals[nb.perm], workers)[0])
+    sign = nb.scatter(_orient_core(nb, normals[nb.perm], workers, fixed)[0])
     logger.debug("oriented %d normals in %.2f s", len(normals), time.perf_counter() - t0)
     return normals * sign[:, None]
 
@@ -610,6 +662,7 @@ def estimate_normals(
     viewpoint: np.ndarray | None = None,
     workers: int = -1,
     return_pieces: bool = False,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Oriented unit normals: PCA, then orientation towards ``viewpoint`` or by MST.
 
@@ -629,6 +682,9 @@ def estimate_normals(
         Also return the piece of each point: the connected parts of the neighbour graph
         within which the orientation is consistent (with a viewpoint, each point is its
         own piece).
+    reference : ((f,) int, (f, 3) float64), optional
+        Rows whose orientation is already decided and a normal giving each one's side;
+        see :func:`orient_normals_mst`. Ignored with a viewpoint.
 
     Returns
     -------
@@ -658,7 +714,12 @@ def estimate_normals(
         out = orient_normals_towards(p, nb.scatter(unoriented), eye)
         pieces = np.arange(len(p), dtype=np.int64)
     else:
-        sign, label = _orient_core(nb, unoriented, workers)
+        fixed = None
+        if reference is not None:
+            leaf = np.empty(len(p), np.int64)
+            leaf[nb.perm] = np.arange(len(p))
+            fixed = _prescribed_signs(unoriented, leaf[np.asarray(reference[0], np.int64)], reference[1])
+        sign, label = _orient_core(nb, unoriented, workers, fixed)
         out = nb.scatter(unoriented * sign[:, None])
         pieces = nb.scatter(label)
     logger.debug(

@@ -178,9 +178,34 @@ def test_spanning_tree_drops_the_heaviest_edge_of_an_inconsistent_cycle(heaviest
     index = np.array([[1, 3], [2, 0], [3, 1], [0, 2], [4, 4]], dtype=np.int32)  # node 4: alone
     agree = np.array([[1, 1], [-1, 1], [1, -1], [1, 1], [1, 1]], dtype=np.int8)
     order = np.array([e for e in (0, 2, 4, 6) if e != heaviest] + [heaviest], dtype=np.int64)
-    root, sign = _kruskal_signs(order, index, agree)
+    root, sign = _kruskal_signs(order, index, agree, np.zeros(5, np.int8))
     assert len(set(root[:4])) == 1 and root[4] == 4
     np.testing.assert_array_equal(sign[:4] * sign[0], expected)
+
+
+def test_prescribed_signs_are_kept_and_spread_over_their_piece():
+    # path 0-1-2-3 whose normals all agree; node 4 alone. Fixing 0 at -1 turns the path.
+    index = np.array([[1, 1], [0, 2], [1, 3], [2, 2], [4, 4]], dtype=np.int32)
+    agree = np.ones((5, 2), np.int8)
+    order = np.array([0, 2, 4, 6], dtype=np.int64)
+    fixed = np.array([-1, 0, 0, 0, 0], np.int8)
+    root, sign = _kruskal_signs(order, index, agree, fixed)
+    assert len(set(root[:4])) == 1 and root[4] == 4
+    np.testing.assert_array_equal(sign[:4] * sign[0] * -1, [-1, -1, -1, -1])
+
+
+def test_orient_mst_continues_a_reference_orientation(sphere):
+    p, truth = sphere
+    inward = -truth
+    # a reference that says "inwards" at a few points turns their whole piece inwards
+    rows = np.arange(0, len(p), 97)
+    out = orient_normals_mst(p, truth, reference=(rows, inward[rows]))
+    assert outward_fraction(out, inward) >= 0.995
+    # without it the same sphere faces outwards
+    assert outward_fraction(orient_normals_mst(p, inward), truth) >= 0.995
+    # a reference that gives no side (at right angles, or zero) leaves the points free
+    out = orient_normals_mst(p, inward, reference=(rows, np.zeros((len(rows), 3))))
+    assert outward_fraction(out, truth) >= 0.995
 
 
 def test_orient_mst_repairs_random_signs_and_keeps_lengths(ring):

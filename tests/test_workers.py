@@ -176,12 +176,12 @@ def test_estimated_normals_replace_the_file_normals(tmp_path):
 
 
 def test_estimated_orientation_agrees_across_slices(tmp_path):
-    """Slices oriented on their own, then turned piece by piece, agree with each other and face out.
+    """Slices oriented in a chain from the middle agree with each other and face out.
 
     A capsule standing along z is cut across its height: the highest points of a slab of
     its side lie on the cut, with normals across the axis, so a slab cannot tell out from
-    in by itself (here two slabs oriented alone face in); the pieces are turned to agree
-    with their neighbours instead, and the whole by its top.
+    in by itself; each slab continues its predecessor's orientation instead, and the
+    whole is turned by its top.
     """
     points, normals = capsule_cloud(jitter=0.01)
     path = write_ply_file(tmp_path / "capsule.ply", vertex_array(points))
@@ -193,7 +193,16 @@ def test_estimated_orientation_agrees_across_slices(tmp_path):
     settings = Settings(diameter=0.12)
     files = bucket_points(source, plan, tmp_path)
     tasks = [streaming._SliceTask(i, plan, files[i], tmp_path, settings, "spool") for i in range(plan.n_slices)]
-    results = [streaming._normals_task(t) for t in tasks]
+    # every slice after its predecessor: the middle one, then outwards
+    results: list = [None] * plan.n_slices
+    for i in sorted(range(plan.n_slices), key=lambda i: abs(i - plan.n_slices // 2)):
+        results[i] = streaming._normals_task(tasks[i])
+    # before any piece is turned, neighbours agree on the points they share
+    for i in range(plan.n_slices - 1):
+        (ra, _, na), (rb, _, nb) = results[i]["bands"][i + 1], results[i + 1]["bands"][i]
+        _, ia, ib = np.intersect1d(ra, rb, return_indices=True)
+        agree = np.einsum("ij,ij->i", na[ia], nb[ib]) > 0
+        assert len(ia) > 100 and agree.mean() > 0.99, f"seam {i}: {agree.mean():.3f} agree"
     votes = {
         i: streaming._seam_votes(results[i]["bands"][i + 1], results[i + 1]["bands"][i])
         for i in range(plan.n_slices - 1)
