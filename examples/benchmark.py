@@ -36,6 +36,7 @@ import logging
 import os
 import platform
 import re
+import resource
 import shlex
 import shutil
 import signal
@@ -201,7 +202,7 @@ class Measured:
     returncode: int | None
     wall_s: float
     peak_rss_bytes: int  # largest sampled RSS sum over the process tree
-    maxrss_bytes: int  # ru_maxrss of the reaped child
+    maxrss_bytes: int | None  # ru_maxrss of the reaped child; None when it may be the parent's
     samples: int
     stdout_path: str
     stderr_path: str
@@ -245,6 +246,10 @@ def run_measured(
 
     out_path, err_path = log_stem.with_suffix(".out"), log_stem.with_suffix(".err")
     logger.info("$ %s", shlex.join(cmd))
+    # Linux carries the high-water mark of the memory a child starts from (this
+    # process's) into the child's ru_maxrss across fork and exec: below this process's
+    # own peak, the child's figure says nothing about the child
+    own_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * (1 if sys.platform == "darwin" else 1024)
     with open(out_path, "wb") as out, open(err_path, "wb") as err:
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, start_new_session=True, env=env)
@@ -278,7 +283,9 @@ def run_measured(
         status = "crashed"
     else:
         status = "failed"
-    maxrss = usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024)
+    maxrss: int | None = usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024)
+    if maxrss <= own_peak:
+        maxrss = None
     return Measured(status, code, wall, peak, maxrss, samples, str(out_path), str(err_path))
 
 
@@ -494,7 +501,7 @@ def run_one(tool: str, cloud: Cloud, args: argparse.Namespace) -> dict[str, Any]
         returncode=run.returncode,
         wall_s=round(run.wall_s, 3),
         peak_mb=round(run.peak_rss_bytes / _MIB, 1),
-        maxrss_mb=round(run.maxrss_bytes / _MIB, 1),
+        maxrss_mb=None if run.maxrss_bytes is None else round(run.maxrss_bytes / _MIB, 1),
         rss_samples=run.samples,
     )
     inner = _parse_hybrid_summary(run.stderr_path) if tool == "hybrid" else _parse_peer_result(run.stdout_path)
@@ -659,7 +666,9 @@ Columns:
   normal estimation when the file has no normals, and the hole filling.
 - **peak MB**: largest sum of RSS over the subprocess and its descendants, sampled
   every 20 ms with psutil. **maxrss MB**: the child's `ru_maxrss` (from `wait4`),
-  a cross-check that catches peaks between two samples. Both include the interpreter
+  a cross-check that catches peaks between two samples; `-` when it is not above the
+  harness's own peak, since Linux starts a child's `ru_maxrss` from the memory of the
+  process that started it. Both include the interpreter
   and the imported libraries, which dominate on small clouds (on a 20k-point cloud
   about 190 MB for `hybrid-mesh`, 250 MB for Open3D and 90 MB for PyMeshLab).
 - **triangles** ... **vertices used**: from `meshcheck.py --json` on the output:

@@ -105,8 +105,10 @@ BACK_WINDOW = 0.5
 #: smallest core width, in overlaps: a point then lies in at most two slices, and slices
 #: of one parity (meshed at the same time) never share a point
 MIN_CORE_OVERLAPS = 2.0
-#: points sampled (evenly through the file) to estimate the spacing
+#: rows sampled (pseudo-randomly by row index) for a first, rough spacing estimate
 SPACING_SAMPLE = 200_000
+#: sampled points around which the streamed spacing estimate measures at full density
+SPACING_CENTRES = 500
 #: faces remapped and appended to the output at a time
 _FACE_CHUNK = 262_144
 
@@ -132,39 +134,94 @@ class StreamStats(RunStats):
     workers: int = 1
 
 
-def estimate_spacing_streaming(source: PlyVertexSource, n_finite: int, chunk_points: int = DEFAULT_CHUNK_POINTS) -> float:
-    """Point spacing from an even subsample of the file, scaled back to the full density.
+def _row_hash(rows: np.ndarray) -> np.ndarray:
+    """A uniform pseudo-random number in [0, 1) per row index (splitmix64; deterministic)."""
+    with np.errstate(over="ignore"):
+        z = rows.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(0x632BE59BD9B4E019)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
-    On a surface the nearest-neighbour distance grows as the square root of the thinning,
-    so the median distance in a sample of ``m`` of ``n`` points is scaled by
-    ``sqrt(m / n)``.
+
+def estimate_spacing_streaming(
+    source: PlyVertexSource,
+    n_finite: int,
+    chunk_points: int = DEFAULT_CHUNK_POINTS,
+    sample: int = SPACING_SAMPLE,
+    centres: int = SPACING_CENTRES,
+) -> float:
+    """Median nearest-neighbour distance, as :func:`hybrid_mesher.core.estimate_spacing`
+    measures it, in two passes over the file and without holding it.
+
+    The first pass takes a pseudo-random subsample of rows (by a hash of the row index:
+    files are often in scan-line or lattice order, where every k-th row is a sample with
+    a spacing of its own) and scales its median distance by ``sqrt(m / n)``: a rough
+    value, off by up to about 2x since a random thinning of an even sampling is uneven.
+    The second pass collects every point within ``8`` rough spacings of a few hundred of
+    the sampled points and measures the nearest-neighbour distances of those within half
+    that radius exactly, at the full density.
 
     Parameters
     ----------
     source : PlyVertexSource
     n_finite : int
         Points with finite coordinates in the file.
+    chunk_points : int
+        Rows per read.
+    sample : int
+        Rows of the first pass's subsample (about).
+    centres : int
+        Sampled points around which the second pass measures.
 
     Returns
     -------
     float
     """
-    stride = max(1, n_finite // SPACING_SAMPLE)
-    parts = []
+    rate = min(1.0, sample / max(n_finite, 1))
+    centre_rate = min(rate, centres / max(n_finite, 1))
+    parts, centre_parts = [], []
     for start, chunk in source.iter_chunks(chunk_points):
         pts = xyz(chunk)
-        # rows start, start + 1, ... ; keep those whose global index is a multiple of stride
-        first = (-start) % stride
-        pts = pts[first::stride]
-        parts.append(pts[np.isfinite(pts).all(axis=1)])
-    sample = np.unique(np.concatenate(parts), axis=0)
-    if len(sample) < 2:
-        raise InputError(f"{source.name}: too few usable points: {len(sample)} (at least 3 are needed)")
-    d, _ = cKDTree(sample).query(sample, k=2, workers=-1)
+        h = _row_hash(np.arange(start, start + len(pts)))
+        finite = np.isfinite(pts).all(axis=1)
+        parts.append(pts[(h < rate) & finite])
+        centre_parts.append(pts[(h < centre_rate) & finite])
+    thinned = np.unique(np.concatenate(parts), axis=0)
+    if len(thinned) < 2:
+        raise InputError(f"{source.name}: too few usable points: {len(thinned)} (at least 3 are needed)")
+    d, _ = cKDTree(thinned).query(thinned, k=2, workers=-1)
     nn = d[:, 1][d[:, 1] > 0]
     if len(nn) == 0:
         raise InputError(f"{source.name}: all points are identical")
-    return float(np.median(nn) * np.sqrt(len(sample) / max(n_finite, 1)))
+    rough = float(np.median(nn) * np.sqrt(len(thinned) / max(n_finite, 1)))
+    if rate == 1.0:
+        return float(np.median(nn))
+    # second pass: full density around the centres
+    centre_pts = np.unique(np.concatenate(centre_parts), axis=0)
+    reach = 8.0 * rough
+    centre_tree = cKDTree(centre_pts)
+    centre_x = np.sort(centre_pts[:, 0])
+    near, queries = [], []
+    for _, chunk in source.iter_chunks(chunk_points):
+        pts = xyz(chunk)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        # a cheap first cut on x alone (the centres cover a small part of the axis)
+        j = np.searchsorted(centre_x, pts[:, 0])
+        gap = np.minimum(
+            np.abs(pts[:, 0] - centre_x[np.maximum(j - 1, 0)]), np.abs(pts[:, 0] - centre_x[np.minimum(j, len(centre_x) - 1)])
+        )
+        pts = pts[gap <= reach]
+        dist, _ = centre_tree.query(pts, k=1, distance_upper_bound=reach, workers=-1)
+        near.append(pts[dist <= reach])
+        queries.append(pts[dist <= 0.5 * reach])
+    local = np.concatenate(near)
+    query = np.concatenate(queries)
+    d, _ = cKDTree(local).query(query, k=2, workers=-1)
+    nn = d[:, 1][(d[:, 1] > 0) & np.isfinite(d[:, 1])]
+    if len(nn) == 0:
+        return rough
+    return float(np.median(nn))
 
 
 class SliceMesh(NamedTuple):

@@ -78,6 +78,24 @@ def test_spacing_estimate_from_a_sample_matches_full_cloud(tmp_path):
     assert sampled == pytest.approx(full, rel=0.15)
 
 
+def test_spacing_estimate_does_not_depend_on_the_row_order(tmp_path):
+    # a Fibonacci lattice written in lattice order: every k-th row is a sample with a
+    # spacing of its own (as scan lines are), so a strided subsample misjudges the density
+    n = 60000
+    t = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * t / n
+    rho = np.sqrt(1.0 - z * z)
+    phi = 2.0 * np.pi * t / ((1 + 5**0.5) / 2)
+    points = np.column_stack([rho * np.cos(phi), rho * np.sin(phi), z])
+    from hybrid_mesher.core import estimate_spacing
+
+    full = estimate_spacing(points)
+    for order in (np.arange(n), np.random.default_rng(0).permutation(n)):
+        path = write_ply_file(tmp_path / "lattice.ply", vertex_array(points[order]))
+        sampled = estimate_spacing_streaming(PlyVertexSource(path), n, chunk_points=7000, sample=3000, centres=100)
+        assert sampled == pytest.approx(full, rel=0.05)
+
+
 def test_output_grows_while_slices_are_written(torus_file, tmp_path):
     out = tmp_path / "out.ply"
     sizes = []
