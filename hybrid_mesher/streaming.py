@@ -939,6 +939,8 @@ def mesh_file_streaming(
         with timer.phase("read"):
             source = PlyVertexSource(input_path)
             bounds = scan_bounds(source, chunk_points)
+        if settings.normals == "input" and not source.has_normals:
+            raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
         stats.points = bounds.n_points
         stats.points_dropped = bounds.n_nonfinite
         if bounds.n_finite < 3:

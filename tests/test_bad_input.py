@@ -195,6 +195,12 @@ def cloud(tmp_path) -> Path:
 
 
 @PATHS
+def test_normals_input_without_normals_in_the_file(cloud, out_dir, streamed):
+    message = f"{cloud}: --normals input was given but the input has no normals (nx, ny, nz)"
+    assert_refused(run(cloud, out_dir / "mesh.ply", streamed, "--normals", "input"), 1, message, out_dir)
+
+
+@PATHS
 def test_output_path_equal_to_input(tmp_path, cloud, streamed):
     before = cloud.read_bytes()
     result = run(cloud, cloud, streamed)
