@@ -7,10 +7,15 @@ it is reaped (see ``benchmark.run_measured``). Each output is then checked with
 without normals unless the name ends in ``-normals``; ``-ascii`` writes ASCII PLY),
 cached in ``--cache``.
 
+With ``--invariance`` it also meshes real scans with ``--slices 1``, ``4`` and ``16``
+(the same default options otherwise) and compares the outputs with the one-slice mesh:
+boundary edges against ``1.02 x`` those of one slice ``+ 10``, face counts within 0.5 %.
+
 Examples::
 
-    python examples/streaming_runs.py --runs 10m,20m,2m-ascii --markdown docs/streaming.md
+    python examples/streaming_runs.py --runs 10m,20m,2m-ascii --invariance --markdown docs/streaming.md
     python examples/streaming_runs.py --runs 1m --memory-limit 512MB
+    python examples/streaming_runs.py --runs "" --invariance
 """
 
 from __future__ import annotations
@@ -99,6 +104,77 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
     return row
 
 
+#: real scans meshed at several slice counts (``--invariance``), under ``--data``
+INVARIANCE_SCANS = {
+    "bunny": "bunny/bun_zipper.ply",
+    "lone-star": "lidar_lone_star/lone-star_local_f32.ply",
+}
+SLICE_COUNTS = (1, 4, 16)
+
+
+def run_invariance(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Each scan with every slice count; counts from meshcheck, duplicates from the library."""
+    rows = []
+    for name, rel in INVARIANCE_SCANS.items():
+        path = args.data / rel
+        if not path.is_file():
+            logger.warning("%s: %s not found; skipped", name, path)
+            continue
+        for k in SLICE_COUNTS:
+            out = args.cache / f"{name}_slices{k}.ply"
+            stats_path = args.cache / f"{name}_slices{k}_stats.json"
+            cmd = benchmark._hybrid_command() + [str(path), "-o", str(out), "--slices", str(k)]
+            cmd += ["--stats-json", str(stats_path)] + shlex.split(args.hybrid_args)
+            measured = benchmark.run_measured(cmd, args.cache / f"{name}_slices{k}_run", timeout=args.timeout)
+            row: dict[str, Any] = {"scan": name, "slices": k, "status": measured.status,
+                                   "wall_s": round(measured.wall_s, 1)}
+            if measured.status == "ok":
+                stats = json.loads(stats_path.read_text())
+                row["planned"] = stats.get("slices")
+                check = benchmark.meshcheck(out, args.cache / f"{name}_slices{k}_check", args)
+                row.update({f: check.get(f) for f in FIELDS[:-1]})
+                row["faces_duplicate"] = own_report_in_subprocess(out).faces_duplicate
+                if not args.keep:
+                    out.unlink(missing_ok=True)
+                    stats_path.unlink(missing_ok=True)
+            else:
+                row["error"] = measured.stderr_tail(3)
+            logger.info("%s", json.dumps(row))
+            rows.append(row)
+    return rows
+
+
+def invariance_markdown(rows: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "",
+        "## Slice invariance",
+        "",
+        "The same scan meshed in 1, 4 and 16 slices (`--slices K`, otherwise default options; "
+        "normals estimated). Bars: boundary edges at most 1.02 × those of one slice + 10, "
+        "faces within 0.5 % of one slice's, and no non-manifold edges, orientation "
+        "conflicts or duplicate faces. A slice count can be planned lower than asked when "
+        "the cores would be narrower than two overlap bands.",
+        "",
+        "| scan | --slices | planned | wall s | faces | faces vs 1 slice | boundary edges | "
+        "bar | non-manifold | orientation conflicts | duplicate faces | status |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    one = {r["scan"]: r for r in rows if r["slices"] == 1 and r["status"] == "ok"}
+    for r in rows:
+        base = one.get(r["scan"])
+        faces_vs = bar = ""
+        if base and r["status"] == "ok":
+            faces_vs = f"{100.0 * (r['faces'] / base['faces'] - 1.0):+.2f} %"
+            limit = 1.02 * base["edges_boundary"] + 10
+            bar = f"≤ {limit:,.0f} {'ok' if r['edges_boundary'] <= limit else 'missed'}"
+        lines.append(
+            f"| {r['scan']} | {r['slices']} | {_fmt(r.get('planned'))} | {r['wall_s']} | {_fmt(r.get('faces'))} | "
+            f"{faces_vs} | {_fmt(r.get('edges_boundary'))} | {bar} | {_fmt(r.get('edges_nonmanifold'))} | "
+            f"{_fmt(r.get('edges_orientation_conflict'))} | {_fmt(r.get('faces_duplicate'))} | {r['status']} |"
+        )
+    return lines
+
+
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
               "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
 
@@ -148,7 +224,9 @@ def own_report_in_subprocess(path: Path):
     return SimpleNamespace(**json.loads(out.strip().splitlines()[-1]))
 
 
-def markdown(rows: list[dict[str, Any]], args: argparse.Namespace, command: str) -> str:
+def markdown(
+    rows: list[dict[str, Any]], args: argparse.Namespace, command: str, invariance: list[dict[str, Any]] | None = None
+) -> str:
     lines = [
         "# Bounded-memory streaming runs",
         "",
@@ -186,9 +264,11 @@ def markdown(rows: list[dict[str, Any]], args: argparse.Namespace, command: str)
         a, b = ratio["10m"], ratio["20m"]
         lines += [
             "",
-            f"20 M against 10 M points: time × {b['wall_s'] / a['wall_s']:.2f}, "
-            f"peak memory × {b['peak_rss_mib'] / a['peak_rss_mib']:.2f}.",
+            f"20 M against 10 M points: time × {b['wall_s'] / a['wall_s']:.2f} "
+            f"(CPU × {b['cpu_s'] / a['cpu_s']:.2f}), peak memory × {b['peak_rss_mib'] / a['peak_rss_mib']:.2f}.",
         ]
+    if invariance:
+        lines += invariance_markdown(invariance)
     return "\n".join(lines) + "\n"
 
 
@@ -213,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hybrid-args", default="", help="extra hybrid-mesh options")
     parser.add_argument("--keep", action="store_true", help="keep the output meshes")
     parser.add_argument("--markdown", type=Path, help="write the table to this file")
+    parser.add_argument("--invariance", action="store_true", help="also mesh real scans in 1, 4 and 16 slices")
+    parser.add_argument("--data", type=Path, default=benchmark.SHARED_DATA, help="folder of the real scans")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args.cache.mkdir(parents=True, exist_ok=True)
@@ -223,12 +305,13 @@ def main(argv: list[str] | None = None) -> int:
         t = time.perf_counter()
         rows.append(run(name, args))
         logger.info("%s done in %.0f s", name, time.perf_counter() - t)
+    invariance = run_invariance(args) if args.invariance else []
     command = "python examples/streaming_runs.py " + shlex.join(argv if argv is not None else sys.argv[1:])
-    text = markdown(rows, args, command.strip())
+    text = markdown(rows, args, command.strip(), invariance)
     print(text)
     if args.markdown:
         args.markdown.write_text(text)
-    return 0 if all(r["status"] == "ok" for r in rows) else 1
+    return 0 if all(r["status"] == "ok" for r in rows + invariance) else 1
 
 
 if __name__ == "__main__":

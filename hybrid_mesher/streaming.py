@@ -105,10 +105,8 @@ BACK_WINDOW = 0.5
 #: smallest core width, in overlaps: a point then lies in at most two slices, and slices
 #: of one parity (meshed at the same time) never share a point
 MIN_CORE_OVERLAPS = 2.0
-#: rows sampled (pseudo-randomly by row index) for a first, rough spacing estimate
-SPACING_SAMPLE = 200_000
-#: sampled points around which the streamed spacing estimate measures at full density
-SPACING_CENTRES = 500
+#: points whose nearest-neighbour distance gives the spacing (as in the in-core path)
+SPACING_SAMPLE = 20_000
 #: faces remapped and appended to the output at a time
 _FACE_CHUNK = 262_144
 
@@ -134,33 +132,23 @@ class StreamStats(RunStats):
     workers: int = 1
 
 
-def _row_hash(rows: np.ndarray) -> np.ndarray:
-    """A uniform pseudo-random number in [0, 1) per row index (splitmix64; deterministic)."""
-    with np.errstate(over="ignore"):
-        z = rows.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(0x632BE59BD9B4E019)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        z = z ^ (z >> np.uint64(31))
-    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
-
-
 def estimate_spacing_streaming(
     source: PlyVertexSource,
     n_finite: int,
     chunk_points: int = DEFAULT_CHUNK_POINTS,
     sample: int = SPACING_SAMPLE,
-    centres: int = SPACING_CENTRES,
 ) -> float:
-    """Median nearest-neighbour distance, as :func:`hybrid_mesher.core.estimate_spacing`
-    measures it, in two passes over the file and without holding it.
+    """Median nearest-neighbour distance of sampled points, as
+    :func:`hybrid_mesher.core.estimate_spacing` measures it, without holding the cloud.
 
-    The first pass takes a pseudo-random subsample of rows (by a hash of the row index:
-    files are often in scan-line or lattice order, where every k-th row is a sample with
-    a spacing of its own) and scales its median distance by ``sqrt(m / n)``: a rough
-    value, off by up to about 2x since a random thinning of an even sampling is uneven.
-    The second pass collects every point within ``8`` rough spacings of a few hundred of
-    the sampled points and measures the nearest-neighbour distances of those within half
-    that radius exactly, at the full density.
+    The same points are sampled (the same pseudo-random choice among the finite rows in
+    file order), so for a file without duplicate points both give the same value. A
+    first pass reads the sampled points; the median distance among them, scaled by
+    ``sqrt(m / n)``, is a rough spacing (at least about half the true one). A second
+    pass collects every point within 4 rough spacings of a sampled point, and the
+    nearest neighbours of the sampled points are found among those at full density.
+    Sampling by position in the file rather than every k-th row matters: files are often
+    in scan-line or lattice order, where every k-th row has a spacing of its own.
 
     Parameters
     ----------
@@ -170,58 +158,52 @@ def estimate_spacing_streaming(
     chunk_points : int
         Rows per read.
     sample : int
-        Rows of the first pass's subsample (about).
-    centres : int
-        Sampled points around which the second pass measures.
+        Points whose nearest neighbour is measured.
 
     Returns
     -------
     float
     """
-    rate = min(1.0, sample / max(n_finite, 1))
-    centre_rate = min(rate, centres / max(n_finite, 1))
-    parts, centre_parts = [], []
-    for start, chunk in source.iter_chunks(chunk_points):
-        pts = xyz(chunk)
-        h = _row_hash(np.arange(start, start + len(pts)))
-        finite = np.isfinite(pts).all(axis=1)
-        parts.append(pts[(h < rate) & finite])
-        centre_parts.append(pts[(h < centre_rate) & finite])
-    thinned = np.unique(np.concatenate(parts), axis=0)
-    if len(thinned) < 2:
-        raise InputError(f"{source.name}: too few usable points: {len(thinned)} (at least 3 are needed)")
-    d, _ = cKDTree(thinned).query(thinned, k=2, workers=-1)
-    nn = d[:, 1][d[:, 1] > 0]
-    if len(nn) == 0:
+    if n_finite > sample:
+        chosen = np.sort(np.random.default_rng(0).choice(n_finite, sample, replace=False))
+    else:
+        chosen = np.arange(n_finite)
+
+    def finite_chunks():
+        rank = 0  # rows counted among the finite ones, as the in-core path numbers them
+        for _, chunk in source.iter_chunks(chunk_points):
+            pts = xyz(chunk)
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            yield rank, pts
+            rank += len(pts)
+
+    parts = []
+    for rank, pts in finite_chunks():
+        lo, hi = np.searchsorted(chosen, [rank, rank + len(pts)])
+        parts.append(pts[chosen[lo:hi] - rank])
+    centres = np.concatenate(parts)
+    if len(centres) < 2:
+        raise InputError(f"{source.name}: too few usable points: {len(centres)} (at least 3 are needed)")
+    distinct = np.unique(centres, axis=0)
+    if len(distinct) < 2:
         raise InputError(f"{source.name}: all points are identical")
-    rough = float(np.median(nn) * np.sqrt(len(thinned) / max(n_finite, 1)))
-    if rate == 1.0:
-        return float(np.median(nn))
-    # second pass: full density around the centres
-    centre_pts = np.unique(np.concatenate(centre_parts), axis=0)
-    reach = 8.0 * rough
-    centre_tree = cKDTree(centre_pts)
-    centre_x = np.sort(centre_pts[:, 0])
-    near, queries = [], []
-    for _, chunk in source.iter_chunks(chunk_points):
-        pts = xyz(chunk)
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        # a cheap first cut on x alone (the centres cover a small part of the axis)
-        j = np.searchsorted(centre_x, pts[:, 0])
-        gap = np.minimum(
-            np.abs(pts[:, 0] - centre_x[np.maximum(j - 1, 0)]), np.abs(pts[:, 0] - centre_x[np.minimum(j, len(centre_x) - 1)])
-        )
-        pts = pts[gap <= reach]
+    d, _ = cKDTree(distinct).query(distinct, k=2, workers=-1)
+    rough = float(np.median(d[:, 1]) * np.sqrt(len(distinct) / max(n_finite, 1)))
+    reach = 4.0 * rough
+    centre_tree = cKDTree(centres)
+    near = []
+    for _, pts in finite_chunks():
         dist, _ = centre_tree.query(pts, k=1, distance_upper_bound=reach, workers=-1)
         near.append(pts[dist <= reach])
-        queries.append(pts[dist <= 0.5 * reach])
     local = np.concatenate(near)
-    query = np.concatenate(queries)
-    d, _ = cKDTree(local).query(query, k=2, workers=-1)
-    nn = d[:, 1][(d[:, 1] > 0) & np.isfinite(d[:, 1])]
-    if len(nn) == 0:
+    # the nearest point at a non-zero distance (exact duplicates are meshed once)
+    kk = min(8, len(local))
+    d, _ = cKDTree(local).query(centres, k=kk, distance_upper_bound=reach, workers=-1)
+    d = np.where(d > 0, d, np.inf).min(axis=1)
+    if not np.isfinite(d).any():
         return rough
-    return float(np.median(nn))
+    # a neighbour beyond the reach counts as far (it is above the median anyway)
+    return float(np.median(d))
 
 
 class SliceMesh(NamedTuple):

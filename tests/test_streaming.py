@@ -92,8 +92,10 @@ def test_spacing_estimate_does_not_depend_on_the_row_order(tmp_path):
     full = estimate_spacing(points)
     for order in (np.arange(n), np.random.default_rng(0).permutation(n)):
         path = write_ply_file(tmp_path / "lattice.ply", vertex_array(points[order]))
-        sampled = estimate_spacing_streaming(PlyVertexSource(path), n, chunk_points=7000, sample=3000, centres=100)
-        assert sampled == pytest.approx(full, rel=0.05)
+        streamed = estimate_spacing_streaming(PlyVertexSource(path), n, chunk_points=7000, sample=3000)
+        assert streamed == pytest.approx(full, rel=0.02)
+        # the same points are sampled as in core: the same value, whatever the chunks
+        assert streamed == estimate_spacing(points[order].astype(np.float32).astype(np.float64), sample=3000)
 
 
 def test_output_grows_while_slices_are_written(torus_file, tmp_path):
