@@ -488,6 +488,9 @@ def run_one(tool: str, cloud: Cloud, args: argparse.Namespace) -> dict[str, Any]
     if module and importlib.util.find_spec(module) is None:
         row.update(status="skipped", note=f"{module} not installed")
         return row
+    if tool != "hybrid" and cloud.points > args.peer_max_points:
+        row.update(status="skipped", note=f"over --peer-max-points {args.peer_max_points:,}")
+        return row
     out_dir, log_dir = args.cache / "out", args.cache / "logs"
     out_dir.mkdir(parents=True, exist_ok=True)
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -649,6 +652,10 @@ Each tool runs in its own subprocess, one run at a time, on the same PLY file.
   `2r` and `4r` (default clustering 20 % and crease angle 90 degrees; each pass
   keeps the faces of the previous one); then `save_current_mesh` (binary).
 
+The peers are skipped on clouds of more than `--peer-max-points` (2 million by
+default): Open3D needs about 2.5 GB and two minutes per million points without
+normals here, MeshLab minutes per million.
+
 `r` is 1.5 times the cloud's median nearest-neighbour distance, rounded to two
 significant digits (1.5 mm on the bunny). `k` is the number of neighbours for normal
 estimation (16, as `hybrid-mesh` uses).
@@ -799,6 +806,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--tools", default=",".join(TOOLS), type=lambda s: _split_list(s, TOOLS, "tool"), help="tools to run"
     )
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per run before the process tree is killed")
+    p.add_argument(
+        "--peer-max-points", type=int, default=2_000_000,
+        help="skip the peers on larger clouds (Open3D needs over 2 GB and minutes per million points) [%(default)s]",
+    )
     p.add_argument("--check-timeout", type=float, default=1800.0, help="seconds per meshcheck run")
     p.add_argument("--hybrid-args", default="", help="extra hybrid-mesh options, as one shell-quoted string")
     p.add_argument("--radius-factor", type=float, default=1.5, help="peers' smallest ball radius / median spacing")
