@@ -182,11 +182,10 @@ def estimate_spacing_streaming(
         lo, hi = np.searchsorted(chosen, [rank, rank + len(pts)])
         parts.append(pts[chosen[lo:hi] - rank])
     centres = np.concatenate(parts)
-    if len(centres) < 2:
-        raise InputError(f"{source.name}: too few usable points: {len(centres)} (at least 3 are needed)")
     distinct = np.unique(centres, axis=0)
     if len(distinct) < 2:
-        raise InputError(f"{source.name}: all points are identical")
+        # as in core, where duplicates are dropped first
+        raise InputError(f"{source.name}: too few usable points: {len(distinct)} (at least 3 are needed)")
     d, _ = cKDTree(distinct).query(distinct, k=2, workers=-1)
     rough = float(np.median(d[:, 1]) * np.sqrt(len(distinct) / max(n_finite, 1)))
     reach = 4.0 * rough
