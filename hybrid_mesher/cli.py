@@ -222,8 +222,8 @@ def _one_line(message: str) -> str:
     type=click.IntRange(min=1),
     default=os.cpu_count() or 1,
     show_default="number of cores",
-    help="Processes meshing slices at the same time in a streamed run (the memory limit covers them all); "
-    "with --slices fixed the output does not depend on it.",
+    help="Processes meshing slices at the same time in a streamed run (the memory limit covers them all), "
+    "threads meshing regions of a large cloud in core; with --slices fixed the output does not depend on it.",
 )
 @click.option(
     "--stats-json",
@@ -299,7 +299,9 @@ def main(
                         progress=progress, workers=workers,
                     )
                 else:
-                    stats = mesh_file(input_path, output_path, settings, ascii=ascii_out, progress=progress)
+                    stats = mesh_file(
+                        input_path, output_path, settings, ascii=ascii_out, progress=progress, workers=workers
+                    )
             finally:
                 if line is not None:
                     line.clear()

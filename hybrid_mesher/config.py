@@ -54,6 +54,11 @@ class Settings:
     rotate_ball : bool
         When the ball reaches nothing on the normal side of an edge, pivot it on the
         other side ("ball rotated in 3D").
+    region_points : int
+        Points per region of the first pivoting pass: clouds of at least twice as many are
+        cut into ``n // region_points`` slabs (at most 16) pivoted in parallel threads before
+        one pass over all points closes the seams; 0 pivots the whole cloud at once. The
+        regions depend on the cloud only, so the output does not depend on the threads.
     """
 
     diameter: float | None = None
@@ -64,6 +69,7 @@ class Settings:
     normal_neighbors: int = 16
     max_hole: int = 24
     rotate_ball: bool = True
+    region_points: int = 250_000
 
     DEFAULT_MAX_DIAMETER_FACTOR = 2.25
 
@@ -86,6 +92,8 @@ class Settings:
                 raise ConfigError(f"--viewpoint must be three finite numbers X,Y,Z, got {self.viewpoint!r}")
         if self.normal_neighbors < 3:
             raise ConfigError(f"normal_neighbors must be at least 3, got {self.normal_neighbors}")
+        if self.region_points < 0:
+            raise ConfigError(f"region_points must be 0 or more, got {self.region_points}")
         if self.max_hole < 0:
             raise ConfigError(f"--max-hole must be 0 or more, got {self.max_hole}")
 

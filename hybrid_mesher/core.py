@@ -75,7 +75,7 @@ def _first_occurrences(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     if len(idx) < 2:
         return idx
     x = points[idx, 0]
-    order = np.argsort(x, kind="stable")
+    order = np.argsort(x)  # need not be stable: the rows of each run are sorted below
     xs = x[order]
     same_x = xs[1:] == xs[:-1]
     if not same_x.any():
@@ -157,6 +157,7 @@ def reconstruct(
     settings: Settings | None = None,
     progress: ProgressCallback | None = None,
     initial_faces: np.ndarray | None = None,
+    workers: int = 1,
 ) -> ReconstructionResult:
     """Mesh a point cloud: ball pivoting with growing balls, then Delaunay hole filling.
 
@@ -177,6 +178,9 @@ def reconstruct(
         Called after each stage.
     initial_faces : (f, 3) int, optional
         Triangles already decided (used to continue a mesh across a slice seam).
+    workers : int
+        Threads pivoting the regions of a large cloud at the same time; the output does
+        not depend on it.
 
     Returns
     -------
@@ -203,10 +207,12 @@ def reconstruct(
     keep_idx = _first_occurrences(pts, np.flatnonzero(finite))
     if len(keep_idx) < 3:
         raise InputError(f"too few usable points: {len(keep_idx)} (at least 3 are needed)")
-    local = pts[keep_idx]
+    every = len(keep_idx) == n_total  # then the arrays are used as given, without copies
+    local = pts if every else np.take(pts, keep_idx, axis=0)
     # centring keeps full precision for projected coordinates with large offsets
     centre = np.round(local.mean(axis=0), 0) if np.abs(local).max() > 1e3 else np.zeros(3)
-    local = local - centre
+    if centre.any():
+        local = local - centre
     extent = local.max(axis=0) - local.min(axis=0)
     if extent.max() == 0.0:
         raise InputError("all points are identical")
@@ -215,8 +221,11 @@ def reconstruct(
         raise InputError("all points are collinear")
 
     t0 = time.perf_counter()
-    given = None if normals is None else np.asarray(normals, dtype=np.float64)[keep_idx]
+    given = None if normals is None else np.asarray(normals, dtype=np.float64)
+    if given is not None and not every:
+        given = given[keep_idx]
     local_normals, stats.normals_source = _prepare_normals(local, given, settings)
+    del given
     stats.normals_time_s = time.perf_counter() - t0
     if progress:
         progress("normals", 1, 1)
@@ -240,18 +249,28 @@ def reconstruct(
     t0 = time.perf_counter()
     on_pass = (lambda done, total: progress("pivot", done, total)) if progress else None
     pivoted = ball_pivot(
-        local, local_normals, diameters, initial_faces=init_local, rotate_ball=settings.rotate_ball, on_pass=on_pass
+        local,
+        local_normals,
+        diameters,
+        initial_faces=init_local,
+        rotate_ball=settings.rotate_ball,
+        on_pass=on_pass,
+        region_points=settings.region_points,
+        workers=workers,
     )
     stats.pivot_time_s = time.perf_counter() - t0
     stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds) for p in pivoted.passes]
-    faces_local = pivoted.faces.astype(np.int64)
+    faces_local = pivoted.faces
+    pivoted_boundary = pivoted.boundary_edges
+    del pivoted
 
     t0 = time.perf_counter()
-    if settings.max_hole > 0:
+    # a closed surface has no hole to fill: skip the boundary search over all edges
+    if settings.max_hole > 0 and pivoted_boundary != 0:
         used = np.zeros(len(local), bool)
         used[faces_local.ravel()] = True
         filled = fill_holes(local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=~used)
-        faces_local = np.asarray(filled.faces, np.int64)
+        faces_local = np.asarray(filled.faces)
         stats.holes_found = filled.holes_found
         stats.holes_filled = filled.holes_filled
         stats.points_added_by_filling = filled.points_added
@@ -259,9 +278,15 @@ def reconstruct(
     if progress:
         progress("holes", 1, 1)
 
-    faces = keep_idx[faces_local].astype(np.int32)
-    out_normals = np.full((n_total, 3), np.nan)
-    out_normals[keep_idx] = local_normals
+    if every:
+        faces = faces_local.astype(np.int32, copy=False)  # every point kept: indices unchanged
+    else:
+        faces = keep_idx.astype(np.int32)[faces_local]
+    if every:
+        out_normals = local_normals  # a new array (normalised or estimated), not the caller's
+    else:
+        out_normals = np.full((n_total, 3), np.nan)
+        out_normals[keep_idx] = local_normals
     stats.triangles = len(faces)
     stats.points_used = int(np.count_nonzero(np.bincount(faces.ravel(), minlength=n_total))) if len(faces) else 0
     logger.info("%d triangles, %d of %d points used", stats.triangles, stats.points_used, n_total)

@@ -125,6 +125,7 @@ def mesh_file(
     *,
     ascii: bool = False,
     progress: ProgressCallback | None = None,
+    workers: int = 1,
 ) -> MeshFileStats:
     """Mesh a PLY point cloud into a PLY triangle mesh, in core.
 
@@ -145,6 +146,8 @@ def mesh_file(
         Write ASCII PLY instead of binary little-endian.
     progress : callable(stage, done, total), optional
         Passed on to the reconstruction.
+    workers : int
+        Threads of the reconstruction (the output does not depend on it).
 
     Returns
     -------
@@ -193,7 +196,7 @@ def mesh_file(
 
         with timer.phase("reconstruct"):
             try:
-                result = reconstruct(points, normals, settings=settings, progress=progress)
+                result = reconstruct(points, normals, settings=settings, progress=progress, workers=workers)
             except (InputError, ReconstructionError) as e:
                 # The library speaks of arrays; name the file the arrays came from.
                 msg = str(e)

@@ -240,27 +240,80 @@ def _walk_cycles(start_order, b_from, b_to, b_he, he_next, he_twin, he_bid, out_
     return seq, starts[: n_cycles + 1].copy(), closed[:n_cycles].copy()
 
 
+@numba.njit(cache=True, nogil=True)
+def _edge_counts(faces, n):
+    """Undirected edges of the half-edges ``h = k * m + j`` (edge k of face j): a counting
+    sort on the lower vertex, then a tiny insertion sort by the higher one inside each
+    vertex's bucket (a handful of entries), in place of a general sort of all edge keys.
+
+    Parameters
+    ----------
+    faces : (m, 3) int64
+    n : int
+        Number of vertices.
+
+    Returns
+    -------
+    ukeys : (e,) int64
+        Sorted distinct keys ``lo * n + hi``.
+    count : (3 m,) int32
+        How many half-edges share each half-edge's edge.
+    """
+    mf = faces.shape[0]
+    m = 3 * mf
+    lo = np.empty(m, np.int64)
+    hi = np.empty(m, np.int64)
+    for k in range(3):
+        for j in range(mf):
+            a = faces[j, k]
+            b = faces[j, (k + 1) % 3]
+            lo[k * mf + j] = min(a, b)
+            hi[k * mf + j] = max(a, b)
+    start = np.zeros(n + 1, np.int64)
+    for h in range(m):
+        start[lo[h] + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    slot = np.empty(m, np.int64)
+    for h in range(m):
+        slot[fill[lo[h]]] = h
+        fill[lo[h]] += 1
+    ukeys = np.empty(m, np.int64)
+    count = np.empty(m, np.int32)
+    nu = 0
+    for v in range(n):
+        a = start[v]
+        b = start[v + 1]
+        for i in range(a + 1, b):
+            x = slot[i]
+            j = i
+            while j > a and hi[slot[j - 1]] > hi[x]:
+                slot[j] = slot[j - 1]
+                j -= 1
+            slot[j] = x
+        i = a
+        while i < b:
+            w = hi[slot[i]]
+            j = i
+            while j < b and hi[slot[j]] == w:
+                j += 1
+            ukeys[nu] = v * n + w
+            nu += 1
+            for t in range(i, j):
+                count[slot[t]] = j - i
+            i = j
+    return ukeys[:nu].copy(), count
+
+
 def _boundary(points: np.ndarray, faces: np.ndarray) -> _Boundary:
     """Half-edge structure of the boundary and its cycles (vectorized apart from the walk)."""
     n = len(points)
     m = len(faces)
     nk = np.int64(max(n, 1))
-    f = faces.astype(np.int64, copy=False)
-    u, v = f.T.reshape(-1), np.roll(f, -1, axis=1).T.reshape(-1)  # half-edge k * m + j
-    ekey = np.minimum(u, v) * nk + np.maximum(u, v)
-    # a sort and a search instead of np.unique(return_inverse): boundary edges are few
-    sk = np.sort(ekey)
-    new_run = np.empty(len(sk), bool)
-    new_run[:1] = True
-    new_run[1:] = sk[1:] != sk[:-1]
-    first = np.flatnonzero(new_run)
-    ukeys = sk[first]
-    single = ukeys[np.diff(np.append(first, len(sk))) == 1]
-    if len(single):
-        pos = np.minimum(np.searchsorted(single, ekey), len(single) - 1)
-        is_boundary = (single[pos] == ekey).reshape(3, m)
-    else:
-        is_boundary = np.zeros((3, m), bool)
+    ukeys, count = _edge_counts(faces.astype(np.int64, copy=False), nk)  # half-edge k * m + j
+    is_boundary = (count == 1).reshape(3, m)
+    del count
     if not is_boundary.any():
         empty = np.zeros(0, np.int64)
         no_cycles = np.zeros(1, np.int64), np.zeros(0, bool)
@@ -578,7 +631,7 @@ class _Filler:
         self.min_quality = TOLERANCES.min_triangle_quality
         if unreached is not None:
             free = unreached.copy()
-            free[np.unique(faces)] = False  # a point some face uses is reached whatever the mask says
+            free[faces.ravel()] = False  # a point some face uses is reached whatever the mask says
             self.free_idx = np.flatnonzero(free)
         else:
             self.free_idx = np.zeros(0, np.int64)

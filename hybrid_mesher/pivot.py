@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
 import numba
 import numpy as np
 
-from .config import TOLERANCES
+from .config import TOLERANCES, Settings
 
 __all__ = ["PivotPass", "PivotResult", "ball_pivot"]
 
@@ -51,10 +52,13 @@ class PivotResult:
     faces : (m, 3) int32
         Triangles (initial faces first), counter-clockwise seen from the normal side.
     passes : list of PivotPass
+    boundary_edges : int
+        Edges used by one triangle only (-1: not counted).
     """
 
     faces: np.ndarray
     passes: list[PivotPass]
+    boundary_edges: int = -1
 
 
 # --------------------------------------------------------------------------- grid
@@ -79,7 +83,7 @@ def _hash_slot(key, mask):
     return np.int64(((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)) & np.uint64(mask))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fill_hash(table, cell_keys):
     mask = table.shape[0] - 1
     for c in range(cell_keys.shape[0]):
@@ -99,9 +103,16 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
     ijk = np.floor((points - origin) / cell).astype(np.int64)
     dims = ijk.max(axis=0) + 2
     keys = ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
+    del ijk
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
-    uniq, starts = np.unique(sorted_keys, return_index=True)
+    del keys
+    # the keys are sorted: a run starts where the key changes (no second sort as in np.unique)
+    new_run = np.empty(len(sorted_keys), bool)
+    new_run[:1] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new_run[1:])
+    starts = np.flatnonzero(new_run)
+    uniq = sorted_keys[starts]
     starts = np.append(starts, len(points)).astype(np.int64)
     size = 1 << max(4, int(np.ceil(np.log2(2 * len(uniq) + 1))))  # load factor at most 1/2
     table = np.full((size, 2), -1, np.int64)
@@ -622,7 +633,7 @@ def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, order, 
     return -1, -1, -1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _run_pass(
     P,
     N,
@@ -651,6 +662,7 @@ def _run_pass(
 ):
     """One pass at one ball radius: pivot every front edge, then seed new components.
 
+    Runs without the GIL, so regions can be pivoted by parallel threads.
     Returns (triangles added, seeds, status) with status 1 when the preallocated capacity
     ran out (the caller grows the arrays and starts over)."""
     n = P.shape[0]
@@ -703,17 +715,226 @@ def _run_pass(
     return counters[0] - start_faces, n_seeds, 0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _load_faces(init, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq):
+    """Enter the given faces into the edge structure; returns 1 when the capacity ran out."""
     for f in range(init.shape[0]):
+        if counters[0] + 1 > faces.shape[0] or counters[1] + 3 > ev.shape[0]:
+            return 1
         _add_face(init[f, 0], init[f, 1], init[f, 2], faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
     # initial faces are given; their edges get pivoted at the start of each pass instead
     counters[2] = 0
     counters[3] = 0
     inq[:] = False
+    return 0
 
 
 # --------------------------------------------------------------------------- driver
+
+#: points per region of the parallel first pass (the region count depends on the cloud only,
+#: never on the number of threads, so that the output does not either)
+REGION_POINTS: int = Settings.region_points
+#: most regions of the parallel first pass
+MAX_REGIONS = 16
+
+
+def _new_state(n: int, face_cap: int, edge_cap: int) -> tuple[np.ndarray, ...]:
+    """Empty kernel state for ``n`` vertices: (faces, ev, eopp, eopp2, enf, enext, vhead,
+    counters, queue, inq), shapes as in the module docstring."""
+    return (
+        np.empty((face_cap, 3), np.int32),
+        np.empty((edge_cap, 2), np.int32),
+        np.empty(edge_cap, np.int32),
+        np.full(edge_cap, -1, np.int32),
+        np.zeros(edge_cap, np.int8),
+        np.empty((edge_cap, 2), np.int32),
+        np.full(n, -1, np.int32),
+        np.zeros(4, np.int64),
+        np.empty(edge_cap, np.int32),
+        np.zeros(edge_cap, np.bool_),
+    )
+
+
+def _pass(points, normals, radius: float, grid: _Grid, state, rotate_ball: bool, max_neighbors: int):
+    """One :func:`_run_pass` call on a kernel state; returns (triangles added, seeds, status)."""
+    return _run_pass(
+        points,
+        normals,
+        radius,
+        grid.origin,
+        grid.cell,
+        grid.dims,
+        grid.keys,
+        grid.starts,
+        grid.order,
+        *state,
+        rotate_ball,
+        -0.5,
+        TOLERANCES.angle_epsilon,
+        TOLERANCES.empty_ball_margin,
+        max_neighbors,
+    )
+
+
+def _cell_sorted(
+    points: np.ndarray, normals: np.ndarray, cell: float
+) -> tuple[np.ndarray, _Grid, np.ndarray, np.ndarray]:
+    """The points sorted by cell of a grid of ``cell``: the neighbours every pivot visits then
+    lie close together in memory (several times fewer cache misses on large clouds).
+
+    Returns
+    -------
+    perm : (n,) int64
+        Input index of each sorted point.
+    grid : _Grid
+        The grid over the sorted points (its order is the identity).
+    points, normals : (n, 3) float64
+        Sorted copies.
+    """
+    grid = _build_grid(points, cell)
+    perm = grid.order
+    grid = _Grid(grid.origin, grid.cell, grid.dims, grid.keys, grid.starts, np.arange(len(points), dtype=np.int64))
+    # np.take: several times faster than fancy indexing for rows
+    return perm, grid, np.take(points, perm, axis=0), np.take(normals, perm, axis=0)
+
+
+def _split_regions(points: np.ndarray, n_regions: int, band: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Slabs of about equal point counts along the longest axis.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    n_regions : int
+    band : float
+        Points closer than this to a cut between slabs are marked.
+
+    Returns
+    -------
+    list of (sub, near)
+        ``sub (m,) int32``: the slab's points, in input order; ``near (m,) bool``: those
+        within ``band`` of a cut. Empty slabs (many equal coordinates) are left out.
+    """
+    axis = int(np.argmax(points.max(axis=0) - points.min(axis=0)))
+    c = np.ascontiguousarray(points[:, axis])
+    n = len(c)
+    kth = [n * r // n_regions for r in range(1, n_regions)]
+    cuts = np.partition(c, kth)[kth]
+    region = np.searchsorted(cuts, c, side="right").astype(np.int16)
+    by_region = np.argsort(region, kind="stable")  # radix sort of small integers
+    bounds = np.searchsorted(region[by_region], np.arange(n_regions + 1))
+    del region
+    out = []
+    for r in range(n_regions):
+        sub = by_region[bounds[r] : bounds[r + 1]].astype(np.int32)
+        if len(sub) < 3:
+            continue
+        cs = c[sub]
+        near = np.zeros(len(sub), bool)
+        if r > 0:
+            near |= cs < cuts[r - 1] + band
+        if r < n_regions - 1:
+            near |= cs > cuts[r] - band
+        out.append((sub, near))
+    return out
+
+
+@dataclass(frozen=True)
+class _RegionMesh:
+    """A region's kept triangles with their edge structure (see the module docstring).
+
+    Vertex numbers are the whole (sorted) cloud's; edge numbers are the region's own."""
+
+    sub: np.ndarray  # (m,) int32 the region's points, in the region's cell order
+    faces: np.ndarray  # (f, 3) int32
+    edges: tuple[np.ndarray, ...]  # ev (e, 2), eopp (e,), eopp2 (e,), enf (e,), enext (e, 2), vhead (m,)
+    seeds: int
+
+
+def _pivot_region(
+    points: np.ndarray,
+    normals: np.ndarray,
+    sub: np.ndarray,
+    near: np.ndarray,
+    diameter: float,
+    rotate_ball: bool,
+    max_neighbors: int,
+    rank: Future,
+) -> _RegionMesh:
+    """First pass on one slab alone; keeps the triangles away from the slab's cuts.
+
+    A kept triangle has no vertex within one ball diameter of a cut, so every point its
+    ball can contain lies in the slab: it is valid for the whole cloud, and the slabs'
+    triangles neither overlap nor share a vertex. The slab's own border triangles are left
+    out: built as if the surface ended at the cut, they would leave ragged fronts that the
+    pass over all points could not always close; without them it meets clean borders.
+    The kept triangles' edge structure is built here too, in parallel with the other
+    regions, and only copied into the whole cloud's.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float64
+        The whole cloud, in input order.
+    sub : (m,) int32
+        The slab's points.
+    near : (m,) bool
+        Those within the band along a cut.
+    rank : Future of (n,) int32
+        Where each input point goes in the whole cloud's cell order; computed while the
+        regions run, needed only for their results.
+    """
+    order, grid, ps, ns = _cell_sorted(np.take(points, sub, axis=0), np.take(normals, sub, axis=0), diameter)
+    sub, near = sub[order], near[order]
+    del order
+    m = len(sub)
+    factor = 1.0
+    while True:
+        state = _new_state(m, int(factor * (2.2 * m + 64)), int(factor * (3.3 * m + 96)))
+        _, seeds, status = _pass(ps, ns, 0.5 * diameter, grid, state, rotate_ball, max_neighbors)
+        if not status:
+            break
+        factor *= 2.0
+    del grid, ps, ns
+    faces = state[0][: state[7][0]]
+    del state
+    faces = np.ascontiguousarray(faces[~near[faces].any(axis=1)])
+    # a face set has at most 1.5 edges per face plus half its boundary edges
+    edge_cap = int(1.6 * len(faces)) + 96
+    while True:
+        state = _new_state(m, len(faces), edge_cap)
+        if not _load_faces(faces, *state):
+            break
+        edge_cap *= 2
+    ne = int(state[7][1])
+    ev, eopp, eopp2, enf, enext, vhead = state[1:7]
+    # vertex numbers of the whole cloud already here, in parallel with the other regions
+    sub = rank.result()[sub]
+    edges = (
+        sub[ev[:ne]],
+        sub[eopp[:ne]],
+        np.where(eopp2[:ne] >= 0, sub[eopp2[:ne]], -1),
+        enf[:ne].copy(),
+        enext[:ne].copy(),
+        vhead,
+    )
+    return _RegionMesh(sub, sub[faces], edges, int(seeds))
+
+
+def _merge_region(state: tuple[np.ndarray, ...], region: _RegionMesh, f0: int, e0: int) -> None:
+    """Copy a region's faces and edges into the whole cloud's kernel state at faces ``f0``
+    and edges ``e0`` on (the counters are the caller's to set).
+
+    The result is what :func:`_load_faces` would build from the regions' faces in order
+    (regions share no vertex, so none of their edges meet): only edge numbers move."""
+    faces, ev, eopp, eopp2, enf, enext, vhead = state[:7]
+    r_ev, r_eopp, r_eopp2, r_enf, r_enext, r_vhead = region.edges
+    nf, ne = len(region.faces), len(r_ev)
+    faces[f0 : f0 + nf] = region.faces
+    ev[e0 : e0 + ne] = r_ev
+    eopp[e0 : e0 + ne] = r_eopp
+    eopp2[e0 : e0 + ne] = r_eopp2
+    enf[e0 : e0 + ne] = r_enf
+    enext[e0 : e0 + ne] = np.where(r_enext >= 0, r_enext + e0, -1)
+    vhead[region.sub] = np.where(r_vhead >= 0, r_vhead + e0, -1)
 
 
 def ball_pivot(
@@ -725,8 +946,17 @@ def ball_pivot(
     rotate_ball: bool = True,
     max_neighbors: int = 64,
     on_pass: Callable[[int, int], None] | None = None,
+    region_points: int = REGION_POINTS,
+    workers: int = 1,
 ) -> PivotResult:
     """Mesh points by pivoting balls of the given diameters, one pass each.
+
+    Clouds of at least ``2 * region_points`` points (without ``initial_faces``) get their
+    first pass region by region: slabs along the longest axis, pivoted independently (by
+    up to ``workers`` threads; the kernel runs without the GIL), keeping the triangles
+    away from the cuts; then the first pass over all points continues from them and
+    closes the seams, and the larger balls follow. The regions depend on the cloud only,
+    so the output is the same for any number of workers.
 
     Parameters
     ----------
@@ -746,6 +976,11 @@ def ball_pivot(
         Neighbours of a seed candidate considered when looking for a seed triangle.
     on_pass : callable(passes done, passes), optional
         Called after each pass (progress reports).
+    region_points : int
+        Points per region of the first pass (``n // region_points`` regions, at most
+        ``MAX_REGIONS``); 0 pivots the whole cloud at once.
+    workers : int
+        Threads pivoting regions at the same time.
 
     Returns
     -------
@@ -754,68 +989,105 @@ def ball_pivot(
     points = np.asarray(points, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64)
     n = len(points)
-    # work on the points sorted by cell of the first grid: the neighbours every pivot visits
-    # then lie close together in memory (several times fewer cache misses on large clouds)
-    perm = _build_grid(points, float(diameters[0])).order if n else np.zeros(0, np.int64)
-    rank = np.empty(n, np.int64)
-    rank[perm] = np.arange(n)
-    points = np.ascontiguousarray(points[perm])
-    normals = np.ascontiguousarray(normals[perm])
-    init = np.zeros((0, 3), np.int32) if initial_faces is None else rank[np.asarray(initial_faces, np.int64)].astype(np.int32)
+    d0 = float(diameters[0])
+    n_regions = 1
+    if region_points > 0 and (initial_faces is None or len(initial_faces) == 0):
+        n_regions = min(MAX_REGIONS, n // region_points)
+    pool = futures = None
+    rank: Future = Future()
+    try:
+        if n_regions > 1:
+            # the regions start at once, on the input order; the whole cloud is sorted meanwhile
+            # (every point in a ball lies within one diameter of the triangle's vertices)
+            regions = _split_regions(points, n_regions, 1.01 * d0)
+            pool = ThreadPoolExecutor(max(1, min(int(workers), len(regions))))
+            futures = [
+                pool.submit(_pivot_region, points, normals, sub, near, d0, rotate_ball, max_neighbors, rank)
+                for sub, near in regions
+            ]
+            del regions
+        if n:
+            perm, first, points, normals = _cell_sorted(points, normals, d0)
+        else:
+            first, perm = None, np.zeros(0, np.int64)
+        rank_of = np.empty(n, np.int32)
+        rank_of[perm] = np.arange(n, dtype=np.int32)
+        rank.set_result(rank_of)
+    except BaseException as e:
+        rank.set_exception(e)  # lets the regions stop instead of waiting for it
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+        raise
+    init = np.zeros((0, 3), np.int32) if initial_faces is None else rank_of[np.asarray(initial_faces, np.int64)]
+    del rank_of
+
+    region_added = region_seeds = 0
+    state = None
+    if pool is not None:
+        state = _new_state(n, int(2.2 * n + 64), int(3.3 * n + 96))
+        face_cap, edge_cap, counters = len(state[0]), len(state[1]), state[7]
+        with pool:
+            # in region order, each as soon as it is done (its arrays are freed at once)
+            for k, future in enumerate(futures):
+                region = future.result()
+                futures[k] = None
+                region_seeds += region.seeds
+                if state is not None:
+                    f0, e0 = int(counters[0]), int(counters[1])
+                    if f0 + len(region.faces) > face_cap or e0 + len(region.edges[0]) > edge_cap:
+                        # more than 2.2 faces per point: build the state from the faces instead
+                        init = state[0][:f0].copy()
+                        state = None
+                if state is None:
+                    init = np.concatenate([init, region.faces])
+                else:
+                    _merge_region(state, region, f0, e0)
+                    counters[0] += len(region.faces)
+                    counters[1] += len(region.edges[0])
+                del region
+        del futures
+        region_added = int(counters[0]) if state is not None else len(init)
+        logger.debug("first pass in %d regions: %d triangles", n_regions, region_added)
+
+    n_init = region_added if pool is not None else len(init)
     factor = 1.0
     while True:
-        face_cap = int(factor * (2.2 * n + 64)) + len(init)
-        edge_cap = int(factor * (3.3 * n + 96)) + 3 * len(init)
-        faces = np.empty((face_cap, 3), np.int32)
-        ev = np.empty((edge_cap, 2), np.int32)
-        eopp = np.empty(edge_cap, np.int32)
-        eopp2 = np.full(edge_cap, -1, np.int32)
-        enf = np.zeros(edge_cap, np.int8)
-        enext = np.empty((edge_cap, 2), np.int32)
-        vhead = np.full(n, -1, np.int32)
-        counters = np.zeros(4, np.int64)
-        queue = np.empty(edge_cap, np.int32)
-        inq = np.zeros(edge_cap, np.bool_)
-        _load_faces(init, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+        if state is None:
+            state = _new_state(n, int(factor * (2.2 * n + 64)) + n_init, int(factor * (3.3 * n + 96)) + 3 * n_init)
+            if _load_faces(init, *state):
+                state = None
+                factor *= 2.0
+                continue
+        faces, enf, vhead, counters = state[0], state[4], state[6], state[7]
         passes: list[PivotPass] = []
         overflow = False
-        for d in diameters:
+        for i, d in enumerate(diameters):
             radius = 0.5 * float(d)
-            grid = _build_grid(points, 2.0 * radius)
-            added, seeds, status = _run_pass(
-                points,
-                normals,
-                radius,
-                grid.origin,
-                grid.cell,
-                grid.dims,
-                grid.keys,
-                grid.starts,
-                grid.order,
-                faces,
-                ev,
-                eopp,
-                eopp2,
-                enf,
-                enext,
-                vhead,
-                counters,
-                queue,
-                inq,
-                rotate_ball,
-                -0.5,
-                TOLERANCES.angle_epsilon,
-                TOLERANCES.empty_ball_margin,
-                max_neighbors,
-            )
+            if not (enf[: counters[1]] == 1).any() and (vhead >= 0).all():
+                # no front edge and no unused point: the pass would find nothing
+                added, seeds, status = 0, 0, 0
+            else:
+                grid = first if i == 0 else _build_grid(points, 2.0 * radius)
+                added, seeds, status = _pass(points, normals, radius, grid, state, rotate_ball, max_neighbors)
+                del grid
             if status:
                 overflow = True
                 break
+            if i == 0:
+                added, seeds = added + region_added, seeds + region_seeds
             passes.append(PivotPass(float(d), int(added), int(seeds)))
             logger.info("pass diameter %.6g: %d triangles (%d seeds)", d, added, seeds)
             if on_pass is not None:
                 on_pass(len(passes), len(diameters))
         if not overflow:
-            return PivotResult(perm[faces[: counters[0]]].astype(np.int32), passes)
+            break
+        # start over from the initial faces (the regions' come first in the state)
+        init = faces[:n_init].copy()
+        state = faces = enf = vhead = None
         factor *= 2.0
         logger.debug("pivot capacity exceeded; retrying with %.0fx capacity", factor)
+    boundary = int(np.count_nonzero(enf[: counters[1]] == 1))
+    n_faces = int(counters[0])
+    del state, enf, vhead, first, points, normals  # only the faces are needed from here on
+    out = perm.astype(np.int32)[faces[:n_faces]]
+    return PivotResult(out, passes, boundary)

@@ -53,11 +53,13 @@ class Stub:
 
     def __init__(self, error: BaseException | None = None, action=None):
         self.settings: Settings | None = None
+        self.workers: int | None = None
         self.error = error
         self.action = action
 
-    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None):
+    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None, workers=1):
         self.settings = settings
+        self.workers = workers
         if progress:
             progress("pivot", 1, 1)
         if self.action is not None:
@@ -361,6 +363,12 @@ def test_options_reach_settings(tmp_path, cloud, stub):
 def test_defaults_reach_settings(tmp_path, cloud, stub):
     assert run(cloud, "-o", tmp_path / "out.ply").exit_code == 0
     assert stub.settings == Settings()
+    assert stub.workers == (os.cpu_count() or 1)
+
+
+def test_workers_reach_the_in_core_reconstruction(tmp_path, cloud, stub):
+    assert run(cloud, "-o", tmp_path / "out.ply", "--workers", "3").exit_code == 0
+    assert stub.workers == 3
 
 
 def test_ascii_flag(tmp_path, cloud, stub):

@@ -29,8 +29,8 @@ class StubReconstruct:
         self.calls = []
         self.error = error
 
-    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None):
-        self.calls.append({"points": points.copy(), "normals": normals, "settings": settings})
+    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None, workers=1):
+        self.calls.append({"points": points.copy(), "normals": normals, "settings": settings, "workers": workers})
         if self.error is not None:
             raise self.error
         n = len(points)
@@ -184,7 +184,7 @@ def test_points_added_by_reconstruction_are_appended(tmp_path, monkeypatch):
     points, _ = sphere_cloud(10)
     extra_point = np.array([[5.0, 6.0, 7.0]])
 
-    def adding(points, normals=None, diameter=None, *, settings=None, progress=None):
+    def adding(points, normals=None, diameter=None, *, settings=None, progress=None, workers=1):
         class Result:
             faces = np.array([[0, 1, 10]], np.int32)
             normals = np.tile([0.0, 0.0, 1.0], (11, 1))
@@ -200,3 +200,11 @@ def test_points_added_by_reconstruction_are_appended(tmp_path, monkeypatch):
     assert len(out) == stats.vertices_written == 11
     assert (out["x"][10], out["y"][10], out["z"][10], out["id"][10]) == (5.0, 6.0, 7.0, 0)
     np.testing.assert_array_equal(faces, [[0, 1, 10]])
+
+
+def test_workers_are_passed_to_the_reconstruction(tmp_path, stub):
+    points, _ = sphere_cloud(30)
+    src = write_ply_file(tmp_path / "in.ply", vertex_array(points))
+    mesh_file(src, tmp_path / "one.ply", Settings(diameter=0.5))
+    mesh_file(src, tmp_path / "two.ply", Settings(diameter=0.5), workers=2)
+    assert [c["workers"] for c in stub.calls] == [1, 2]

@@ -485,3 +485,17 @@ def test_flap_folded_over_a_hole_is_replaced_by_the_patch():
     new = res.faces[len(cut) :]
     n = np.cross(pts[new[:, 1]] - pts[new[:, 0]], pts[new[:, 2]] - pts[new[:, 0]])
     assert (n[:, 2] > 0).all()
+
+
+def test_edge_counts_match_a_sort_of_the_edge_keys():
+    from hybrid_mesher.holes import _edge_counts
+
+    rng = np.random.default_rng(3)
+    n = 40
+    faces = rng.integers(0, n, size=(300, 3))
+    ukeys, count = _edge_counts(faces, n)
+    d = directed_edges(faces)
+    keys = np.minimum(d[:, 0], d[:, 1]) * n + np.maximum(d[:, 0], d[:, 1])
+    expect_keys, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    np.testing.assert_array_equal(ukeys, expect_keys)
+    np.testing.assert_array_equal(count, counts[inverse])

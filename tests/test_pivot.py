@@ -146,3 +146,74 @@ def test_duplicate_faces_counted_beyond_two_million_vertices():
     big = 3_000_000
     faces = np.array([[0, 1, 2], [2, 1, 0], [big, big + 1, big + 2], [big + 2, big, big + 1], [1, 2, 3]])
     assert mesh_report(faces, big + 10).faces_duplicate == 2
+
+
+# --- parallel first pass over regions ------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["sphere", "torus"])
+def test_regions_give_a_clean_closed_surface(kind):
+    # 4 regions of 3000 points: the seams between them must close like the rest
+    points, normals = sphere_cloud(12000, jitter=0.005) if kind == "sphere" else torus_cloud(200, 60)
+    result = ball_pivot(points, normals, _diameters(points), region_points=len(points) // 4, workers=2)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean
+    assert report.faces_duplicate == 0 and report.edges_orientation_conflict == 0
+    assert report.edges_boundary == 0 == result.boundary_edges
+    assert report.vertices_used == len(points)
+    assert len(points) - report.faces * 3 // 2 + report.faces == (2 if kind == "sphere" else 0)
+    if kind == "sphere":
+        assert _outward_fraction(points, result.faces) == 1.0
+
+
+def test_regions_output_does_not_depend_on_threads():
+    points, normals = sphere_cloud(9000, jitter=0.005)
+    runs = [ball_pivot(points, normals, _diameters(points), region_points=2000, workers=w) for w in (1, 2, 3)]
+    for other in runs[1:]:
+        np.testing.assert_array_equal(runs[0].faces, other.faces)
+        assert runs[0].passes == other.passes
+    # the first pass's statistics count the regions' triangles and seeds too
+    assert runs[0].passes[0].seeds >= 4
+    assert sum(p.triangles_added for p in runs[0].passes) == len(runs[0].faces)
+
+
+def test_region_count_ignores_workers_and_small_clouds_stay_whole():
+    # below two regions' worth of points the cloud is pivoted at once, as without regions
+    points, normals = torus_cloud(60, 20, jitter=0.05)
+    whole = ball_pivot(points, normals, _diameters(points), region_points=0)
+    default = ball_pivot(points, normals, _diameters(points), workers=2)
+    np.testing.assert_array_equal(whole.faces, default.faces)
+    assert default.passes[0].seeds == whole.passes[0].seeds
+
+
+def test_boundary_edges_counted_on_open_surface():
+    points, normals = plane_grid_cloud(30, 30, jitter=0.2)
+    result = ball_pivot(points, normals, [2.0, 3.0], region_points=300)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean
+    assert result.boundary_edges == report.edges_boundary > 0
+
+
+def test_regions_beyond_the_preallocated_capacity_fall_back_to_loading_faces(monkeypatch):
+    # the whole cloud's state is sized for 2.2 faces per point; when the regions' faces do
+    # not fit, they are loaded into a larger one instead: same faces either way
+    import hybrid_mesher.pivot as pivot
+
+    points, normals = sphere_cloud(6000, jitter=0.005)
+    expected = ball_pivot(points, normals, _diameters(points), region_points=1500)
+    new_state = pivot._new_state
+    calls = []
+
+    def small_first(n, face_cap, edge_cap):
+        if n == len(points):  # the whole cloud's (the regions' hold fewer points)
+            calls.append(face_cap)
+            if len(calls) == 1:
+                face_cap = 100
+        return new_state(n, face_cap, edge_cap)
+
+    monkeypatch.setattr(pivot, "_new_state", small_first)
+    result = ball_pivot(points, normals, _diameters(points), region_points=1500, workers=1)
+    report = mesh_report(result.faces, len(points))
+    assert len(calls) == 2  # the preallocated state, then the one the faces were loaded into
+    assert report.is_clean and report.edges_boundary == 0
+    np.testing.assert_array_equal(result.faces, expected.faces)

@@ -201,3 +201,22 @@ def test_progress_reports_every_pass():
     assert calls[0] == ("normals", 1, 1)
     assert [c for c in calls if c[0] == "pivot"] == [("pivot", k, n) for k in range(1, n + 1)]
     assert calls[-1] == ("holes", 1, 1)
+
+
+def test_regions_and_threads_leave_the_output_unchanged():
+    # several regions in the first pass; any number of threads gives the same faces
+    points, normals = sphere_cloud(8000, jitter=0.005)
+    settings = Settings(region_points=2000)
+    one = reconstruct(points, normals, settings=settings, workers=1)
+    two = reconstruct(points, normals, settings=settings, workers=2)
+    np.testing.assert_array_equal(one.faces, two.faces)
+    report = mesh_report(two.faces, len(points))
+    assert report.is_clean and report.edges_boundary == 0 and report.vertices_used == len(points)
+    assert two.stats.holes_found == 0 and two.stats.passes == one.stats.passes
+
+
+def test_negative_region_points_is_a_config_error():
+    from hybrid_mesher.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="region_points must be 0 or more, got -1"):
+        Settings(region_points=-1)
