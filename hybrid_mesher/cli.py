@@ -23,7 +23,7 @@ from . import __version__
 from .config import NORMAL_MODES, Settings
 from .errors import ConfigError, HybridMesherError
 from .files import check_output_path, mesh_file
-from .scans import is_conf, mesh_scans
+from .io.conf import is_conf
 from .slices import parse_size
 from .stats import ProgressLine, RunStats, write_json
 from .streaming import mesh_file_streaming, needs_streaming
@@ -291,6 +291,8 @@ def main(
                     for path in input_paths:
                         _check_stats_path(stats_json, path, output_path)
                 if scan_set:
+                    from .scans import mesh_scans  # numba kernels of its own: loaded only for scan sets
+
                     stats = mesh_scans(list(input_paths), output_path, settings, ascii=ascii_out, progress=progress)
                 elif n_slices is not None or limit is not None or needs_streaming(input_path):
                     streamed = True

@@ -126,8 +126,6 @@ def estimate_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> 
 
 def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: Settings) -> tuple[np.ndarray, str]:
     """The normals to pivot with and where they came from."""
-    from . import normals as normals_module
-
     if settings.normals == "input" and normals is None:
         raise InputError("--normals input was given but the input has no normals (nx, ny, nz)")
     use_given = normals is not None and settings.normals in ("auto", "input")
@@ -138,9 +136,13 @@ def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: S
         if good.all():
             n = n / length[:, None]
             if settings.viewpoint is not None:
+                from . import normals as normals_module
+
                 n = normals_module.orient_normals_towards(points, n, np.asarray(settings.viewpoint, np.float64))
             return n, "input"
         logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
+    from . import normals as normals_module  # (and scipy.spatial: only when estimating)
+
     estimated = normals_module.estimate_normals(
         points,
         k=settings.normal_neighbors,
@@ -191,7 +193,6 @@ def reconstruct(
     InputError
         Fewer than 3 usable points, or all points identical or collinear.
     """
-    from .holes import fill_holes
     from .pivot import ball_pivot
 
     settings = settings or Settings()
@@ -267,6 +268,8 @@ def reconstruct(
     t0 = time.perf_counter()
     # a closed surface has no hole to fill: skip the boundary search over all edges
     if settings.max_hole > 0 and pivoted_boundary != 0:
+        from .holes import fill_holes  # (and scipy.spatial: only when there are holes)
+
         used = np.zeros(len(local), bool)
         used[faces_local.ravel()] = True
         filled = fill_holes(local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=~used)

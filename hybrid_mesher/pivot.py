@@ -72,6 +72,9 @@ class _Grid:
     keys: np.ndarray  # (h, 2) int64 hash table of occupied cells: (cell key, cell number) or (-1, -1)
     starts: np.ndarray  # (c + 1,) int64 offsets into order, by cell number
     order: np.ndarray  # (n,) int64 point indices sorted by cell key
+    #: (c, 9, 2) int64: for each occupied cell, the ranges in ``order`` of its 27 neighbours, one
+    #: per row of three cells along x (consecutive keys, so their points are contiguous)
+    rows: np.ndarray
 
 
 #: Fibonacci hashing multiplier (2^64 / golden ratio)
@@ -117,7 +120,15 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
     size = 1 << max(4, int(np.ceil(np.log2(2 * len(uniq) + 1))))  # load factor at most 1/2
     table = np.full((size, 2), -1, np.int64)
     _fill_hash(table, uniq.astype(np.int64))
-    return _Grid(origin, float(cell), dims.astype(np.int64), table, starts, order.astype(np.int64))
+    # one lookup of the midpoint's cell then gives all 27 neighbours in 9 ranges, instead of
+    # 27 hash probes (random memory accesses) per pivot; occupied cells never touch the
+    # grid's border (it has a free layer), so key +- 1 stays in the row
+    rows = np.empty((len(uniq), 9, 2), np.int64)
+    for r, (dj, dk) in enumerate((dj, dk) for dj in (-1, 0, 1) for dk in (-1, 0, 1)):
+        centre = uniq + dims[0] * (dj + dims[1] * dk)
+        rows[:, r, 0] = starts[np.searchsorted(uniq, centre - 1, side="left")]
+        rows[:, r, 1] = starts[np.searchsorted(uniq, centre + 1, side="right")]
+    return _Grid(origin, float(cell), dims.astype(np.int64), table, starts, order.astype(np.int64), rows)
 
 
 # --------------------------------------------------------------------------- kernel helpers
@@ -130,6 +141,23 @@ def _cell_of(x, y, z, origin, cell):
         np.int64(math.floor((y - origin[1]) / cell)),
         np.int64(math.floor((z - origin[2]) / cell)),
     )
+
+
+@numba.njit(cache=True, inline="always")
+def _cell_number(i, j, k, dims, keys):
+    """Number of the occupied cell (i, j, k), or -1 when it is empty or out of bounds."""
+    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+        return -1
+    key = i + dims[0] * (j + dims[1] * k)
+    mask = keys.shape[0] - 1
+    h = _hash_slot(key, mask)
+    while True:
+        stored = keys[h, 0]
+        if stored == key:
+            return keys[h, 1]
+        if stored < 0:
+            return -1
+        h = (h + 1) & mask
 
 
 @numba.njit(cache=True, inline="always")
@@ -411,8 +439,24 @@ def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     return True
 
 
+@numba.njit(cache=True, inline="always")
+def _turn(y, x, eps):
+    """How far the ball turns to reach direction (x, y), as a number in [0, 4) growing with
+    the angle over [0, 2 pi) (a "diamond angle": a division instead of an arc tangent; only
+    the order of the candidates matters). Angles within ``eps`` below zero count as zero."""
+    if y >= 0.0:
+        if x >= 0.0:
+            return 0.0 if y == 0.0 else y / (x + y)
+        return 1.0 + (-x) / (y - x)
+    if x > 0.0 and -y <= eps * x:
+        return 0.0  # just behind the start: numerically the start
+    if x <= 0.0:
+        return 2.0 + (-y) / (-x - y)
+    return 3.0 + x / (x - y)
+
+
 @numba.njit(cache=True)
-def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, order, side, min_agree, fold_cos, eps):
+def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, side, min_agree, fold_cos, eps):
     """Pivot the ball around front edge e; return the first point it hits (or -1).
 
     The edge a->b belongs to face (a, b, c); the new face is (b, a, k). With side=+1 the
@@ -441,50 +485,60 @@ def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, ord
     v0y = c0y - my
     v0z = c0z - mz
     reach2 = 4.0 * radius * radius
+    # the ball's centre runs on a circle of radius h0 around the edge: only points within
+    # one radius of that circle can be touched (a cheap test before the exact one)
+    h0sq = v0x * v0x + v0y * v0y + v0z * v0z
+    r2_loose = radius * radius * (1.0 + 1e-6)
     ci, cj, ck = _cell_of(mx, my, mz, origin, cell)
     best = -1
     best_angle = 1e300
     best_agrees = False
-    for di in range(-1, 2):
-        for dj in range(-1, 2):
-            for dk in range(-1, 2):
-                lo, hi = _cell_range(ci + di, cj + dj, ck + dk, dims, keys, starts)
-                for s in range(lo, hi):
-                    k = order[s]
-                    if k == a or k == b or k == c:
-                        continue
-                    dx = P[k, 0] - mx
-                    dy = P[k, 1] - my
-                    dz = P[k, 2] - mz
-                    if dx * dx + dy * dy + dz * dz > reach2:
-                        continue
-                    ok, c1x, c1y, c1z, n1x, n1y, n1z = _ball_center(P, b, a, k, radius, side)
-                    if not ok:
-                        continue
-                    # how many of the three vertex normals face the new triangle's side
-                    agree = (
-                        (n1x * N[k, 0] + n1y * N[k, 1] + n1z * N[k, 2] > 0.0)
-                        + (n1x * N[a, 0] + n1y * N[a, 1] + n1z * N[a, 2] > 0.0)
-                        + (n1x * N[b, 0] + n1y * N[b, 1] + n1z * N[b, 2] > 0.0)
-                    )
-                    normals_agree = agree >= min_agree
-                    # never fold back onto the face we pivot from
-                    if n1x * n0x + n1y * n0y + n1z * n0z < fold_cos:
-                        continue
-                    v1x = c1x - mx
-                    v1y = c1y - my
-                    v1z = c1z - mz
-                    sin_t = ux * (v0y * v1z - v0z * v1y) + uy * (v0z * v1x - v0x * v1z) + uz * (v0x * v1y - v0y * v1x)
-                    cos_t = v0x * v1x + v0y * v1y + v0z * v1z
-                    angle = math.atan2(sin_t, cos_t)
-                    if angle < -eps:
-                        angle += 2.0 * math.pi
-                    elif angle < 0.0:
-                        angle = 0.0
-                    if angle < best_angle or (angle == best_angle and k < best):
-                        best_angle = angle
-                        best = k
-                        best_agrees = normals_agree
+    here = _cell_number(ci, cj, ck, dims, keys)
+    for r in range(9 if here >= 0 else 27):
+        if here >= 0:
+            lo = rows[here, r, 0]
+            hi = rows[here, r, 1]
+        else:  # the midpoint's cell is empty: look the neighbours up one by one
+            lo, hi = _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
+        for s in range(lo, hi):
+            k = order[s]
+            if k == a or k == b or k == c:
+                continue
+            dx = P[k, 0] - mx
+            dy = P[k, 1] - my
+            dz = P[k, 2] - mz
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > reach2:
+                continue
+            # distance to the circle <= r  <=>  d2 + h0^2 - r^2 <= 2 h0 |w|, with w the
+            # part of (k - m) across the edge
+            t = dx * ux + dy * uy + dz * uz
+            lhs = d2 + h0sq - r2_loose
+            if lhs > 0.0 and lhs * lhs > 4.0 * h0sq * (d2 - t * t):
+                continue
+            ok, c1x, c1y, c1z, n1x, n1y, n1z = _ball_center(P, b, a, k, radius, side)
+            if not ok:
+                continue
+            # never fold back onto the face we pivot from
+            if n1x * n0x + n1y * n0y + n1z * n0z < fold_cos:
+                continue
+            v1x = c1x - mx
+            v1y = c1y - my
+            v1z = c1z - mz
+            sin_t = ux * (v0y * v1z - v0z * v1y) + uy * (v0z * v1x - v0x * v1z) + uz * (v0x * v1y - v0y * v1x)
+            cos_t = v0x * v1x + v0y * v1y + v0z * v1z
+            angle = _turn(sin_t, cos_t, eps)
+            if angle < best_angle or (angle == best_angle and k < best):
+                best_angle = angle
+                best = k
+                # how many of the three vertex normals face the new triangle's side
+                # (only the first point hit counts, so only it is looked at)
+                agree = (
+                    (n1x * N[k, 0] + n1y * N[k, 1] + n1z * N[k, 2] > 0.0)
+                    + (n1x * N[a, 0] + n1y * N[a, 1] + n1z * N[a, 2] > 0.0)
+                    + (n1x * N[b, 0] + n1y * N[b, 1] + n1z * N[b, 2] > 0.0)
+                )
+                best_agrees = agree >= min_agree
     # the first point the ball touches decides; if its normal disagrees the ball is blocked
     if best >= 0 and not best_agrees:
         return -1
@@ -643,6 +697,7 @@ def _run_pass(
     dims,
     keys,
     starts,
+    rows,
     order,
     faces,
     ev,
@@ -687,9 +742,9 @@ def _run_pass(
                 return counters[0] - start_faces, n_seeds, 1
             a = ev[e, 0]
             b = ev[e, 1]
-            k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, order, 1.0, 3, fold_cos, eps)
+            k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, 3, fold_cos, eps)
             if k < 0 and rotate:
-                k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, order, -1.0, 2, fold_cos, eps)
+                k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, 2, fold_cos, eps)
             if k < 0 or not _face_allowed(P, N, b, a, k, vhead, ev, eopp, eopp2, enext, enf):
                 k = _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos)
                 if k < 0:
@@ -766,6 +821,7 @@ def _pass(points, normals, radius: float, grid: _Grid, state, rotate_ball: bool,
         grid.dims,
         grid.keys,
         grid.starts,
+        grid.rows,
         grid.order,
         *state,
         rotate_ball,
@@ -793,7 +849,7 @@ def _cell_sorted(
     """
     grid = _build_grid(points, cell)
     perm = grid.order
-    grid = _Grid(grid.origin, grid.cell, grid.dims, grid.keys, grid.starts, np.arange(len(points), dtype=np.int64))
+    grid = _Grid(grid.origin, grid.cell, grid.dims, grid.keys, grid.starts, np.arange(len(points), dtype=np.int64), grid.rows)
     # np.take: several times faster than fancy indexing for rows
     return perm, grid, np.take(points, perm, axis=0), np.take(normals, perm, axis=0)
 

@@ -58,7 +58,7 @@ from .config import Settings
 from .core import ReconstructionStats, estimate_spacing, reconstruct
 from .errors import ConfigError, InputError, ReconstructionError
 from .files import MeshFileStats, _output_vertices, check_output_path
-from .io.conf import ScanPose, read_conf
+from .io.conf import ScanPose, is_conf, read_conf
 from .io.ply_reader import COORDINATE_PROPERTIES, NORMAL_PROPERTIES, read_cloud
 from .io.ply_writer import PlyMeshWriter
 from .normals import estimate_normals, orient_normals_towards, pca_normals
@@ -214,11 +214,6 @@ def _as_inputs(inputs: str | os.PathLike | Sequence[str | os.PathLike]) -> list[
     if not out:
         raise InputError("no input files")
     return out
-
-
-def is_conf(path: str | os.PathLike) -> bool:
-    """True when ``path`` names a Stanford alignment file (``.conf`` extension)."""
-    return os.fspath(path).lower().endswith(".conf")
 
 
 def _scanner(mode: str, pose: ScanPose | None) -> np.ndarray:

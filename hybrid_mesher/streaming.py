@@ -53,13 +53,11 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from . import core, normals as normals_module
+from . import core
 from .config import Settings
 from .errors import ConfigError, HybridMesherError, InputError, OutputError, ReconstructionError
 from .files import check_output_path
-from .holes import fill_holes
 from .io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource, xyz
 from .io.ply_writer import PlyMeshWriter
 from .slices import (
@@ -164,6 +162,8 @@ def estimate_spacing_streaming(
     -------
     float
     """
+    from scipy.spatial import cKDTree
+
     if n_finite > sample:
         chosen = np.sort(np.random.default_rng(0).choice(n_finite, sample, replace=False))
     else:
@@ -244,6 +244,8 @@ def mesh_slice(
     -------
     SliceMesh
     """
+    from .holes import fill_holes
+
     given = replace(settings, max_hole=0, normals="auto", viewpoint=None)
     result = core.reconstruct(points, normals, settings=given, initial_faces=initial_faces)
     faces = result.faces.astype(np.int64)
@@ -378,6 +380,8 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
     """
     t0 = time.perf_counter()
     i, plan, k = task.index, task.plan, task.settings.normal_neighbors
+    from . import normals as normals_module
+
     data = load_slice(task.file)
     reference = None
     before = _chain_predecessor(i, plan.n_slices)
@@ -448,6 +452,8 @@ def _mesh_task(task: _SliceTask) -> dict[str, Any]:
     t0 = time.perf_counter()
     i, plan, settings = task.index, task.plan, task.settings
     odd = i % 2 == 1
+    from . import normals as normals_module
+
     data = load_slice(task.file)
     read_s = time.perf_counter() - t0
     rows, pts = data.global_index, data.points
@@ -692,6 +698,8 @@ def _warm_up() -> None:
     logging.getLogger(__name__.rpartition(".")[0]).setLevel(logging.ERROR)  # each task sets its own
     with warnings.catch_warnings(), contextlib.suppress(HybridMesherError):
         warnings.simplefilter("ignore")
+        from . import normals as normals_module
+
         normals = normals_module.estimate_normals(points, k=8, workers=1, return_pieces=True)[0]
         mesh_slice(points, normals, np.zeros((0, 3), np.int64), Settings(diameter=0.6))
 

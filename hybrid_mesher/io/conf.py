@@ -27,11 +27,16 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["ScanPose", "read_conf", "quaternion_matrix"]
+__all__ = ["ScanPose", "is_conf", "read_conf", "quaternion_matrix"]
 
 logger = logging.getLogger(__name__)
 
 _BMESH_FIELDS = 9  # bmesh FILE tx ty tz qx qy qz qw
+
+
+def is_conf(path: str | os.PathLike) -> bool:
+    """True when ``path`` names a Stanford alignment file (``.conf`` extension)."""
+    return os.fspath(path).lower().endswith(".conf")
 
 
 def quaternion_matrix(q: np.ndarray) -> np.ndarray:
