@@ -8,6 +8,7 @@ __all__ = [
     "ConfigError",
     "ReconstructionError",
     "OutputError",
+    "read_error",
 ]
 
 
@@ -32,3 +33,16 @@ class ReconstructionError(HybridMesherError, RuntimeError):
 
 class OutputError(HybridMesherError, OSError):
     """The output file cannot be written (unwritable folder, full disk, same path as input)."""
+
+
+def read_error(name: str, e: OSError) -> InputError:
+    """The one-line :class:`InputError` for an input file that cannot be opened or read."""
+    if isinstance(e, FileNotFoundError):
+        problem = "no such file"
+    elif isinstance(e, IsADirectoryError):
+        problem = "is a directory"
+    elif isinstance(e, PermissionError):
+        problem = "permission denied"
+    else:
+        problem = f"cannot read: {e.strerror or e}"
+    return InputError(f"{name}: {' '.join(problem.split())}")

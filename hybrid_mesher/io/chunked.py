@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import plyfile
 
-from ..errors import InputError
+from ..errors import InputError, read_error
 from .ply_reader import COORDINATE_LIMIT, sanitize_vertex
 
 __all__ = ["PlyVertexSource", "xyz", "normals", "DEFAULT_CHUNK_POINTS"]
@@ -92,14 +92,8 @@ class PlyVertexSource:
                 except ValueError as e:  # e.g. an unknown property type
                     raise InputError(f"{self.name}: malformed header: {' '.join(str(e).split())}") from None
                 header_end = f.tell()
-        except FileNotFoundError:
-            raise InputError(f"{self.name}: no such file") from None
-        except IsADirectoryError:
-            raise InputError(f"{self.name}: is a directory") from None
-        except PermissionError:
-            raise InputError(f"{self.name}: permission denied") from None
         except OSError as e:
-            raise InputError(f"{self.name}: cannot read: {e.strerror or e}") from None
+            raise read_error(self.name, e) from None
 
         self.format = "ascii" if header.text else (
             "binary_little_endian" if header.byte_order == "<" else "binary_big_endian"

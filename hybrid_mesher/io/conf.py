@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, read_error
 
 __all__ = ["ScanPose", "is_conf", "read_conf", "quaternion_matrix"]
 
@@ -142,16 +142,10 @@ def read_conf(path: str | os.PathLike) -> list[ScanPose]:
     try:
         with open(conf, encoding="utf-8") as f:
             lines = f.read().splitlines()
-    except FileNotFoundError:
-        raise InputError(f"{conf}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{conf}: is a directory") from None
-    except PermissionError:
-        raise InputError(f"{conf}: permission denied") from None
     except UnicodeDecodeError:
         raise InputError(f"{conf}: not a text file") from None
     except OSError as e:
-        raise InputError(f"{conf}: cannot read: {e.strerror or e}") from None
+        raise read_error(conf, e) from None
 
     folder = os.path.dirname(conf)
     poses: list[ScanPose] = []

@@ -12,7 +12,7 @@ from typing import BinaryIO
 import numpy as np
 import plyfile
 
-from ..errors import InputError
+from ..errors import InputError, read_error
 
 __all__ = [
     "PointCloud",
@@ -112,12 +112,8 @@ def _open(path: str) -> BinaryIO:
         if os.path.getsize(path) == 0:
             raise _fail(path, "file is empty")
         return open(path, "rb")
-    except FileNotFoundError:
-        raise _fail(path, "no such file") from None
-    except PermissionError:
-        raise _fail(path, "permission denied") from None
     except OSError as e:
-        raise _fail(path, f"cannot read: {e.strerror or e}") from None
+        raise read_error(path, e) from None
 
 
 def _parse_header(path: str, stream: BinaryIO) -> plyfile.PlyData:
@@ -286,7 +282,7 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
                 raise _fail(path, f"truncated data: {e}") from None
             raise _data_error(path, e) from None
         except OSError as e:
-            raise _fail(path, f"cannot read: {e.strerror or e}") from None
+            raise read_error(path, e) from None
 
     if out_of_range:
         logger.warning(
