@@ -179,6 +179,19 @@ def _cell_range(i, j, k, dims, keys, starts):
 
 
 @numba.njit(cache=True, inline="always")
+def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
+    """Range in ``order`` of block ``r`` of the 27 cells around cell (ci, cj, ck).
+
+    ``here`` is that cell's number (:func:`_cell_number`). When it is occupied its table
+    gives the neighbours in 9 blocks (rows of three cells along x); when it is empty each
+    of the 27 cells is a block, looked up on its own. Loop ``r`` over
+    ``range(9 if here >= 0 else 27)``."""
+    if here >= 0:
+        return rows[here, r, 0], rows[here, r, 1]
+    return _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
+
+
+@numba.njit(cache=True, inline="always")
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
     ax = P[j, 0] - P[i, 0]
@@ -495,11 +508,7 @@ def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, row
     best_agrees = False
     here = _cell_number(ci, cj, ck, dims, keys)
     for r in range(9 if here >= 0 else 27):
-        if here >= 0:
-            lo = rows[here, r, 0]
-            hi = rows[here, r, 1]
-        else:  # the midpoint's cell is empty: look the neighbours up one by one
-            lo, hi = _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
+        lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
         for s in range(lo, hi):
             k = order[s]
             if k == a or k == b or k == c:
@@ -602,27 +611,26 @@ def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
 
 
 @numba.njit(cache=True)
-def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, starts, order, margin):
+def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, starts, rows, order, margin):
     lim = (radius * (1.0 - margin)) ** 2
     ci, cj, ck = _cell_of(cx, cy, cz, origin, cell)
-    for di in range(-1, 2):
-        for dj in range(-1, 2):
-            for dk in range(-1, 2):
-                lo, hi = _cell_range(ci + di, cj + dj, ck + dk, dims, keys, starts)
-                for s in range(lo, hi):
-                    q = order[s]
-                    if q == i or q == j or q == k:
-                        continue
-                    dx = P[q, 0] - cx
-                    dy = P[q, 1] - cy
-                    dz = P[q, 2] - cz
-                    if dx * dx + dy * dy + dz * dz < lim:
-                        return False
+    here = _cell_number(ci, cj, ck, dims, keys)
+    for r in range(9 if here >= 0 else 27):
+        lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
+        for s in range(lo, hi):
+            q = order[s]
+            if q == i or q == j or q == k:
+                continue
+            dx = P[q, 0] - cx
+            dy = P[q, 1] - cy
+            dz = P[q, 2] - cz
+            if dx * dx + dy * dy + dz * dz < lim:
+                return False
     return True
 
 
 @numba.njit(cache=True)
-def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, order, margin, seed_agreement, nb, nbd):
+def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd):
     """A seed triangle at unused vertex v: two unused neighbours, normals agreeing, an
     empty ball on the normal side. Returns (v, u, w) counter-clockwise or (-1, -1, -1)."""
     reach2 = 4.0 * radius * radius
@@ -634,34 +642,33 @@ def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, order, 
     ry = 0.0
     rz = 0.0
     n_ref = 0
-    for di in range(-1, 2):
-        for dj in range(-1, 2):
-            for dk in range(-1, 2):
-                lo, hi = _cell_range(ci + di, cj + dj, ck + dk, dims, keys, starts)
-                for s in range(lo, hi):
-                    q = order[s]
-                    dx = P[q, 0] - P[v, 0]
-                    dy = P[q, 1] - P[v, 1]
-                    dz = P[q, 2] - P[v, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 > reach2:
-                        continue
-                    rx += N[q, 0]
-                    ry += N[q, 1]
-                    rz += N[q, 2]
-                    n_ref += 1
-                    if q == v or vhead[q] >= 0 or d2 == 0.0:
-                        continue
-                    if count < nb.shape[0]:
-                        # insertion into the distance-sorted neighbour list (ties by index)
-                        pos = count
-                        while pos > 0 and (nbd[pos - 1] > d2 or (nbd[pos - 1] == d2 and nb[pos - 1] > q)):
-                            nb[pos] = nb[pos - 1]
-                            nbd[pos] = nbd[pos - 1]
-                            pos -= 1
-                        nb[pos] = q
-                        nbd[pos] = d2
-                        count += 1
+    here = _cell_number(ci, cj, ck, dims, keys)
+    for r in range(9 if here >= 0 else 27):
+        lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
+        for s in range(lo, hi):
+            q = order[s]
+            dx = P[q, 0] - P[v, 0]
+            dy = P[q, 1] - P[v, 1]
+            dz = P[q, 2] - P[v, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > reach2:
+                continue
+            rx += N[q, 0]
+            ry += N[q, 1]
+            rz += N[q, 2]
+            n_ref += 1
+            if q == v or vhead[q] >= 0 or d2 == 0.0:
+                continue
+            if count < nb.shape[0]:
+                # insertion into the distance-sorted neighbour list (ties by index)
+                pos = count
+                while pos > 0 and (nbd[pos - 1] > d2 or (nbd[pos - 1] == d2 and nb[pos - 1] > q)):
+                    nb[pos] = nb[pos - 1]
+                    nbd[pos] = nbd[pos - 1]
+                    pos -= 1
+                nb[pos] = q
+                nbd[pos] = d2
+                count += 1
     for x in range(count):
         for y in range(x + 1, count):
             u = nb[x]
@@ -682,7 +689,7 @@ def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, order, 
                 or nx * N[w, 0] + ny * N[w, 1] + nz * N[w, 2] <= 0.0
             ):
                 continue
-            if _ball_is_empty(P, cx, cy, cz, radius, v, u, w, origin, cell, dims, keys, starts, order, margin):
+            if _ball_is_empty(P, cx, cy, cz, radius, v, u, w, origin, cell, dims, keys, starts, rows, order, margin):
                 return v, u, w
     return -1, -1, -1
 
@@ -756,7 +763,7 @@ def _run_pass(
         while seed_cursor < n:
             v = order[seed_cursor]
             if vhead[v] < 0:
-                s0, s1, s2 = _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, order, margin, 0.3, nb, nbd)
+                s0, s1, s2 = _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd)
                 if s0 >= 0:
                     if counters[0] + 1 > faces.shape[0] or counters[1] + 3 > ev.shape[0]:
                         return counters[0] - start_faces, n_seeds, 1
