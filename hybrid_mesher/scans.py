@@ -691,6 +691,17 @@ def _barycentric(P, a, b, c, q, rx, ry, rz):
 
 
 @numba.njit(cache=True, inline="always")
+def _set_face(faces, nbr, f, a, b, c, across_ab, across_bc, across_ca):
+    """Face ``f`` becomes (a, b, c), with the faces across its edges a-b, b-c and c-a."""
+    faces[f, 0] = a
+    faces[f, 1] = b
+    faces[f, 2] = c
+    nbr[f, 0] = across_ab
+    nbr[f, 1] = across_bc
+    nbr[f, 2] = across_ca
+
+
+@numba.njit(cache=True, inline="always")
 def _local(faces, f, v):
     for j in range(3):
         if faces[f, j] == v:
@@ -774,18 +785,8 @@ def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
     B = nbr[f, (k + 2) % 3]  # across x -> u
     C = nbr[g, (jg + 1) % 3]  # across u -> y
     D = nbr[g, (jg + 2) % 3]  # across y -> w
-    faces[f, 0] = u
-    faces[f, 1] = y
-    faces[f, 2] = x
-    nbr[f, 0] = C
-    nbr[f, 1] = g
-    nbr[f, 2] = B
-    faces[g, 0] = y
-    faces[g, 1] = w
-    faces[g, 2] = x
-    nbr[g, 0] = D
-    nbr[g, 1] = A
-    nbr[g, 2] = f
+    _set_face(faces, nbr, f, u, y, x, C, g, B)
+    _set_face(faces, nbr, g, y, w, x, D, A, f)
     _relink(faces, nbr, C, y, u, f)
     _relink(faces, nbr, A, x, w, g)
     _edge_remove(table, _edge_key(np.int64(u), np.int64(w), n))
@@ -868,21 +869,9 @@ def _insert_kernel(
             f1 = nf
             f2 = nf + 1
             nf += 2
-            faces[f, 2] = q
-            faces[f1, 0] = b
-            faces[f1, 1] = c
-            faces[f1, 2] = q
-            faces[f2, 0] = c
-            faces[f2, 1] = a
-            faces[f2, 2] = q
-            nbr[f, 1] = f1
-            nbr[f, 2] = f2
-            nbr[f1, 0] = B
-            nbr[f1, 1] = f2
-            nbr[f1, 2] = f
-            nbr[f2, 0] = C
-            nbr[f2, 1] = f
-            nbr[f2, 2] = f1
+            _set_face(faces, nbr, f, a, b, q, A, f1, f2)
+            _set_face(faces, nbr, f1, b, c, q, B, f2, f)
+            _set_face(faces, nbr, f2, c, a, q, C, f, f1)
             _relink(faces, nbr, B, c, b, f1)
             _relink(faces, nbr, C, a, c, f2)
             stack[0] = f
@@ -923,30 +912,10 @@ def _insert_kernel(
                 f1 = nf
                 g1 = nf + 1
                 nf += 2
-                faces[f, 0] = u
-                faces[f, 1] = q
-                faces[f, 2] = x
-                nbr[f, 0] = g1
-                nbr[f, 1] = f1
-                nbr[f, 2] = B
-                faces[f1, 0] = q
-                faces[f1, 1] = w
-                faces[f1, 2] = x
-                nbr[f1, 0] = g
-                nbr[f1, 1] = A
-                nbr[f1, 2] = f
-                faces[g, 0] = w
-                faces[g, 1] = q
-                faces[g, 2] = y
-                nbr[g, 0] = f1
-                nbr[g, 1] = g1
-                nbr[g, 2] = D
-                faces[g1, 0] = q
-                faces[g1, 1] = u
-                faces[g1, 2] = y
-                nbr[g1, 0] = f
-                nbr[g1, 1] = C
-                nbr[g1, 2] = g
+                _set_face(faces, nbr, f, u, q, x, g1, f1, B)
+                _set_face(faces, nbr, f1, q, w, x, g, A, f)
+                _set_face(faces, nbr, g, w, q, y, f1, g1, D)
+                _set_face(faces, nbr, g1, q, u, y, f, C, g)
                 _relink(faces, nbr, A, x, w, f1)
                 _relink(faces, nbr, C, y, u, g1)
                 stack[0] = f
@@ -961,18 +930,8 @@ def _insert_kernel(
                     continue
                 f1 = nf
                 nf += 1
-                faces[f, 0] = u
-                faces[f, 1] = q
-                faces[f, 2] = x
-                nbr[f, 0] = -1
-                nbr[f, 1] = f1
-                nbr[f, 2] = B
-                faces[f1, 0] = q
-                faces[f1, 1] = w
-                faces[f1, 2] = x
-                nbr[f1, 0] = -1
-                nbr[f1, 1] = A
-                nbr[f1, 2] = f
+                _set_face(faces, nbr, f, u, q, x, -1, f1, B)
+                _set_face(faces, nbr, f1, q, w, x, -1, A, f)
                 _relink(faces, nbr, A, x, w, f1)
                 stack[0] = f
                 stack[1] = f1
