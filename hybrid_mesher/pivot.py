@@ -26,6 +26,7 @@ import numba
 import numpy as np
 
 from .config import TOLERANCES, Settings
+from .geometry import triangle_edges
 
 __all__ = ["PivotPass", "PivotResult", "ball_pivot"]
 
@@ -194,15 +195,7 @@ def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
 @numba.njit(cache=True, inline="always")
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
-    ax = P[j, 0] - P[i, 0]
-    ay = P[j, 1] - P[i, 1]
-    az = P[j, 2] - P[i, 2]
-    bx = P[k, 0] - P[i, 0]
-    by = P[k, 1] - P[i, 1]
-    bz = P[k, 2] - P[i, 2]
-    nx = ay * bz - az * by
-    ny = az * bx - ax * bz
-    nz = ax * by - ay * bx
+    ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, i, j, k)
     n2 = nx * nx + ny * ny + nz * nz
     a2 = ax * ax + ay * ay + az * az
     b2 = bx * bx + by * by + bz * bz
@@ -313,15 +306,7 @@ def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queu
 @numba.njit(cache=True, inline="always")
 def _inside_wedge(P, v, p, q, dx, dy, dz):
     """Does direction d from v point into triangle (v, p, q) (strictly, near its plane)?"""
-    ax = P[p, 0] - P[v, 0]
-    ay = P[p, 1] - P[v, 1]
-    az = P[p, 2] - P[v, 2]
-    bx = P[q, 0] - P[v, 0]
-    by = P[q, 1] - P[v, 1]
-    bz = P[q, 2] - P[v, 2]
-    nx = ay * bz - az * by
-    ny = az * bx - ax * bz
-    nz = ax * by - ay * bx
+    ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, v, p, q)
     # a x d and d x b must both point along the face normal
     s1 = nx * (ay * dz - az * dy) + ny * (az * dx - ax * dz) + nz * (ax * dy - ay * dx)
     s2 = nx * (dy * bz - dz * by) + ny * (dz * bx - dx * bz) + nz * (dx * by - dy * bx)
@@ -366,15 +351,7 @@ def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
     (both new edges pass beside the old face while its edges lie inside the new corner).
     Directions are compared in v's tangent plane: the corner's own plane tilts wherever v or
     a neighbour lies off the surface by noise, and would show neighbours inside it that are not."""
-    ax = P[p, 0] - P[v, 0]
-    ay = P[p, 1] - P[v, 1]
-    az = P[p, 2] - P[v, 2]
-    bx = P[q, 0] - P[v, 0]
-    by = P[q, 1] - P[v, 1]
-    bz = P[q, 2] - P[v, 2]
-    fx = ay * bz - az * by
-    fy = az * bx - ax * bz
-    fz = ax * by - ay * bx
+    ax, ay, az, bx, by, bz, fx, fy, fz = triangle_edges(P, v, p, q)
     nx = N[v, 0]
     ny = N[v, 1]
     nz = N[v, 2]

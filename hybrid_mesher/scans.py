@@ -62,6 +62,7 @@ from .io.conf import ScanPose, is_conf, read_conf
 from .io.ply_reader import COORDINATE_PROPERTIES, NORMAL_PROPERTIES, read_cloud
 from .io.ply_writer import PlyMeshWriter
 from .normals import estimate_normals, orient_normals_towards, pca_normals
+from .geometry import triangle_edges
 from .pivot import _hash_slot
 from .stats import PeakMemoryMonitor, RunTimer
 
@@ -647,15 +648,7 @@ def _fill_edges(faces, nf, table, fill, n):
 
 @numba.njit(cache=True, inline="always")
 def _unit_normal(P, a, b, c):
-    ex = P[b, 0] - P[a, 0]
-    ey = P[b, 1] - P[a, 1]
-    ez = P[b, 2] - P[a, 2]
-    fx = P[c, 0] - P[a, 0]
-    fy = P[c, 1] - P[a, 1]
-    fz = P[c, 2] - P[a, 2]
-    nx = ey * fz - ez * fy
-    ny = ez * fx - ex * fz
-    nz = ex * fy - ey * fx
+    ex, ey, ez, fx, fy, fz, nx, ny, nz = triangle_edges(P, a, b, c)
     length = math.sqrt(nx * nx + ny * ny + nz * nz)
     if length == 0.0:
         return 0.0, 0.0, 0.0
@@ -668,15 +661,7 @@ def _barycentric(P, a, b, c, q, rx, ry, rz):
 
     Returns ok (the triangle faces r, not edge-on), the barycentric coordinates of q's
     projection, and the signed distance from q along r to the triangle's plane."""
-    ex = P[b, 0] - P[a, 0]
-    ey = P[b, 1] - P[a, 1]
-    ez = P[b, 2] - P[a, 2]
-    fx = P[c, 0] - P[a, 0]
-    fy = P[c, 1] - P[a, 1]
-    fz = P[c, 2] - P[a, 2]
-    nx = ey * fz - ez * fy
-    ny = ez * fx - ex * fz
-    nz = ex * fy - ey * fx
+    ex, ey, ez, fx, fy, fz, nx, ny, nz = triangle_edges(P, a, b, c)
     area = nx * rx + ny * ry + nz * rz  # twice the area of the triangle's shadow along r
     nl = math.sqrt(nx * nx + ny * ny + nz * nz)
     if not area > 1e-9 * nl:
