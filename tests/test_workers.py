@@ -105,6 +105,17 @@ CLOUDS = {
 }
 
 
+def _torus_job(tmp_path: Path, with_normals: bool = False) -> tuple[Path, Path]:
+    """The small torus as a PLY file in a folder of its own, and an empty output folder
+    (which must stay empty after a failed or interrupted run)."""
+    points, normals = torus_cloud(290, 48, major=3.0, minor=0.5)
+    rows = vertex_array(points, normals) if with_normals else vertex_array(points)
+    src = write_ply_file(Path(tempfile.mkdtemp(dir=tmp_path)) / "t.ply", rows)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    return src, out_dir
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """Each cloud, with and without normals in the file, meshed in 1 slice and in 3 slices by 1, 2 (and 3) workers."""
@@ -275,10 +286,7 @@ def test_memory_limit_is_shared_by_the_workers(tmp_path):
 
 
 def test_interrupt_stops_the_workers_and_leaves_nothing(tmp_path):
-    points, _ = torus_cloud(290, 48, major=3.0, minor=0.5)
-    src = write_ply_file(Path(tempfile.mkdtemp(dir=tmp_path)) / "t.ply", vertex_array(points))
-    out_dir = tmp_path / "out"
-    out_dir.mkdir()
+    src, out_dir = _torus_job(tmp_path)
     before = _pool_children()
     seen = set()
 
@@ -294,10 +302,7 @@ def test_interrupt_stops_the_workers_and_leaves_nothing(tmp_path):
 
 
 def test_worker_error_is_raised_and_cleans_up(tmp_path):
-    points, normals = torus_cloud(290, 48, major=3.0, minor=0.5)
-    src = write_ply_file(Path(tempfile.mkdtemp(dir=tmp_path)) / "t.ply", vertex_array(points, normals))
-    out_dir = tmp_path / "out"
-    out_dir.mkdir()
+    src, out_dir = _torus_job(tmp_path, with_normals=True)
     seen = set()
 
     def damage(i):
@@ -314,10 +319,7 @@ def test_worker_error_is_raised_and_cleans_up(tmp_path):
 
 
 def test_killed_worker_fails_the_run_in_one_line(tmp_path):
-    points, normals = torus_cloud(290, 48, major=3.0, minor=0.5)
-    src = write_ply_file(Path(tempfile.mkdtemp(dir=tmp_path)) / "t.ply", vertex_array(points, normals))
-    out_dir = tmp_path / "out"
-    out_dir.mkdir()
+    src, out_dir = _torus_job(tmp_path, with_normals=True)
     seen = set()
 
     def kill(i):
