@@ -56,8 +56,9 @@ class Settings:
         other side ("ball rotated in 3D").
     region_points : int
         Points per region of the first pivoting pass: clouds of at least twice as many are
-        cut into ``n // region_points`` slabs (at most 16) pivoted in parallel threads before
-        one pass over all points closes the seams; 0 pivots the whole cloud at once. The
+        cut into ``n // region_points`` slabs (at most 16) pivoted in parallel threads
+        (each adds faces between its own points only) before one pass over all points
+        closes the seams; 0 pivots the whole cloud at once. The
         regions depend on the cloud only, so the output does not depend on the threads.
     """
 

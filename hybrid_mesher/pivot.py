@@ -8,16 +8,23 @@ Data structures inside the kernel
 ---------------------------------
 * ``faces (F, 3) int32``: output triangles, counter-clockwise seen from the normal side.
 * Edges ``ev (E, 2) int32``: the edge as directed in the first face that used it, with
-  ``eopp (E,)`` that face's third vertex and ``enf (E,)`` the number of faces (1 = front
-  edge, 2 = interior). Each vertex keeps a singly linked list of its incident edges
-  (``vhead (n,)`` and ``enext (E, 2)``), so finding an edge walks a handful of entries.
-* A FIFO ring buffer of front edges to pivot.
+  ``eopp (E,)`` that face's third vertex, ``eopp2 (E,)`` the second face's, and
+  ``enf (E,)`` the number of faces (1 = front edge, 2 = interior, 0 = free slot). Each
+  vertex keeps a singly linked list of its incident edges (``vhead (n,)`` and
+  ``enext (E, 2)``), so finding an edge walks a handful of entries.
+* A vertex with no front edge left is closed: no face is ever added at it again. An
+  interior edge between two closed vertices is never looked at again either, so its slot
+  is released and reused: the edge arrays hold about the front and its neighbourhood,
+  not the whole mesh (a few per cent of its edges on a closed surface).
+* A FIFO ring buffer of front edges to pivot; edge creation stamps, so that each pass
+  revisits the front edges oldest first, whatever slots they took.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
@@ -28,7 +35,7 @@ import numpy as np
 from .config import TOLERANCES, Settings
 from .geometry import triangle_edges
 
-__all__ = ["PivotPass", "PivotResult", "ball_pivot"]
+__all__ = ["PivotPass", "PivotResult", "ball_pivot", "warm_up"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,12 +76,16 @@ class PivotResult:
 class _Grid:
     origin: np.ndarray  # (3,) float64
     cell: float
-    dims: np.ndarray  # (3,) int64
+    #: (6,) int64: cells along x, y, z, then the strides of the cell key
+    #: ``i * dims[3] + j * dims[4] + k * dims[5]``; the longest axis has the largest stride,
+    #: so that a slab of cells across it is one range of the sorted points
+    dims: np.ndarray
     keys: np.ndarray  # (h, 2) int64 hash table of occupied cells: (cell key, cell number) or (-1, -1)
-    starts: np.ndarray  # (c + 1,) int64 offsets into order, by cell number
-    order: np.ndarray  # (n,) int64 point indices sorted by cell key
-    #: (c, 9, 2) int64: for each occupied cell, the ranges in ``order`` of its 27 neighbours, one
-    #: per row of three cells along x (consecutive keys, so their points are contiguous)
+    starts: np.ndarray  # (c + 1,) int32 offsets into order, by cell number
+    order: np.ndarray  # (n,) int32 point indices sorted by cell key
+    #: (c, 9, 2) int32: for each occupied cell, the ranges in ``order`` of its 27 neighbours, one
+    #: per row of three cells along the unit-stride axis (consecutive keys, so their points
+    #: are contiguous)
     rows: np.ndarray
 
 
@@ -98,16 +109,76 @@ def _fill_hash(table, cell_keys):
         table[h, 1] = c
 
 
+@numba.njit(cache=True, inline="always")
+def _hash_find(table, key):
+    """Cell number of an occupied cell's key, or -1."""
+    mask = table.shape[0] - 1
+    h = _hash_slot(key, mask)
+    while True:
+        stored = table[h, 0]
+        if stored == key:
+            return table[h, 1]
+        if stored < 0:
+            return -1
+        h = (h + 1) & mask
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_keys(points, origin, cell, strides, keys):
+    """Key of each point's cell (one loop instead of several (n, 3) temporaries)."""
+    for p in range(points.shape[0]):
+        keys[p] = (
+            np.int64(math.floor((points[p, 0] - origin[0]) / cell)) * strides[0]
+            + np.int64(math.floor((points[p, 1] - origin[1]) / cell)) * strides[1]
+            + np.int64(math.floor((points[p, 2] - origin[2]) / cell)) * strides[2]
+        )
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_rows(uniq, starts, table, s1, s2, rows):
+    """For each occupied cell, the ranges of its 9 rows of three neighbour cells (keys
+    ``centre - 1 .. centre + 1`` with ``centre = key + s1 * dj + s2 * dk``); empty rows get
+    an empty range."""
+    for c in range(uniq.shape[0]):
+        r = 0
+        for dj in range(-1, 2):
+            for dk in range(-1, 2):
+                centre = uniq[c] + s1 * dj + s2 * dk
+                first = -1
+                last = -1
+                for dx in range(-1, 2):
+                    q = _hash_find(table, centre + dx)
+                    if q >= 0:
+                        if first < 0:
+                            first = q
+                        last = q
+                if first >= 0:
+                    rows[c, r, 0] = starts[first]
+                    rows[c, r, 1] = starts[last + 1]
+                else:
+                    rows[c, r, 0] = 0
+                    rows[c, r, 1] = 0
+                r += 1
+
+
 def _build_grid(points: np.ndarray, cell: float) -> _Grid:
     """Uniform grid over the points with cubic cells of side ``cell``.
 
     Occupied cells are found through an open-addressing hash table: one or two probes per
     lookup instead of a binary search over all cells, for the 27 lookups of every pivot."""
-    origin = points.min(axis=0) - cell
-    ijk = np.floor((points - origin) / cell).astype(np.int64)
-    dims = ijk.max(axis=0) + 2
-    keys = ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
-    del ijk
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    lower = points.min(axis=0)
+    origin = lower - cell
+    # floor is monotone: the largest cell index is that of the largest coordinate
+    dims = np.floor((points.max(axis=0) - origin) / cell).astype(np.int64) + 2
+    # shortest axis: unit stride (rows of three cells); longest: the largest stride
+    by_extent = np.argsort(dims, kind="stable")
+    strides = np.zeros(3, np.int64)
+    strides[by_extent[0]] = 1
+    strides[by_extent[1]] = dims[by_extent[0]]
+    strides[by_extent[2]] = dims[by_extent[0]] * dims[by_extent[1]]
+    keys = np.empty(len(points), np.int64)
+    _cell_keys(points, origin, float(cell), strides, keys)
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
     del keys
@@ -116,20 +187,19 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
     new_run[:1] = True
     np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new_run[1:])
     starts = np.flatnonzero(new_run)
+    del new_run
     uniq = sorted_keys[starts]
-    starts = np.append(starts, len(points)).astype(np.int64)
+    del sorted_keys
+    starts = np.append(starts, len(points)).astype(np.int32)
     size = 1 << max(4, int(np.ceil(np.log2(2 * len(uniq) + 1))))  # load factor at most 1/2
     table = np.full((size, 2), -1, np.int64)
-    _fill_hash(table, uniq.astype(np.int64))
+    _fill_hash(table, uniq)
     # one lookup of the midpoint's cell then gives all 27 neighbours in 9 ranges, instead of
     # 27 hash probes (random memory accesses) per pivot; occupied cells never touch the
     # grid's border (it has a free layer), so key +- 1 stays in the row
-    rows = np.empty((len(uniq), 9, 2), np.int64)
-    for r, (dj, dk) in enumerate((dj, dk) for dj in (-1, 0, 1) for dk in (-1, 0, 1)):
-        centre = uniq + dims[0] * (dj + dims[1] * dk)
-        rows[:, r, 0] = starts[np.searchsorted(uniq, centre - 1, side="left")]
-        rows[:, r, 1] = starts[np.searchsorted(uniq, centre + 1, side="right")]
-    return _Grid(origin, float(cell), dims.astype(np.int64), table, starts, order.astype(np.int64), rows)
+    rows = np.empty((len(uniq), 9, 2), np.int32)
+    _fill_rows(uniq, starts, table, strides[by_extent[1]], strides[by_extent[2]], rows)
+    return _Grid(origin, float(cell), np.concatenate([dims, strides]).astype(np.int64), table, starts, order.astype(np.int32), rows)
 
 
 # --------------------------------------------------------------------------- kernel helpers
@@ -149,7 +219,7 @@ def _cell_number(i, j, k, dims, keys):
     """Number of the occupied cell (i, j, k), or -1 when it is empty or out of bounds."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
         return -1
-    key = i + dims[0] * (j + dims[1] * k)
+    key = i * dims[3] + j * dims[4] + k * dims[5]
     mask = keys.shape[0] - 1
     h = _hash_slot(key, mask)
     while True:
@@ -166,7 +236,7 @@ def _cell_range(i, j, k, dims, keys, starts):
     """Range in ``order`` of the points in cell (i, j, k); empty when out of bounds."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
         return 0, 0
-    key = i + dims[0] * (j + dims[1] * k)
+    key = i * dims[3] + j * dims[4] + k * dims[5]
     mask = keys.shape[0] - 1
     h = _hash_slot(key, mask)
     while True:
@@ -184,7 +254,7 @@ def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     """Range in ``order`` of block ``r`` of the 27 cells around cell (ci, cj, ck).
 
     ``here`` is that cell's number (:func:`_cell_number`). When it is occupied its table
-    gives the neighbours in 9 blocks (rows of three cells along x); when it is empty each
+    gives the neighbours in 9 blocks (rows of three cells along the unit-stride axis); when it is empty each
     of the 27 cells is a block, looked up on its own. Loop ``r`` over
     ``range(9 if here >= 0 else 27)``."""
     if here >= 0:
@@ -257,23 +327,30 @@ def _on_front(vhead, ev, enext, enf, v):
 
 
 @numba.njit(cache=True)
-def _new_edge(a, b, opp, ev, eopp, enf, enext, vhead, counters):
-    e = counters[1]
-    counters[1] += 1
+def _new_edge(a, b, opp, ev, eopp, eopp2, enf, enext, vhead, counters, stamp):
+    e = counters[4]
+    if e >= 0:  # a released slot
+        counters[4] = enext[e, 0]
+        counters[7] -= 1
+    else:
+        e = counters[1]
+        counters[1] += 1
     ev[e, 0] = a
     ev[e, 1] = b
     eopp[e] = opp
+    eopp2[e] = -1
     enf[e] = 1
-    enext[e, 0] = vhead[a]
+    stamp[e] = counters[6]
+    counters[6] += 1
+    enext[e, 0] = max(vhead[a], -1)
     vhead[a] = e
-    enext[e, 1] = vhead[b]
+    enext[e, 1] = max(vhead[b], -1)
     vhead[b] = e
     return e
 
 
 @numba.njit(cache=True)
 def _push(queue, inq, counters, e):
-    # counters: [n_faces, n_edges, q_head, q_size]
     if inq[e]:
         return
     cap = queue.shape[0]
@@ -282,9 +359,52 @@ def _push(queue, inq, counters, e):
     inq[e] = True
 
 
+@numba.njit(cache=True, inline="always")
+def _unlink(v, e, ev, enext, vhead):
+    """Take edge e out of vertex v's list (v is closed: an empty list becomes -2)."""
+    prev = -1
+    f = vhead[v]
+    while f != e:
+        prev = f
+        f = enext[f, 0] if ev[f, 0] == v else enext[f, 1]
+    nxt = enext[e, 0] if ev[e, 0] == v else enext[e, 1]
+    if prev < 0:
+        vhead[v] = nxt if nxt >= 0 else -2
+    elif ev[prev, 0] == v:
+        enext[prev, 0] = nxt
+    else:
+        enext[prev, 1] = nxt
+
+
 @numba.njit(cache=True)
-def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq):
-    """Append triangle (a, b, c); glue to existing front edges, create the others."""
+def _release_edge(e, ev, enf, enext, vhead, counters):
+    """Free the slot of an interior edge between two closed vertices."""
+    _unlink(ev[e, 0], e, ev, enext, vhead)
+    _unlink(ev[e, 1], e, ev, enext, vhead)
+    enf[e] = 0
+    enext[e, 0] = counters[4]
+    counters[4] = e
+    counters[7] += 1
+
+
+@numba.njit(cache=True)
+def _release_vertex(u, ev, enf, enext, vhead, counters, inq):
+    """Vertex u has no front edge left, so no face will ever be added at it: free its edges
+    whose other end is closed too (no test looks at edges between closed vertices).
+    Edges still queued are freed when they come off the queue."""
+    e = vhead[u]
+    while e >= 0:
+        s = 0 if ev[e, 0] == u else 1
+        nxt = enext[e, s]
+        if not inq[e] and not _on_front(vhead, ev, enext, enf, ev[e, 1 - s]):
+            _release_edge(e, ev, enf, enext, vhead, counters)
+        e = nxt
+
+
+@numba.njit(cache=True)
+def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, release):
+    """Append triangle (a, b, c); glue to existing front edges, create the others; with
+    ``release``, free the edges around vertices it closes."""
     f = counters[0]
     faces[f, 0] = a
     faces[f, 1] = b
@@ -299,8 +419,13 @@ def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queu
             enf[e] = 2
             eopp2[e] = o
         else:
-            e = _new_edge(u, w, o, ev, eopp, enf, enext, vhead, counters)
+            e = _new_edge(u, w, o, ev, eopp, eopp2, enf, enext, vhead, counters, stamp)
             _push(queue, inq, counters, e)
+    if release:
+        for t in range(3):
+            u = a if t == 0 else (b if t == 1 else c)
+            if not _on_front(vhead, ev, enext, enf, u):
+                _release_vertex(u, ev, enf, enext, vhead, counters, inq)
 
 
 @numba.njit(cache=True, inline="always")
@@ -400,7 +525,7 @@ def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     It contains the directed edges a->b, b->k, k->a; any of them that already exists must be
     a front edge directed the other way (so the new face glues onto it). Each edge it adds
     must leave both its vertices through a free sector."""
-    if vhead[k] >= 0 and not _on_front(vhead, ev, enext, enf, k):
+    if vhead[k] != -1 and not _on_front(vhead, ev, enext, enf, k):  # closed
         return False
     for t in range(3):
         u = a if t == 0 else (b if t == 1 else k)
@@ -607,9 +732,12 @@ def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, sta
 
 
 @numba.njit(cache=True)
-def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd):
-    """A seed triangle at unused vertex v: two unused neighbours, normals agreeing, an
-    empty ball on the normal side. Returns (v, u, w) counter-clockwise or (-1, -1, -1)."""
+def _find_seed(
+    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, own_lo, own_hi
+):
+    """A seed triangle at unused vertex v: two unused neighbours in the owned range
+    [own_lo, own_hi), normals agreeing, an empty ball on the normal side (all points count).
+    Returns (v, u, w) counter-clockwise or (-1, -1, -1)."""
     reach2 = 4.0 * radius * radius
     ci, cj, ck = _cell_of(P[v, 0], P[v, 1], P[v, 2], origin, cell)
     count = 0
@@ -634,7 +762,8 @@ def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, o
             ry += N[q, 1]
             rz += N[q, 2]
             n_ref += 1
-            if q == v or vhead[q] >= 0 or d2 == 0.0:
+            # (another region's vertices are not looked at: their state belongs to its thread)
+            if q == v or q < own_lo or q >= own_hi or vhead[q] != -1 or d2 == 0.0:
                 continue
             if count < nb.shape[0]:
                 # insertion into the distance-sorted neighbour list (ties by index)
@@ -671,6 +800,12 @@ def _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, o
     return -1, -1, -1
 
 
+@numba.njit(cache=True, inline="always")
+def _room(ev, counters):
+    """Edge slots left: never used, or released."""
+    return ev.shape[0] - counters[1] + counters[7]
+
+
 @numba.njit(cache=True, nogil=True)
 def _run_pass(
     P,
@@ -693,6 +828,10 @@ def _run_pass(
     counters,
     queue,
     inq,
+    stamp,
+    own_lo,
+    own_hi,
+    resume,
     rotate,
     fold_cos,
     eps,
@@ -701,71 +840,98 @@ def _run_pass(
 ):
     """One pass at one ball radius: pivot every front edge, then seed new components.
 
-    Runs without the GIL, so regions can be pivoted by parallel threads.
-    Returns (triangles added, seeds, status) with status 1 when the preallocated capacity
-    ran out (the caller grows the arrays and starts over)."""
-    n = P.shape[0]
+    Only vertices in [own_lo, own_hi) get faces; where the ball first touches another
+    point, the edge stays on the front for a later pass over all points. Runs without the
+    GIL, so regions (disjoint owned ranges) can be pivoted by parallel threads.
+    Returns (triangles added, seeds, status) with status 1 when the capacity ran out before
+    the next step: the caller grows the arrays and calls again with ``resume``, which goes on
+    exactly where this call stopped."""
     start_faces = counters[0]
     n_seeds = 0
     nb = np.empty(max_neighbors, dtype=np.int64)
     nbd = np.empty(max_neighbors, dtype=np.float64)
-    # every current front edge gets another chance with this ball
-    for e in range(counters[1]):
-        if enf[e] == 1:
+    if not resume:
+        # every current front edge gets another chance with this ball, oldest first
+        m = 0
+        for e in range(counters[1]):
+            if enf[e] == 1:
+                m += 1
+        front = np.empty(m, np.int64)
+        m = 0
+        for e in range(counters[1]):
+            if enf[e] == 1:
+                front[m] = e
+                m += 1
+        for e in front[np.argsort(stamp[front])]:
             _push(queue, inq, counters, e)
-    seed_cursor = 0
+        counters[5] = 0
     while True:
         while counters[3] > 0:
+            if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 2:
+                return counters[0] - start_faces, n_seeds, 1
             e = queue[counters[2]]
             counters[2] = (counters[2] + 1) % queue.shape[0]
             counters[3] -= 1
             inq[e] = False
             if enf[e] != 1:
+                if enf[e] == 2 and not (
+                    _on_front(vhead, ev, enext, enf, ev[e, 0]) or _on_front(vhead, ev, enext, enf, ev[e, 1])
+                ):
+                    _release_edge(e, ev, enf, enext, vhead, counters)  # (kept while queued)
                 continue
-            if counters[0] + 1 > faces.shape[0] or counters[1] + 2 > ev.shape[0]:
-                return counters[0] - start_faces, n_seeds, 1
             a = ev[e, 0]
             b = ev[e, 1]
             k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, 3, fold_cos, eps)
+            if k >= 0 and (k < own_lo or k >= own_hi):
+                continue  # another region's point: the pass over all points decides
             if k < 0 and rotate:
                 k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, 2, fold_cos, eps)
+                if k >= 0 and (k < own_lo or k >= own_hi):
+                    continue
             if k < 0 or not _face_allowed(P, N, b, a, k, vhead, ev, eopp, eopp2, enext, enf):
                 k = _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos)
                 if k < 0:
                     continue
-            _add_face(b, a, k, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+            _add_face(b, a, k, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, True)
         # the front is exhausted: look for a seed among the unused points (grid order keeps
         # consecutive seeds close together)
         found = False
-        while seed_cursor < n:
-            v = order[seed_cursor]
-            if vhead[v] < 0:
-                s0, s1, s2 = _find_seed(P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd)
+        while counters[5] < order.shape[0]:
+            v = order[counters[5]]
+            if own_lo <= v < own_hi and vhead[v] == -1:
+                s0, s1, s2 = _find_seed(
+                    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd, own_lo, own_hi
+                )
                 if s0 >= 0:
-                    if counters[0] + 1 > faces.shape[0] or counters[1] + 3 > ev.shape[0]:
+                    if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 3:
                         return counters[0] - start_faces, n_seeds, 1
-                    _add_face(s0, s1, s2, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+                    _add_face(s0, s1, s2, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, True)
                     n_seeds += 1
                     found = True
                     break
-            seed_cursor += 1
+            counters[5] += 1
         if not found:
             break
     return counters[0] - start_faces, n_seeds, 0
 
 
 @numba.njit(cache=True, nogil=True)
-def _load_faces(init, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq):
-    """Enter the given faces into the edge structure; returns 1 when the capacity ran out."""
-    for f in range(init.shape[0]):
-        if counters[0] + 1 > faces.shape[0] or counters[1] + 3 > ev.shape[0]:
-            return 1
-        _add_face(init[f, 0], init[f, 1], init[f, 2], faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq)
+def _load_faces(init, start, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp):
+    """Enter faces ``init[start:]`` into the edge structure. Returns the number of faces
+    entered so far: less than ``len(init)`` when the capacity ran out (grow, call again)."""
+    for f in range(start, init.shape[0]):
+        if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 3:
+            return f
+        # nothing is released while loading: given faces may close a vertex and reopen it
+        _add_face(init[f, 0], init[f, 1], init[f, 2], faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, False)
     # initial faces are given; their edges get pivoted at the start of each pass instead
     counters[2] = 0
     counters[3] = 0
     inq[:] = False
-    return 0
+    for v in range(vhead.shape[0]):
+        if vhead[v] >= 0 and not _on_front(vhead, ev, enext, enf, v):
+            _release_vertex(v, ev, enf, enext, vhead, counters, inq)
+    return init.shape[0]
 
 
 # --------------------------------------------------------------------------- driver
@@ -777,204 +943,195 @@ REGION_POINTS: int = Settings.region_points
 MAX_REGIONS = 16
 
 
-def _new_state(n: int, face_cap: int, edge_cap: int) -> tuple[np.ndarray, ...]:
-    """Empty kernel state for ``n`` vertices: (faces, ev, eopp, eopp2, enf, enext, vhead,
-    counters, queue, inq), shapes as in the module docstring."""
-    return (
-        np.empty((face_cap, 3), np.int32),
-        np.empty((edge_cap, 2), np.int32),
-        np.empty(edge_cap, np.int32),
-        np.full(edge_cap, -1, np.int32),
-        np.zeros(edge_cap, np.int8),
-        np.empty((edge_cap, 2), np.int32),
-        np.full(n, -1, np.int32),
-        np.zeros(4, np.int64),
-        np.empty(edge_cap, np.int32),
-        np.zeros(edge_cap, np.bool_),
-    )
+class _Front:
+    """Kernel state of one pivoting front (shapes as in the module docstring), growable.
+
+    ``vhead (n,) int32`` is shared by all fronts of a cloud: -1 for an unused vertex, -2 for
+    a closed one whose edges were all released, else its first edge (in the front owning
+    the vertex). ``counters (8,) int64``: faces, edge slots used, queue head, queue length,
+    first released slot (-1: none), seed cursor, next edge stamp, released slots. Edge
+    stamps count creations, so that front edges are revisited oldest first whatever slot
+    they took."""
+
+    def __init__(self, vhead: np.ndarray, face_cap: int, edge_cap: int) -> None:
+        self.faces = np.empty((face_cap, 3), np.int32)
+        self.ev = np.empty((edge_cap, 2), np.int32)
+        self.eopp = np.empty(edge_cap, np.int32)
+        self.eopp2 = np.full(edge_cap, -1, np.int32)
+        self.enf = np.zeros(edge_cap, np.int8)
+        self.enext = np.empty((edge_cap, 2), np.int32)
+        self.vhead = vhead
+        self.counters = np.zeros(8, np.int64)
+        self.counters[4] = -1
+        self.queue = np.empty(edge_cap, np.int32)
+        self.inq = np.zeros(edge_cap, np.bool_)
+        self.stamp = np.empty(edge_cap, np.int64)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return (self.faces, self.ev, self.eopp, self.eopp2, self.enf, self.enext, self.vhead, self.counters, self.queue, self.inq, self.stamp)
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.counters[0])
+
+    def grow(self, edges_needed: int = 4) -> None:
+        """More room for faces and edges (whichever ran short), keeping the state."""
+        c = self.counters
+        nf, ne = int(c[0]), int(c[1])
+        if nf + 3 > len(self.faces):
+            faces = np.empty((len(self.faces) + len(self.faces) // 2 + 1024, 3), np.int32)
+            faces[:nf] = self.faces[:nf]
+            self.faces = faces
+        if len(self.ev) - ne + int(c[7]) < edges_needed:
+            cap = max(2 * len(self.ev) + 1024, ne + edges_needed)
+            for name, fill in (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None)):
+                old = getattr(self, name)
+                new = np.empty((cap,) + old.shape[1:], old.dtype) if fill is None else np.full((cap,) + old.shape[1:], fill, old.dtype)
+                new[:ne] = old[:ne]
+                setattr(self, name, new)
+            # the ring buffer starts over at 0
+            head, size, old_cap = int(c[2]), int(c[3]), len(self.queue)
+            queue = np.empty(cap, np.int32)
+            queue[:size] = self.queue[(head + np.arange(size)) % old_cap]
+            self.queue = queue
+            c[2] = 0
+
+    def boundary_edges(self) -> int:
+        return int(np.count_nonzero(self.enf[: self.counters[1]] == 1))
 
 
-def _pass(points, normals, radius: float, grid: _Grid, state, rotate_ball: bool, max_neighbors: int):
-    """One :func:`_run_pass` call on a kernel state; returns (triangles added, seeds, status)."""
-    return _run_pass(
-        points,
-        normals,
-        radius,
-        grid.origin,
-        grid.cell,
-        grid.dims,
-        grid.keys,
-        grid.starts,
-        grid.rows,
-        grid.order,
-        *state,
-        rotate_ball,
-        -0.5,
-        TOLERANCES.angle_epsilon,
-        TOLERANCES.empty_ball_margin,
-        max_neighbors,
-    )
+def _pass(P, N, radius: float, grid: _Grid, front: _Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int]):
+    """One pivoting pass on a front, growing it as needed; returns (triangles added, seeds)."""
+    added = seeds = 0
+    resume = False
+    while True:
+        a, s, status = _run_pass(
+            P,
+            N,
+            radius,
+            grid.origin,
+            grid.cell,
+            grid.dims,
+            grid.keys,
+            grid.starts,
+            grid.rows,
+            grid.order,
+            *front.arrays(),
+            own[0],
+            own[1],
+            resume,
+            rotate_ball,
+            -0.5,
+            TOLERANCES.angle_epsilon,
+            TOLERANCES.empty_ball_margin,
+            max_neighbors,
+        )
+        added, seeds = added + int(a), seeds + int(s)
+        if not status:
+            return added, seeds
+        front.grow()
+        resume = True
 
 
-def _cell_sorted(
-    points: np.ndarray, normals: np.ndarray, cell: float
-) -> tuple[np.ndarray, _Grid, np.ndarray, np.ndarray]:
+def _load(front: _Front, faces: np.ndarray) -> None:
+    """Enter given faces (vertex numbers of the sorted cloud) into a front."""
+    done = 0
+    while True:
+        done = _load_faces(faces, done, *front.arrays())
+        if done == len(faces):
+            return
+        front.grow()
+
+
+def _region_ranges(points: np.ndarray, grid: _Grid, n_regions: int) -> list[tuple[int, int]]:
+    """Slabs of whole cells across the longest axis with about equal point counts, as
+    ranges of the cell-sorted points (that axis has the largest key stride, so its cell
+    index never decreases along the sorted order)."""
+    axis = int(np.argmax(grid.dims[3:]))
+    layer = np.floor((points[:, axis] - grid.origin[axis]) / grid.cell).astype(np.int64)
+    n = len(points)
+    cuts = [0]
+    for r in range(1, n_regions):
+        cut = int(np.searchsorted(layer, layer[n * r // n_regions], side="left"))
+        if cut > cuts[-1]:
+            cuts.append(cut)
+    cuts.append(n)
+    return [(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:]) if hi - lo >= 3]
+
+
+def _pivot_region(P, N, grid: _Grid, vhead: np.ndarray, own: tuple[int, int], radius: float, rotate_ball: bool, max_neighbors: int):
+    """First pass on one region's points, against the whole cloud; returns (front, seeds)."""
+    m = own[1] - own[0]
+    front = _Front(vhead, int(2.05 * m) + 64, m // 4 + 1024)
+    _, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, own)
+    return front, seeds
+
+
+def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np.ndarray, face_cap: int) -> _Front:
+    """One front holding the live edges of the regions' fronts (renumbered, oldest first,
+    region by region) and none of their faces."""
+    live = []
+    for f in fronts:
+        ne = int(f.counters[1])
+        ids = np.flatnonzero(f.enf[:ne] != 0)
+        live.append(ids[np.argsort(f.stamp[ids], kind="stable")])
+    total = sum(len(ids) for ids in live)
+    merged = _Front(vhead, face_cap, 2 * total + 1024)
+    merged.grow(total)  # (when the capacity given is too small)
+    o = 0
+    for f, ids, (lo, hi) in zip(fronts, live, ranges):
+        new_id = np.full(int(f.counters[1]), -1, np.int32)
+        new_id[ids] = np.arange(o, o + len(ids), dtype=np.int32)
+        dst = slice(o, o + len(ids))
+        merged.ev[dst] = f.ev[ids]
+        merged.eopp[dst] = f.eopp[ids]
+        merged.eopp2[dst] = f.eopp2[ids]
+        merged.enf[dst] = f.enf[ids]
+        nxt = f.enext[ids]
+        merged.enext[dst] = np.where(nxt >= 0, new_id[np.maximum(nxt, 0)], -1)
+        merged.stamp[dst] = np.arange(o, o + len(ids))
+        head = vhead[lo:hi]
+        vhead[lo:hi] = np.where(head >= 0, new_id[np.maximum(head, 0)], head)
+        o += len(ids)
+    merged.counters[1] = merged.counters[6] = o
+    return merged
+
+
+def _cell_sorted(points: np.ndarray, normals: np.ndarray, cell: float, in_place: bool):
     """The points sorted by cell of a grid of ``cell``: the neighbours every pivot visits then
     lie close together in memory (several times fewer cache misses on large clouds).
 
     Returns
     -------
-    perm : (n,) int64
+    perm : (n,) int32
         Input index of each sorted point.
     grid : _Grid
         The grid over the sorted points (its order is the identity).
     points, normals : (n, 3) float64
-        Sorted copies.
+        Sorted: copies, or the given arrays reordered when ``in_place``.
     """
     grid = _build_grid(points, cell)
     perm = grid.order
-    grid = _Grid(grid.origin, grid.cell, grid.dims, grid.keys, grid.starts, np.arange(len(points), dtype=np.int64), grid.rows)
-    # np.take: several times faster than fancy indexing for rows
-    return perm, grid, np.take(points, perm, axis=0), np.take(normals, perm, axis=0)
-
-
-def _split_regions(points: np.ndarray, n_regions: int, band: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Slabs of about equal point counts along the longest axis.
-
-    Parameters
-    ----------
-    points : (n, 3) float64
-    n_regions : int
-    band : float
-        Points closer than this to a cut between slabs are marked.
-
-    Returns
-    -------
-    list of (sub, near)
-        ``sub (m,) int32``: the slab's points, in input order; ``near (m,) bool``: those
-        within ``band`` of a cut. Empty slabs (many equal coordinates) are left out.
-    """
-    axis = int(np.argmax(points.max(axis=0) - points.min(axis=0)))
-    c = np.ascontiguousarray(points[:, axis])
-    n = len(c)
-    kth = [n * r // n_regions for r in range(1, n_regions)]
-    cuts = np.partition(c, kth)[kth]
-    region = np.searchsorted(cuts, c, side="right").astype(np.int16)
-    by_region = np.argsort(region, kind="stable")  # radix sort of small integers
-    bounds = np.searchsorted(region[by_region], np.arange(n_regions + 1))
-    del region
-    out = []
-    for r in range(n_regions):
-        sub = by_region[bounds[r] : bounds[r + 1]].astype(np.int32)
-        if len(sub) < 3:
-            continue
-        cs = c[sub]
-        near = np.zeros(len(sub), bool)
-        if r > 0:
-            near |= cs < cuts[r - 1] + band
-        if r < n_regions - 1:
-            near |= cs > cuts[r] - band
-        out.append((sub, near))
-    return out
-
-
-@dataclass(frozen=True)
-class _RegionMesh:
-    """A region's kept triangles with their edge structure (see the module docstring).
-
-    Vertex numbers are the whole (sorted) cloud's; edge numbers are the region's own."""
-
-    sub: np.ndarray  # (m,) int32 the region's points, in the region's cell order
-    faces: np.ndarray  # (f, 3) int32
-    edges: tuple[np.ndarray, ...]  # ev (e, 2), eopp (e,), eopp2 (e,), enf (e,), enext (e, 2), vhead (m,)
-    seeds: int
-
-
-def _pivot_region(
-    points: np.ndarray,
-    normals: np.ndarray,
-    sub: np.ndarray,
-    near: np.ndarray,
-    diameter: float,
-    rotate_ball: bool,
-    max_neighbors: int,
-    rank: Future,
-) -> _RegionMesh:
-    """First pass on one slab alone; keeps the triangles away from the slab's cuts.
-
-    A kept triangle has no vertex within one ball diameter of a cut, so every point its
-    ball can contain lies in the slab: it is valid for the whole cloud, and the slabs'
-    triangles neither overlap nor share a vertex. The slab's own border triangles are left
-    out: built as if the surface ended at the cut, they would leave ragged fronts that the
-    pass over all points could not always close; without them it meets clean borders.
-    The kept triangles' edge structure is built here too, in parallel with the other
-    regions, and only copied into the whole cloud's.
-
-    Parameters
-    ----------
-    points, normals : (n, 3) float64
-        The whole cloud, in input order.
-    sub : (m,) int32
-        The slab's points.
-    near : (m,) bool
-        Those within the band along a cut.
-    rank : Future of (n,) int32
-        Where each input point goes in the whole cloud's cell order; computed while the
-        regions run, needed only for their results.
-    """
-    order, grid, ps, ns = _cell_sorted(np.take(points, sub, axis=0), np.take(normals, sub, axis=0), diameter)
-    sub, near = sub[order], near[order]
-    del order
-    m = len(sub)
-    factor = 1.0
-    while True:
-        state = _new_state(m, int(factor * (2.2 * m + 64)), int(factor * (3.3 * m + 96)))
-        _, seeds, status = _pass(ps, ns, 0.5 * diameter, grid, state, rotate_ball, max_neighbors)
-        if not status:
-            break
-        factor *= 2.0
-    del grid, ps, ns
-    faces = state[0][: state[7][0]]
-    del state
-    faces = np.ascontiguousarray(faces[~near[faces].any(axis=1)])
-    # a face set has at most 1.5 edges per face plus half its boundary edges
-    edge_cap = int(1.6 * len(faces)) + 96
-    while True:
-        state = _new_state(m, len(faces), edge_cap)
-        if not _load_faces(faces, *state):
-            break
-        edge_cap *= 2
-    ne = int(state[7][1])
-    ev, eopp, eopp2, enf, enext, vhead = state[1:7]
-    # vertex numbers of the whole cloud already here, in parallel with the other regions
-    sub = rank.result()[sub]
-    edges = (
-        sub[ev[:ne]],
-        sub[eopp[:ne]],
-        np.where(eopp2[:ne] >= 0, sub[eopp2[:ne]], -1),
-        enf[:ne].copy(),
-        enext[:ne].copy(),
-        vhead,
+    grid = _Grid(grid.origin, grid.cell, grid.dims, grid.keys, grid.starts, np.arange(len(points), dtype=np.int32), grid.rows)
+    if in_place:
+        # np.take: several times faster than fancy indexing for rows
+        points[:] = np.take(points, perm, axis=0)
+        normals[:] = np.take(normals, perm, axis=0)
+        return perm, grid, points, normals
+    return (
+        perm,
+        grid,
+        np.asarray(np.take(points, perm, axis=0), np.float64),
+        np.asarray(np.take(normals, perm, axis=0), np.float64),
     )
-    return _RegionMesh(sub, sub[faces], edges, int(seeds))
 
 
-def _merge_region(state: tuple[np.ndarray, ...], region: _RegionMesh, f0: int, e0: int) -> None:
-    """Copy a region's faces and edges into the whole cloud's kernel state at faces ``f0``
-    and edges ``e0`` on (the counters are the caller's to set).
-
-    The result is what :func:`_load_faces` would build from the regions' faces in order
-    (regions share no vertex, so none of their edges meet): only edge numbers move."""
-    faces, ev, eopp, eopp2, enf, enext, vhead = state[:7]
-    r_ev, r_eopp, r_eopp2, r_enf, r_enext, r_vhead = region.edges
-    nf, ne = len(region.faces), len(r_ev)
-    faces[f0 : f0 + nf] = region.faces
-    ev[e0 : e0 + ne] = r_ev
-    eopp[e0 : e0 + ne] = r_eopp
-    eopp2[e0 : e0 + ne] = r_eopp2
-    enf[e0 : e0 + ne] = r_enf
-    enext[e0 : e0 + ne] = np.where(r_enext >= 0, r_enext + e0, -1)
-    vhead[region.sub] = np.where(r_vhead >= 0, r_vhead + e0, -1)
+def _restore_order(arrays: tuple[np.ndarray, ...], perm: np.ndarray) -> None:
+    """Undo :func:`_cell_sorted`'s reordering in place."""
+    for a in arrays:
+        sorted_copy = a.copy()
+        a[perm] = sorted_copy
+        del sorted_copy
 
 
 def ball_pivot(
@@ -988,21 +1145,24 @@ def ball_pivot(
     on_pass: Callable[[int, int], None] | None = None,
     region_points: int = REGION_POINTS,
     workers: int = 1,
+    in_place: bool = False,
 ) -> PivotResult:
     """Mesh points by pivoting balls of the given diameters, one pass each.
 
     Clouds of at least ``2 * region_points`` points (without ``initial_faces``) get their
-    first pass region by region: slabs along the longest axis, pivoted independently (by
-    up to ``workers`` threads; the kernel runs without the GIL), keeping the triangles
-    away from the cuts; then the first pass over all points continues from them and
-    closes the seams, and the larger balls follow. The regions depend on the cloud only,
-    so the output is the same for any number of workers.
+    first pass region by region: slabs of the cell-sorted cloud along its longest axis,
+    pivoted by up to ``workers`` threads at once (the kernel runs without the GIL). A region
+    adds faces between its own points only, but against all points (every ball is empty of
+    the whole cloud), and leaves an edge on the front where its ball first touches another
+    region's point; the first pass over all points then closes the seams, and the larger
+    balls follow. The regions depend on the cloud only, so the output is the same for any
+    number of workers.
 
     Parameters
     ----------
-    points : (n, 3) float64
+    points : (n, 3) float
         Finite point coordinates (best centred near the origin for precision).
-    normals : (n, 3) float64
+    normals : (n, 3) float
         Unit normals, consistently oriented; they decide the seed orientation and reject
         triangles whose normal disagrees with its vertices'.
     diameters : list of float
@@ -1021,113 +1181,107 @@ def ball_pivot(
         ``MAX_REGIONS``); 0 pivots the whole cloud at once.
     workers : int
         Threads pivoting regions at the same time.
+    in_place : bool
+        ``points`` and ``normals`` are float64 C-contiguous arrays the caller lets this
+        function reorder during the call (instead of making sorted copies); their order is
+        restored before it returns or raises.
 
     Returns
     -------
     PivotResult
     """
-    points = np.asarray(points, dtype=np.float64)
-    normals = np.asarray(normals, dtype=np.float64)
     n = len(points)
+    if in_place:
+        for a in (points, normals):
+            if a.dtype != np.float64 or not a.flags.c_contiguous or not a.flags.writeable:
+                raise ValueError("in_place needs writeable C-contiguous float64 arrays")
+    else:
+        points = np.asarray(points)
+        normals = np.asarray(normals)
+    if n == 0:
+        return PivotResult(np.zeros((0, 3), np.int32), [PivotPass(float(d), 0, 0) for d in diameters], 0)
     d0 = float(diameters[0])
+    perm, first, P, N = _cell_sorted(points, normals, d0, in_place)
+    try:
+        return _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers)
+    finally:
+        if in_place:
+            _restore_order((points, normals), perm)
+
+
+def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers):
+    """:func:`ball_pivot` on the cell-sorted cloud; faces are returned in input numbers."""
+    n = len(P)
+    d0 = float(diameters[0])
+    vhead = np.full(n, -1, np.int32)
     n_regions = 1
     if region_points > 0 and (initial_faces is None or len(initial_faces) == 0):
         n_regions = min(MAX_REGIONS, n // region_points)
-    pool = futures = None
-    rank: Future = Future()
-    try:
-        if n_regions > 1:
-            # the regions start at once, on the input order; the whole cloud is sorted meanwhile
-            # (every point in a ball lies within one diameter of the triangle's vertices)
-            regions = _split_regions(points, n_regions, 1.01 * d0)
-            pool = ThreadPoolExecutor(max(1, min(int(workers), len(regions))))
-            futures = [
-                pool.submit(_pivot_region, points, normals, sub, near, d0, rotate_ball, max_neighbors, rank)
-                for sub, near in regions
-            ]
-            del regions
-        if n:
-            perm, first, points, normals = _cell_sorted(points, normals, d0)
-        else:
-            first, perm = None, np.zeros(0, np.int64)
-        rank_of = np.empty(n, np.int32)
-        rank_of[perm] = np.arange(n, dtype=np.int32)
-        rank.set_result(rank_of)
-    except BaseException as e:
-        rank.set_exception(e)  # lets the regions stop instead of waiting for it
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
-        raise
-    init = np.zeros((0, 3), np.int32) if initial_faces is None else rank_of[np.asarray(initial_faces, np.int64)]
-    del rank_of
-
+    parts: list[np.ndarray] = []  # faces of finished fronts, in output order
     region_added = region_seeds = 0
-    state = None
-    if pool is not None:
-        state = _new_state(n, int(2.2 * n + 64), int(3.3 * n + 96))
-        face_cap, edge_cap, counters = len(state[0]), len(state[1]), state[7]
-        with pool:
-            # in region order, each as soon as it is done (its arrays are freed at once)
-            for k, future in enumerate(futures):
-                region = future.result()
-                futures[k] = None
-                region_seeds += region.seeds
-                if state is not None:
-                    f0, e0 = int(counters[0]), int(counters[1])
-                    if f0 + len(region.faces) > face_cap or e0 + len(region.edges[0]) > edge_cap:
-                        # more than 2.2 faces per point: build the state from the faces instead
-                        init = state[0][:f0].copy()
-                        state = None
-                if state is None:
-                    init = np.concatenate([init, region.faces])
-                else:
-                    _merge_region(state, region, f0, e0)
-                    counters[0] += len(region.faces)
-                    counters[1] += len(region.edges[0])
-                del region
-        del futures
-        region_added = int(counters[0]) if state is not None else len(init)
-        logger.debug("first pass in %d regions: %d triangles", n_regions, region_added)
+    if n_regions > 1:
+        t0 = time.perf_counter()
+        ranges = _region_ranges(P, first, n_regions)
+        with ThreadPoolExecutor(max(1, min(int(workers), len(ranges)))) as pool:
+            runs = [pool.submit(_pivot_region, P, N, first, vhead, own, 0.5 * d0, rotate_ball, max_neighbors) for own in ranges]
+            results = [run.result() for run in runs]
+        fronts = [front for front, _ in results]
+        region_seeds = sum(seeds for _, seeds in results)
+        region_added = sum(f.n_faces for f in fronts)
+        parts = [f.faces[: f.n_faces] for f in fronts]
+        front = _merge_fronts(fronts, ranges, vhead, max(1024, n // 8))
+        del fronts, results
+        logger.debug(
+            "first pass in %d regions: %d triangles, %d live edges (%.2f s)",
+            len(ranges),
+            region_added,
+            int(front.counters[1]),
+            time.perf_counter() - t0,
+        )
+    else:
+        front = _Front(vhead, int(2.05 * n) + 64, n // 4 + 1024)
+        if initial_faces is not None and len(initial_faces):
+            rank_of = np.empty(n, np.int32)
+            rank_of[perm] = np.arange(n, dtype=np.int32)
+            _load(front, np.ascontiguousarray(rank_of[np.asarray(initial_faces, np.int64)]))
+            del rank_of
 
-    n_init = region_added if pool is not None else len(init)
-    factor = 1.0
-    while True:
-        if state is None:
-            state = _new_state(n, int(factor * (2.2 * n + 64)) + n_init, int(factor * (3.3 * n + 96)) + 3 * n_init)
-            if _load_faces(init, *state):
-                state = None
-                factor *= 2.0
-                continue
-        faces, enf, vhead, counters = state[0], state[4], state[6], state[7]
-        passes: list[PivotPass] = []
-        overflow = False
-        for i, d in enumerate(diameters):
-            radius = 0.5 * float(d)
-            if not (enf[: counters[1]] == 1).any() and (vhead >= 0).all():
-                # no front edge and no unused point: the pass would find nothing
-                added, seeds, status = 0, 0, 0
-            else:
-                grid = first if i == 0 else _build_grid(points, 2.0 * radius)
-                added, seeds, status = _pass(points, normals, radius, grid, state, rotate_ball, max_neighbors)
-                del grid
-            if status:
-                overflow = True
-                break
-            if i == 0:
-                added, seeds = added + region_added, seeds + region_seeds
-            passes.append(PivotPass(float(d), int(added), int(seeds)))
-            logger.info("pass diameter %.6g: %d triangles (%d seeds)", d, added, seeds)
-            if on_pass is not None:
-                on_pass(len(passes), len(diameters))
-        if not overflow:
-            break
-        # start over from the initial faces (the regions' come first in the state)
-        init = faces[:n_init].copy()
-        state = faces = enf = vhead = None
-        factor *= 2.0
-        logger.debug("pivot capacity exceeded; retrying with %.0fx capacity", factor)
-    boundary = int(np.count_nonzero(enf[: counters[1]] == 1))
-    n_faces = int(counters[0])
-    del state, enf, vhead, first, points, normals  # only the faces are needed from here on
-    out = perm.astype(np.int32)[faces[:n_faces]]
+    passes: list[PivotPass] = []
+    for i, d in enumerate(diameters):
+        radius = 0.5 * float(d)
+        if not (front.enf[: front.counters[1]] == 1).any() and (vhead != -1).all():
+            # no front edge and no unused point: the pass would find nothing
+            added = seeds = 0
+        else:
+            t0 = time.perf_counter()
+            grid = first if i == 0 else _build_grid(P, 2.0 * radius)
+            added, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, (0, n))
+            del grid
+            logger.debug("pass over all points, diameter %.6g: %.2f s", d, time.perf_counter() - t0)
+        if i == 0:
+            added, seeds = added + region_added, seeds + region_seeds
+        passes.append(PivotPass(float(d), int(added), int(seeds)))
+        logger.info("pass diameter %.6g: %d triangles (%d seeds)", d, added, seeds)
+        if on_pass is not None:
+            on_pass(len(passes), len(diameters))
+    boundary = front.boundary_edges()
+    parts.append(front.faces[: front.n_faces])
+    del front, vhead, first  # only the faces are needed from here on
+    out = np.empty((sum(len(p) for p in parts), 3), np.int32)
+    o = 0
+    for p in parts:
+        np.take(perm, p, out=out[o : o + len(p)])
+        o += len(p)
     return PivotResult(out, passes, boundary)
+
+
+def warm_up() -> None:
+    """Load the compiled kernels (from numba's cache; compiled on the very first run) by
+    pivoting a tiny cloud, so that a caller can overlap this fixed cost with reading its
+    input. Loads the same specialisations as :func:`ball_pivot` on real clouds."""
+    t = np.linspace(0.0, 1.0, 5)
+    grid = np.stack(np.meshgrid(t, t), axis=-1).reshape(-1, 2)
+    points = np.column_stack([grid, np.zeros(len(grid))])
+    normals = np.tile([0.0, 0.0, 1.0], (len(grid), 1))
+    # with a given face, so that the loading kernel is read too
+    ball_pivot(points, normals, [0.5], initial_faces=np.array([[0, 1, 5]]))

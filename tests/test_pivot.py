@@ -194,26 +194,60 @@ def test_boundary_edges_counted_on_open_surface():
     assert result.boundary_edges == report.edges_boundary > 0
 
 
-def test_regions_beyond_the_preallocated_capacity_fall_back_to_loading_faces(monkeypatch):
-    # the whole cloud's state is sized for 2.2 faces per point; when the regions' faces do
-    # not fit, they are loaded into a larger one instead: same faces either way
+@pytest.mark.parametrize("case", ["whole", "regions", "initial faces"])
+def test_fronts_grown_from_tiny_capacities_give_the_same_faces(monkeypatch, case):
+    # a pass that runs out of room stops before its next step and resumes after the arrays
+    # grow: the faces must be those of a run that never ran out
     import hybrid_mesher.pivot as pivot
 
     points, normals = sphere_cloud(6000, jitter=0.005)
-    expected = ball_pivot(points, normals, _diameters(points), region_points=1500)
-    new_state = pivot._new_state
-    calls = []
+    kwargs = {"region_points": 1500 if case == "regions" else 0}
+    if case == "initial faces":
+        kwargs["initial_faces"] = ball_pivot(points[:3000], normals[:3000], _diameters(points)[:1]).faces
+    expected = ball_pivot(points, normals, _diameters(points), **kwargs)
+    front_init = pivot._Front.__init__
+    grown = []
 
-    def small_first(n, face_cap, edge_cap):
-        if n == len(points):  # the whole cloud's (the regions' hold fewer points)
-            calls.append(face_cap)
-            if len(calls) == 1:
-                face_cap = 100
-        return new_state(n, face_cap, edge_cap)
+    def tiny(self, vhead, face_cap, edge_cap):
+        front_init(self, vhead, 4, 4)
+        grown.append(self)
 
-    monkeypatch.setattr(pivot, "_new_state", small_first)
-    result = ball_pivot(points, normals, _diameters(points), region_points=1500, workers=1)
-    report = mesh_report(result.faces, len(points))
-    assert len(calls) == 2  # the preallocated state, then the one the faces were loaded into
-    assert report.is_clean and report.edges_boundary == 0
+    monkeypatch.setattr(pivot._Front, "__init__", tiny)
+    result = ball_pivot(points, normals, _diameters(points), **kwargs)
+    assert all(len(f.faces) > 4 and len(f.ev) > 4 for f in grown)  # every front had to grow
     np.testing.assert_array_equal(result.faces, expected.faces)
+    assert mesh_report(result.faces, len(points)).is_clean
+
+
+def test_edges_between_closed_vertices_are_released(monkeypatch):
+    # once no front edge is left at both ends of an edge no test looks at it again: its slot
+    # is reused, so a closed surface keeps a small fraction of its edges at any time
+    import hybrid_mesher.pivot as pivot
+
+    points, normals = sphere_cloud(20000, jitter=0.005)
+    fronts = []
+    front_init = pivot._Front.__init__
+
+    def recorded(self, *args):
+        front_init(self, *args)
+        fronts.append(self)
+
+    monkeypatch.setattr(pivot._Front, "__init__", recorded)
+    result = ball_pivot(points, normals, _diameters(points), region_points=0)
+    assert mesh_report(result.faces, len(points)).edges_boundary == 0
+    (front,) = fronts
+    slots_used = int(front.counters[1])
+    assert slots_used < 0.25 * 1.5 * len(result.faces)
+    assert int(np.count_nonzero(front.enf[:slots_used])) == 0  # all released in the end
+
+
+def test_in_place_restores_the_arrays_and_gives_the_same_faces():
+    points, normals = sphere_cloud(6000, jitter=0.005)
+    expected = ball_pivot(points, normals, _diameters(points), region_points=1500)
+    p, n = points.copy(), normals.copy()
+    result = ball_pivot(p, n, _diameters(points), region_points=1500, in_place=True)
+    np.testing.assert_array_equal(result.faces, expected.faces)
+    np.testing.assert_array_equal(p, points)
+    np.testing.assert_array_equal(n, normals)
+    with pytest.raises(ValueError, match="in_place"):
+        ball_pivot(points.astype(np.float32), normals, _diameters(points), in_place=True)

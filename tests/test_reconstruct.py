@@ -7,6 +7,7 @@ import logging
 import numpy as np
 import pytest
 from conftest import plane_grid_cloud, sphere_cloud, torus_cloud
+from numpy.lib.recfunctions import structured_to_unstructured
 from scipy.spatial import cKDTree
 
 from hybrid_mesher import InputError, Settings, reconstruct
@@ -50,7 +51,12 @@ def test_closed_surfaces_come_out_watertight(name, given_normals):
     report = mesh_report(result.faces, len(points))
     assert report.is_clean, report
     assert report.edges_boundary == 0, report
-    assert report.vertices_used == len(points)
+    if name.endswith("-noise"):
+        # a point pushed below the surface by the noise may be rolled over by the ball
+        # (the surface closes above it, within the noise): one in a thousand at most
+        assert report.vertices_used >= 0.999 * len(points)
+    else:
+        assert report.vertices_used == len(points)
     # every face is counter-clockwise seen from outside (all test surfaces enclose their axis)
     a, b, c = (points[result.faces[:, i]] for i in range(3))
     outward = (a + b + c) / 3
@@ -128,6 +134,58 @@ def test_large_coordinate_offsets_mesh_like_the_origin():
     near = reconstruct(points, normals).faces
     far = reconstruct(points + offset, normals).faces
     np.testing.assert_array_equal(near, far)
+
+
+def _as_layout(a: np.ndarray, layout: str) -> np.ndarray:
+    """``a`` (n, 3) float32 values as the array kind named by ``layout``."""
+    if layout == "float64":
+        return a.astype(np.float64)
+    if layout == "float32":
+        return a.astype(np.float32)
+    if layout == "fortran":
+        return np.asfortranarray(a, dtype=np.float64)
+    # "vertex-view": a read-only strided view into a PLY-like vertex record, as read_cloud gives
+    rec = np.zeros(len(a), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("quality", "f4")])
+    for k, name in enumerate("xyz"):
+        rec[name] = a[:, k]
+    view = structured_to_unstructured(rec[["x", "y", "z"]], copy=False)
+    assert np.shares_memory(view, rec) and not view.flags.c_contiguous
+    view.flags.writeable = False
+    return view
+
+
+@pytest.mark.parametrize("layout", ["float64", "float32", "fortran", "vertex-view"])
+@pytest.mark.parametrize("dirty", [False, True], ids=["clean", "non-finite-duplicates-offset"])
+def test_callers_arrays_are_left_exactly_as_given(layout, dirty):
+    # the reconstruction sorts, centres and normalises its own copies; the caller's
+    # arrays keep every byte, whatever their type and layout, and only their values count
+    points, normals = sphere_cloud(3000, jitter=0.002)
+    normals = 2.5 * normals  # not unit: normalised by the reconstruction
+    if dirty:
+        points = points + [1.0e4, -2.0e4, 3.0e3]  # centred by the reconstruction
+        points[[3, 700]] = [np.nan, 0, 0], [0, np.inf, 0]
+        points = np.vstack([points, points[10:40]])  # repeated points: meshed once
+        normals = np.vstack([normals, normals[10:40]])
+    points, normals = points.astype(np.float32), normals.astype(np.float32)
+    settings = Settings(region_points=1000)  # several regions: the pivot's in-place sort too
+    reference = reconstruct(points.astype(np.float64), normals.astype(np.float64), settings=settings)
+
+    p, n = _as_layout(points, layout), _as_layout(normals, layout)
+    p_before, n_before = p.tobytes(order="A"), n.tobytes(order="A")
+    unchanged = []
+
+    def progress(stage, done, total):  # also during the pivot: not even changed for a while
+        unchanged.append(p.tobytes(order="A") == p_before and n.tobytes(order="A") == n_before)
+
+    result = reconstruct(p, n, settings=settings, progress=progress)
+
+    assert len(unchanged) > 3 and all(unchanged)
+    assert p.tobytes(order="A") == p_before and n.tobytes(order="A") == n_before
+    np.testing.assert_array_equal(result.faces, reference.faces)
+    np.testing.assert_array_equal(result.normals, reference.normals)
+    assert not np.shares_memory(result.normals, n)
+    report = mesh_report(result.faces, len(p))
+    assert report.is_clean and report.edges_boundary == 0
 
 
 @pytest.mark.parametrize(
