@@ -953,8 +953,8 @@ class _Front:
     stamps count creations, so that front edges are revisited oldest first whatever slot
     they took."""
 
-    def __init__(self, vhead: np.ndarray, face_cap: int, edge_cap: int) -> None:
-        self.faces = np.empty((face_cap, 3), np.int32)
+    def __init__(self, vhead: np.ndarray, faces: np.ndarray, edge_cap: int) -> None:
+        self.faces = faces  # (cap, 3) int32, usually a part of the cloud's output buffer
         self.ev = np.empty((edge_cap, 2), np.int32)
         self.eopp = np.empty(edge_cap, np.int32)
         self.eopp2 = np.full(edge_cap, -1, np.int32)
@@ -1059,15 +1059,27 @@ def _region_ranges(points: np.ndarray, grid: _Grid, n_regions: int) -> list[tupl
     return [(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:]) if hi - lo >= 3]
 
 
-def _pivot_region(P, N, grid: _Grid, vhead: np.ndarray, own: tuple[int, int], radius: float, rotate_ball: bool, max_neighbors: int):
+def _face_capacity(n_points: int) -> int:
+    """Faces room for a front over ``n_points`` points (a closed surface has 2 n - 4; more
+    only around non-manifold vertices, and then the front grows)."""
+    return int(2.05 * n_points) + 64
+
+
+def _edge_capacity(n_points: int) -> int:
+    """Initial edge slots: released slots are reused, so about the front's neighbourhood."""
+    return n_points // 32 + 1024
+
+
+def _pivot_region(
+    P, N, grid: _Grid, vhead: np.ndarray, faces: np.ndarray, own: tuple[int, int], radius: float, rotate_ball: bool, max_neighbors: int
+):
     """First pass on one region's points, against the whole cloud; returns (front, seeds)."""
-    m = own[1] - own[0]
-    front = _Front(vhead, int(2.05 * m) + 64, m // 4 + 1024)
+    front = _Front(vhead, faces, _edge_capacity(own[1] - own[0]))
     _, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, own)
     return front, seeds
 
 
-def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np.ndarray, face_cap: int) -> _Front:
+def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np.ndarray, faces: np.ndarray) -> _Front:
     """One front holding the live edges of the regions' fronts (renumbered, oldest first,
     region by region) and none of their faces."""
     live = []
@@ -1076,7 +1088,7 @@ def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np
         ids = np.flatnonzero(f.enf[:ne] != 0)
         live.append(ids[np.argsort(f.stamp[ids], kind="stable")])
     total = sum(len(ids) for ids in live)
-    merged = _Front(vhead, face_cap, 2 * total + 1024)
+    merged = _Front(vhead, faces, 2 * total + 1024)
     merged.grow(total)  # (when the capacity given is too small)
     o = 0
     for f, ids, (lo, hi) in zip(fronts, live, ranges):
@@ -1097,6 +1109,57 @@ def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np
     return merged
 
 
+@numba.njit(cache=True, nogil=True)
+def _permute_rows(a, b, perm, inverse):
+    """Reorder the rows of a and b in place, following the cycles of ``perm`` (no copy of
+    the arrays): ``a[i] = a[perm[i]]`` for all i at once, or with ``inverse``
+    ``a[perm[i]] = a[i]``."""
+    done = np.zeros(perm.shape[0], np.bool_)
+    for s in range(perm.shape[0]):
+        if done[s]:
+            continue
+        if inverse:
+            # the row at j belongs at perm[j]: carry it there, pick up the one it displaces
+            x0, x1, x2 = a[s, 0], a[s, 1], a[s, 2]
+            y0, y1, y2 = b[s, 0], b[s, 1], b[s, 2]
+            j = s
+            while True:
+                t = perm[j]
+                done[j] = True
+                u0, u1, u2 = a[t, 0], a[t, 1], a[t, 2]
+                w0, w1, w2 = b[t, 0], b[t, 1], b[t, 2]
+                a[t, 0], a[t, 1], a[t, 2] = x0, x1, x2
+                b[t, 0], b[t, 1], b[t, 2] = y0, y1, y2
+                x0, x1, x2 = u0, u1, u2
+                y0, y1, y2 = w0, w1, w2
+                j = t
+                if j == s:
+                    break
+        else:
+            # position j takes the row at perm[j]; the first row moved is kept aside
+            x0, x1, x2 = a[s, 0], a[s, 1], a[s, 2]
+            y0, y1, y2 = b[s, 0], b[s, 1], b[s, 2]
+            j = s
+            while True:
+                done[j] = True
+                k = perm[j]
+                if k == s:
+                    a[j, 0], a[j, 1], a[j, 2] = x0, x1, x2
+                    b[j, 0], b[j, 1], b[j, 2] = y0, y1, y2
+                    break
+                a[j, 0], a[j, 1], a[j, 2] = a[k, 0], a[k, 1], a[k, 2]
+                b[j, 0], b[j, 1], b[j, 2] = b[k, 0], b[k, 1], b[k, 2]
+                j = k
+
+
+@numba.njit(cache=True, nogil=True)
+def _renumber(faces, perm):
+    """Vertex numbers of the sorted cloud to the input's, in place."""
+    for f in range(faces.shape[0]):
+        for c in range(3):
+            faces[f, c] = perm[faces[f, c]]
+
+
 def _cell_sorted(points: np.ndarray, normals: np.ndarray, cell: float, in_place: bool):
     """The points sorted by cell of a grid of ``cell``: the neighbours every pivot visits then
     lie close together in memory (several times fewer cache misses on large clouds).
@@ -1114,24 +1177,15 @@ def _cell_sorted(points: np.ndarray, normals: np.ndarray, cell: float, in_place:
     perm = grid.order
     grid = _Grid(grid.origin, grid.cell, grid.dims, grid.keys, grid.starts, np.arange(len(points), dtype=np.int32), grid.rows)
     if in_place:
-        # np.take: several times faster than fancy indexing for rows
-        points[:] = np.take(points, perm, axis=0)
-        normals[:] = np.take(normals, perm, axis=0)
+        _permute_rows(points, normals, perm, False)
         return perm, grid, points, normals
+    # np.take: several times faster than fancy indexing for rows
     return (
         perm,
         grid,
         np.asarray(np.take(points, perm, axis=0), np.float64),
         np.asarray(np.take(normals, perm, axis=0), np.float64),
     )
-
-
-def _restore_order(arrays: tuple[np.ndarray, ...], perm: np.ndarray) -> None:
-    """Undo :func:`_cell_sorted`'s reordering in place."""
-    for a in arrays:
-        sorted_copy = a.copy()
-        a[perm] = sorted_copy
-        del sorted_copy
 
 
 def ball_pivot(
@@ -1206,7 +1260,7 @@ def ball_pivot(
         return _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers)
     finally:
         if in_place:
-            _restore_order((points, normals), perm)
+            _permute_rows(points, normals, perm, True)
 
 
 def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers):
@@ -1217,19 +1271,26 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
     n_regions = 1
     if region_points > 0 and (initial_faces is None or len(initial_faces) == 0):
         n_regions = min(MAX_REGIONS, n // region_points)
-    parts: list[np.ndarray] = []  # faces of finished fronts, in output order
+    # one output buffer, a part for each front: the faces are compacted and renumbered in
+    # it at the end (no second copy of them)
     region_added = region_seeds = 0
     if n_regions > 1:
         t0 = time.perf_counter()
         ranges = _region_ranges(P, first, n_regions)
+        caps = [_face_capacity(hi - lo) for lo, hi in ranges]
+        buffer = np.empty((sum(caps) + max(1024, n // 8), 3), np.int32)
+        offsets = np.concatenate([[0], np.cumsum(caps)])
         with ThreadPoolExecutor(max(1, min(int(workers), len(ranges)))) as pool:
-            runs = [pool.submit(_pivot_region, P, N, first, vhead, own, 0.5 * d0, rotate_ball, max_neighbors) for own in ranges]
+            runs = [
+                pool.submit(_pivot_region, P, N, first, vhead, buffer[o : o + c], own, 0.5 * d0, rotate_ball, max_neighbors)
+                for own, o, c in zip(ranges, offsets, caps)
+            ]
             results = [run.result() for run in runs]
         fronts = [front for front, _ in results]
         region_seeds = sum(seeds for _, seeds in results)
         region_added = sum(f.n_faces for f in fronts)
         parts = [f.faces[: f.n_faces] for f in fronts]
-        front = _merge_fronts(fronts, ranges, vhead, max(1024, n // 8))
+        front = _merge_fronts(fronts, ranges, vhead, buffer[offsets[-1] :])
         del fronts, results
         logger.debug(
             "first pass in %d regions: %d triangles, %d live edges (%.2f s)",
@@ -1239,7 +1300,9 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
             time.perf_counter() - t0,
         )
     else:
-        front = _Front(vhead, int(2.05 * n) + 64, n // 4 + 1024)
+        parts = []
+        buffer = np.empty((_face_capacity(n), 3), np.int32)
+        front = _Front(vhead, buffer, _edge_capacity(n))
         if initial_faces is not None and len(initial_faces):
             rank_of = np.empty(n, np.int32)
             rank_of[perm] = np.arange(n, dtype=np.int32)
@@ -1267,12 +1330,16 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
     boundary = front.boundary_edges()
     parts.append(front.faces[: front.n_faces])
     del front, vhead, first  # only the faces are needed from here on
-    out = np.empty((sum(len(p) for p in parts), 3), np.int32)
     o = 0
-    for p in parts:
-        np.take(perm, p, out=out[o : o + len(p)])
-        o += len(p)
-    return PivotResult(out, passes, boundary)
+    for part in parts:
+        if len(part) and part.ctypes.data != buffer[o:].ctypes.data:
+            # (numpy buffers an overlapping move; a front that grew has its own array)
+            buffer[o : o + len(part)] = part
+        o += len(part)
+    del parts
+    faces = buffer[:o]
+    _renumber(faces, perm)
+    return PivotResult(faces, passes, boundary)
 
 
 def warm_up() -> None:
