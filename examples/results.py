@@ -281,7 +281,7 @@ def _warm_up(work: Path) -> None:
     write_mesh(a, cloud.vertex, np.zeros((0, 3), np.int32))
     write_mesh(b, shifted, np.zeros((0, 3), np.int32))
     mesh_scans([a, b], work / "warm_mesh.ply")
-    render(cloud.points, np.array([[0, 1, 2]]), work / "warm.png", yaw=0, pitch=0, size=16)
+    render(np.asarray(cloud.points, np.float64), np.array([[0, 1, 2]]), work / "warm.png", yaw=0, pitch=0, size=16)
 
 
 # --------------------------------------------------------------------------- the report

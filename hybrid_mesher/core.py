@@ -57,7 +57,8 @@ class ReconstructionResult:
         Triangles as indices into the input points, counter-clockwise seen from the
         side the normals point to.
     normals : (n, 3) float64
-        Unit normals used (given, or estimated and oriented).
+        Unit normals used (given and normalised, or estimated and oriented); a new
+        array, NaN in the rows not meshed (non-finite or repeated points).
     stats : ReconstructionStats
     """
 
@@ -124,22 +125,51 @@ def estimate_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> 
     return float(np.median(nn))
 
 
+def _own_float64(a: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """A new C-contiguous float64 copy of ``a`` (n, 3), or of its ``rows`` only."""
+    if rows is None:
+        return np.array(a, dtype=np.float64, order="C")  # np.array copies, even float64 input
+    return np.take(a, rows, axis=0).astype(np.float64, copy=False)
+
+
+def _as_float(a: np.ndarray) -> np.ndarray:
+    """``a`` itself when float32 or float64 (both convert to float64 exactly), else as float64."""
+    a = np.asarray(a)
+    return a if a.dtype == np.float32 or a.dtype == np.float64 else np.asarray(a, dtype=np.float64)
+
+
 def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: Settings) -> tuple[np.ndarray, str]:
-    """The normals to pivot with and where they came from."""
+    """The normals to pivot with and where they came from.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    normals : (n, 3) float64, optional
+        The reconstruction's own copy of the input normals (normalised in place when
+        used), or ``None`` to estimate them.
+    settings : Settings
+
+    Returns
+    -------
+    normals : (n, 3) float64
+        C-contiguous unit normals, not shared with anything outside the reconstruction.
+    source : str
+        ``"input"`` or ``"estimated"``.
+    """
     if settings.normals == "input" and normals is None:
         raise InputError("--normals input was given but the input has no normals (nx, ny, nz)")
     use_given = normals is not None and settings.normals in ("auto", "input")
     if use_given:
-        n = np.asarray(normals, dtype=np.float64)
-        length = np.linalg.norm(n, axis=1)
+        length = np.linalg.norm(normals, axis=1)
         good = np.isfinite(length) & (length > 1e-12)
         if good.all():
-            n = n / length[:, None]
+            normals /= length[:, None]
             if settings.viewpoint is not None:
                 from . import normals as normals_module
 
-                n = normals_module.orient_normals_towards(points, n, np.asarray(settings.viewpoint, np.float64))
-            return n, "input"
+                eye = np.asarray(settings.viewpoint, np.float64)
+                normals = normals_module.orient_normals_towards(points, normals, eye)
+            return normals, "input"
         logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
     from . import normals as normals_module  # (and scipy.spatial: only when estimating)
 
@@ -167,10 +197,10 @@ def reconstruct(
     ----------
     points : (n, 3) float
         Point coordinates. Rows with non-finite coordinates are left out of the mesh
-        (no face references them).
+        (no face references them). Only read: the work is done on a float64 copy.
     normals : (n, 3) float, optional
         Per-point normals; estimated (PCA + orientation) when absent or when
-        ``settings.normals == "estimate"``.
+        ``settings.normals == "estimate"``. Only read, as ``points``.
     diameter : float, optional
         Initial ball diameter; overrides ``settings.diameter``. Chosen from the point
         spacing when neither gives one.
@@ -193,12 +223,12 @@ def reconstruct(
     InputError
         Fewer than 3 usable points, or all points identical or collinear.
     """
-    from .pivot import ball_pivot
-
     settings = settings or Settings()
     if diameter is not None:
         settings = replace(settings, diameter=float(diameter))
-    pts = np.asarray(points, dtype=np.float64)
+    # The caller's arrays are only read (float32 ones too: their checks below come out
+    # as in float64); the work is done on one float64 copy of each, made here.
+    pts = _as_float(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"points must have shape (n, 3), got {pts.shape}")
     n_total = len(pts)
@@ -206,14 +236,19 @@ def reconstruct(
     finite = np.isfinite(pts).all(axis=1)
     # exact duplicates are meshed once: only the first occurrence takes part
     keep_idx = _first_occurrences(pts, np.flatnonzero(finite))
+    del finite
     if len(keep_idx) < 3:
         raise InputError(f"too few usable points: {len(keep_idx)} (at least 3 are needed)")
-    every = len(keep_idx) == n_total  # then the arrays are used as given, without copies
-    local = pts if every else np.take(pts, keep_idx, axis=0)
+    every = len(keep_idx) == n_total
+    rows = None if every else keep_idx  # the rows meshed; None: all of them
+    # our own copy: the pivot reorders it in place, and no caller's array is ever changed
+    local = _own_float64(pts, rows)
+    del pts
     # centring keeps full precision for projected coordinates with large offsets
-    centre = np.round(local.mean(axis=0), 0) if np.abs(local).max() > 1e3 else np.zeros(3)
+    # (max(max, -min): |local| without an (n, 3) temporary)
+    centre = np.round(local.mean(axis=0), 0) if max(local.max(), -local.min()) > 1e3 else np.zeros(3)
     if centre.any():
-        local = local - centre
+        local -= centre
     extent = local.max(axis=0) - local.min(axis=0)
     if extent.max() == 0.0:
         raise InputError("all points are identical")
@@ -222,11 +257,13 @@ def reconstruct(
         raise InputError("all points are collinear")
 
     t0 = time.perf_counter()
-    given = None if normals is None else np.asarray(normals, dtype=np.float64)
-    if given is not None and not every:
-        given = given[keep_idx]
+    given = None
+    if normals is not None and settings.normals in ("auto", "input"):
+        given = _own_float64(_as_float(normals), rows)  # normalised in place
     local_normals, stats.normals_source = _prepare_normals(local, given, settings)
     del given
+    # reordered in place by the pivot: float64 and C-contiguous (already so, then no copy)
+    local_normals = np.ascontiguousarray(local_normals, dtype=np.float64)
     stats.normals_time_s = time.perf_counter() - t0
     if progress:
         progress("normals", 1, 1)
@@ -246,6 +283,11 @@ def reconstruct(
         remap[keep_idx] = np.arange(len(keep_idx))
         init_local = remap[np.asarray(initial_faces, np.int64)]
         init_local = init_local[(init_local >= 0).all(axis=1)]
+        del remap
+    del keep_idx  # not held through the pivot when every row is meshed
+    # imported only now (numba with it): a caller may be loading it in the background
+    # meanwhile (see files.mesh_file), and the checks above need not wait for it
+    from .pivot import ball_pivot
 
     t0 = time.perf_counter()
     on_pass = (lambda done, total: progress("pivot", done, total)) if progress else None
@@ -258,6 +300,7 @@ def reconstruct(
         on_pass=on_pass,
         region_points=settings.region_points,
         workers=workers,
+        in_place=True,  # both arrays are this function's own (sorted by cell, then restored)
     )
     stats.pivot_time_s = time.perf_counter() - t0
     stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds) for p in pivoted.passes]
@@ -280,17 +323,22 @@ def reconstruct(
     stats.fill_time_s = time.perf_counter() - t0
     if progress:
         progress("holes", 1, 1)
+    del local
 
     if every:
         faces = faces_local.astype(np.int32, copy=False)  # every point kept: indices unchanged
     else:
-        faces = keep_idx.astype(np.int32)[faces_local]
+        faces = rows.astype(np.int32)[faces_local]
     if every:
         out_normals = local_normals  # a new array (normalised or estimated), not the caller's
     else:
         out_normals = np.full((n_total, 3), np.nan)
-        out_normals[keep_idx] = local_normals
+        out_normals[rows] = local_normals
     stats.triangles = len(faces)
-    stats.points_used = int(np.count_nonzero(np.bincount(faces.ravel(), minlength=n_total))) if len(faces) else 0
+    # a flag per point (np.bincount would first copy the indices as int64: 8 bytes each)
+    used = np.zeros(n_total, bool)
+    used[faces.ravel()] = True
+    stats.points_used = int(np.count_nonzero(used))
+    del used
     logger.info("%d triangles, %d of %d points used", stats.triangles, stats.points_used, n_total)
     return ReconstructionResult(faces=faces, normals=out_normals, stats=stats)

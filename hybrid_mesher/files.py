@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable
 
@@ -12,7 +13,7 @@ import numpy as np
 from . import __version__
 from .config import Settings
 from .errors import InputError, OutputError, ReconstructionError
-from .io.ply_reader import NORMAL_PROPERTIES, read_cloud
+from .io.ply_reader import NORMAL_PROPERTIES, point_arrays, read_cloud
 from .io.ply_writer import PlyMeshWriter
 from .stats import PeakMemoryMonitor, RunStats, RunTimer
 
@@ -54,6 +55,35 @@ class MeshFileStats(RunStats):
     normals_added: bool = False
     reconstruct_time_s: float = 0.0
     reconstruction: dict[str, Any] = field(default_factory=dict)
+
+
+_warm_up_lock = threading.Lock()
+_warm_up_thread: threading.Thread | None = None
+
+
+def _warm_up_pivot() -> None:
+    """Load the pivot's compiled kernels (and numba); any failure is left to the real call."""
+    try:
+        from .pivot import warm_up
+
+        warm_up()
+    except Exception:  # the pivot loads its kernels itself when called, and reports its own errors
+        logger.debug("pivot warm-up failed", exc_info=True)
+
+
+def _start_warm_up() -> None:
+    """Start :func:`_warm_up_pivot` in a daemon thread, once per process.
+
+    Importing numba and loading the cached kernels is a fixed cost of about half a
+    second before the first pivot; done in the background it overlaps the checks and
+    copies before the pivot (mostly numpy, which releases the interpreter lock). A
+    daemon thread never delays exit.
+    """
+    global _warm_up_thread
+    with _warm_up_lock:
+        if _warm_up_thread is None:
+            _warm_up_thread = threading.Thread(target=_warm_up_pivot, name="hybrid-mesher-warm-up", daemon=True)
+            _warm_up_thread.start()
 
 
 def _same_file(a: str, b: str) -> bool:
@@ -166,6 +196,10 @@ def mesh_file(
 
     All messages are one line; input and reconstruction errors start with the
     input path, output errors with the output path.
+
+    The first call in a process also starts loading the pivot's compiled kernels in a
+    daemon thread once the input is read, so that this fixed cost overlaps the work
+    before the pivot.
     """
     from .core import reconstruct
 
@@ -177,8 +211,16 @@ def mesh_file(
     with PeakMemoryMonitor() as monitor:
         with timer.phase("read"):
             cloud = read_cloud(in_path)
-        stats.points = len(cloud.points)
-        finite = np.isfinite(cloud.points).all(axis=1)
+        # only now: an unreadable input is reported without waiting on it, and the
+        # short read itself gains little (both need the interpreter lock)
+        _start_warm_up()
+        # points and normals are views of the vertex rows (for the usual layouts): the
+        # vertex element is the only copy of the cloud held here (reconstruct makes its
+        # own float64 one)
+        points, normals, vertex = cloud.points, cloud.normals, cloud.vertex
+        del cloud
+        stats.points = len(points)
+        finite = np.isfinite(points).all(axis=1)
         stats.points_dropped = int(len(finite) - np.count_nonzero(finite))
         if stats.points_dropped:
             logger.warning(
@@ -186,13 +228,11 @@ def mesh_file(
                 in_path,
                 stats.points_dropped,
             )
-            points = cloud.points[finite]
-            normals = cloud.normals[finite] if cloud.normals is not None else None
-            vertex = cloud.vertex[finite]
-        else:
-            points, normals, vertex = cloud.points, cloud.normals, cloud.vertex
-        del cloud, finite
+            vertex = vertex[finite]
+            points, normals = point_arrays(vertex)
+        del finite
         stats.points_used = len(points)
+        has_normals = normals is not None
 
         with timer.phase("reconstruct"):
             try:
@@ -201,12 +241,18 @@ def mesh_file(
                 # The library speaks of arrays; name the file the arrays came from.
                 msg = str(e)
                 raise type(e)(msg if msg.startswith(f"{in_path}:") else f"{in_path}: {msg}") from None
+            del points, normals
 
         with timer.phase("write"):
             faces = np.asarray(result.faces)
-            result_normals = np.asarray(result.normals)
-            out_vertex, stats.normals_added = _output_vertices(vertex, result_normals if normals is None else None)
-            out_vertex = _append_new_points(out_vertex, getattr(result, "points", None), result_normals)
+            new_points = getattr(result, "points", None)
+            rstats = getattr(result, "stats", None)
+            # the result's normals are written only where the input has none (or for added points)
+            result_normals = np.asarray(result.normals) if not has_normals or new_points is not None else None
+            del result
+            out_vertex, stats.normals_added = _output_vertices(vertex, None if has_normals else result_normals)
+            out_vertex = _append_new_points(out_vertex, new_points, result_normals)
+            del result_normals, new_points
             comments = [f"generated by hybrid_mesher {__version__}"]
             with PlyMeshWriter(out_path, out_vertex.dtype, len(out_vertex), ascii=ascii, comments=comments) as w:
                 w.write_vertices(out_vertex)
@@ -215,7 +261,6 @@ def mesh_file(
     stats.reconstruct_time_s = timer.phases.get("reconstruct", 0.0)
     stats.vertices_written = len(out_vertex)
     stats.triangles = int(len(faces))
-    rstats = getattr(result, "stats", None)
     if rstats is not None:
         stats.reconstruction = asdict(rstats)
         stats.diameters = [float(p.diameter) for p in getattr(rstats, "passes", [])]

@@ -208,3 +208,35 @@ def test_workers_are_passed_to_the_reconstruction(tmp_path, stub):
     mesh_file(src, tmp_path / "one.ply", Settings(diameter=0.5))
     mesh_file(src, tmp_path / "two.ply", Settings(diameter=0.5), workers=2)
     assert [c["workers"] for c in stub.calls] == [1, 2]
+
+
+def test_a_failing_warm_up_changes_nothing(tmp_path, stub, monkeypatch, caplog):
+    # the kernels are loaded in the background while the input is read; if that fails,
+    # nothing is reported and the run is the same (the pivot loads them itself)
+    import threading
+
+    import hybrid_mesher.files as files_module
+    import hybrid_mesher.pivot as pivot_module
+
+    tried = []
+
+    def broken():
+        tried.append(1)
+        raise RuntimeError("no kernels")
+
+    monkeypatch.setattr(pivot_module, "warm_up", broken)
+    monkeypatch.setattr(files_module, "_warm_up_thread", None)
+    uncaught = []
+    monkeypatch.setattr(threading, "excepthook", uncaught.append)
+    points, _ = sphere_cloud(25)
+    src = write_ply_file(tmp_path / "in.ply", vertex_array(points))
+    mesh_file(src, tmp_path / "a.ply")
+    files_module._warm_up_thread.join(10.0)
+
+    with caplog.at_level(logging.INFO):
+        mesh_file(src, tmp_path / "b.ply")  # the warm-up is not tried again
+
+    assert not files_module._warm_up_thread.is_alive() and files_module._warm_up_thread.daemon
+    assert tried == [1] and not uncaught
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()

@@ -25,7 +25,8 @@ def test_reads_every_encoding(tmp_path, text, byte_order, fmt, coord_dtype):
     assert isinstance(cloud, PointCloud)
     assert cloud.format == fmt
     assert cloud.path == str(path)
-    assert cloud.points.dtype == np.float64 and cloud.points.shape == (50, 3)
+    assert cloud.points.dtype == np.dtype(coord_dtype) and cloud.points.shape == (50, 3)
+    assert np.shares_memory(cloud.points, cloud.vertex) and not cloud.points.flags.writeable
     expected = points.astype(coord_dtype).astype(np.float64)
     np.testing.assert_array_equal(cloud.points, expected)
     assert cloud.normals is None
@@ -54,6 +55,39 @@ def test_extra_properties_and_normals_are_kept(tmp_path, text, byte_order):
         assert cloud.vertex.dtype[name] == values.dtype
         np.testing.assert_array_equal(cloud.vertex[name], values)
     np.testing.assert_array_equal(cloud.normals, normals.astype("f4").astype(np.float64))
+
+
+def _fields(spec: str) -> list[tuple[str, str]]:
+    return [tuple(f.split(":")) for f in spec.split()]
+
+
+@pytest.mark.parametrize(
+    "spec, points_dtype, normals_dtype, view",
+    [
+        ("x:f4 y:f4 z:f4 nx:f4 ny:f4 nz:f4", "f4", "f4", True),
+        ("x:f8 y:f8 z:f8 nx:f4 ny:f4 nz:f4", "f8", "f4", True),
+        ("red:u1 x:f4 y:f4 z:f4 nx:f8 ny:f8 nz:f8", "f4", "f8", True),
+        ("x:f4 nx:f4 y:f4 ny:f4 z:f4 nz:f4", "f4", "f4", True),  # evenly spaced: still a view
+        # unevenly spaced, mixed float types, integers: copies
+        ("x:f4 y:f4 nx:f4 ny:f4 z:f4 nz:f4", "f4", "f4", False),
+        ("x:f4 y:f8 z:f4 nx:i2 ny:i2 nz:i2", "f8", "f8", False),
+    ],
+)
+def test_points_and_normals_are_read_only_and_typed_as_stored(tmp_path, spec, points_dtype, normals_dtype, view):
+    n = 7
+    vertex = np.zeros(n, dtype=_fields(spec))
+    for k, name in enumerate(vertex.dtype.names):
+        vertex[name] = np.arange(n) * (k + 1) - 3
+    cloud = read_cloud(write_ply_file(tmp_path / "c.ply", vertex))
+
+    checks = [(cloud.points, ("x", "y", "z"), points_dtype), (cloud.normals, ("nx", "ny", "nz"), normals_dtype)]
+    for got, names, dtype in checks:
+        assert got.shape == (n, 3) and got.dtype == np.dtype(dtype)
+        assert not got.flags.writeable
+        assert np.shares_memory(got, cloud.vertex) == view
+        np.testing.assert_array_equal(got, np.column_stack([vertex[c] for c in names]))
+        with pytest.raises(ValueError, match="read-only"):
+            got[0, 0] = 1.0  # it would change the vertex element, and so the output
 
 
 def test_partial_normals_are_ignored(tmp_path, caplog):

@@ -11,12 +11,14 @@ from typing import BinaryIO
 
 import numpy as np
 import plyfile
+from numpy.lib.recfunctions import structured_to_unstructured
 
 from ..errors import InputError, read_error
 
 __all__ = [
     "PointCloud",
     "read_cloud",
+    "point_arrays",
     "sanitize_vertex",
     "COORDINATE_PROPERTIES",
     "NORMAL_PROPERTIES",
@@ -38,13 +40,21 @@ COORDINATE_LIMIT = 1e30
 class PointCloud:
     """Points read from a PLY file.
 
+    ``points`` and ``normals`` are read-only and, when the file stores the three
+    properties side by side as one floating type (as nearly all files do), views of
+    ``vertex``: reading makes no second copy of the cloud. Copy them
+    (``np.array(cloud.points, np.float64)``) to compute in double precision or to
+    modify them.
+
     Attributes
     ----------
-    points : (n, 3) float64
-        Coordinates ``x, y, z``; non-finite values are kept as read, values beyond
+    points : (n, 3) float32 or float64, read-only
+        Coordinates ``x, y, z``: float32 when all three are stored as float32, else
+        float64; non-finite values are kept as read, values beyond
         ``COORDINATE_LIMIT`` in magnitude become NaN.
-    normals : (n, 3) float64 or None
-        ``nx, ny, nz`` when the vertex element has all three, else ``None``.
+    normals : (n, 3) float32 or float64, read-only, or None
+        ``nx, ny, nz`` (typed as ``points``) when the vertex element has all three,
+        else ``None``.
     vertex : (n,) structured ndarray
         The whole vertex element in native byte order, scalar properties in file
         order, so that they can be carried over to the output.
@@ -98,6 +108,40 @@ def sanitize_vertex(vertex: np.ndarray) -> int:
                     column[out] = np.nan
                     bad = out if bad is None else bad | out
     return 0 if bad is None else int(np.count_nonzero(bad))
+
+
+def _columns(vertex: np.ndarray, names: tuple[str, str, str]) -> np.ndarray:
+    """Three scalar properties as one read-only (n, 3) array, a view of ``vertex`` when possible."""
+    # structured_to_unstructured returns a view for one dtype at evenly spaced offsets
+    # (x, y, z side by side), else a copy in the fields' common type
+    cols = structured_to_unstructured(vertex[list(names)], copy=False)
+    if cols.dtype != np.float32 and cols.dtype != np.float64:
+        cols = cols.astype(np.float64)  # integer or mixed-type properties
+    # a write through a view would change ``vertex``, and so what is written out
+    cols.flags.writeable = False
+    return cols
+
+
+def point_arrays(vertex: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The coordinates and normals of vertex rows, without copying them where possible.
+
+    Parameters
+    ----------
+    vertex : (n,) structured ndarray
+        With scalar fields ``x``, ``y``, ``z`` and possibly ``nx``, ``ny``, ``nz``.
+
+    Returns
+    -------
+    points : (n, 3) float32 or float64, read-only
+        ``x, y, z``: float32 when all three are float32, else float64; a view of
+        ``vertex`` when they are stored side by side as one floating type.
+    normals : (n, 3) float32 or float64, read-only, or None
+        ``nx, ny, nz`` in the same way, or ``None`` unless ``vertex`` has all three.
+    """
+    names = vertex.dtype.names or ()
+    points = _columns(vertex, COORDINATE_PROPERTIES)
+    normals = _columns(vertex, NORMAL_PROPERTIES) if all(n in names for n in NORMAL_PROPERTIES) else None
+    return points, normals
 
 
 def _fail(path: str, problem: str) -> InputError:
@@ -245,8 +289,10 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
     Returns
     -------
     PointCloud
-        ``points`` as (n, 3) float64, ``normals`` as (n, 3) float64 when the file
-        has ``nx, ny, nz``, and the whole vertex element in native byte order.
+        The whole vertex element in native byte order, with ``points`` (n, 3) and,
+        when the file has ``nx, ny, nz``, ``normals`` (n, 3): read-only, float32 when
+        stored as float32, else float64, and views of the vertex element where the
+        layout allows (see :func:`point_arrays`).
 
     Raises
     ------
@@ -289,18 +335,9 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
             "%s: %d points with a coordinate beyond +-%.0e are treated as non-finite", path, out_of_range,
             COORDINATE_LIMIT,
         )
-    points = np.empty((len(vertex), 3), dtype=np.float64)
-    for k, name in enumerate(COORDINATE_PROPERTIES):
-        points[:, k] = vertex[name]
-
-    names = set(vertex.dtype.names)
-    normals = None
-    present = [n for n in NORMAL_PROPERTIES if n in names]
-    if len(present) == 3:
-        normals = np.empty((len(vertex), 3), dtype=np.float64)
-        for k, name in enumerate(NORMAL_PROPERTIES):
-            normals[:, k] = vertex[name]
-    elif present:
+    points, normals = point_arrays(vertex)
+    present = [n for n in NORMAL_PROPERTIES if n in vertex.dtype.names]
+    if normals is None and present:
         logger.warning("%s: vertex element has %s but not all of nx, ny, nz; normals ignored", path, ", ".join(present))
 
     fmt = "ascii" if ply.text else ("binary_big_endian" if ply.byte_order == ">" else "binary_little_endian")

@@ -43,6 +43,9 @@ FACE_COUNT_WIDTH = 10
 
 _BUFFER_BYTES = 1 << 20
 
+#: rows converted for output at a time: the temporaries stay small for any mesh size
+_BLOCK_ROWS = 1 << 18
+
 
 def _current_umask() -> int:
     mask = os.umask(0)
@@ -220,15 +223,20 @@ class PlyMeshWriter:
             )
         if len(vertices) == 0:
             return
-        # Field by field: structured astype matches fields by position, not by name.
-        out = np.empty(len(vertices), dtype=self._dtype)
-        for name in self._dtype.names:
-            out[name] = vertices[name]
-        if self.ascii:
-            lines = "\n".join(" ".join(self._formats) % tuple(row) for row in out.tolist()) + "\n"
-            self._write(lines.encode("ascii"))
+        if not self.ascii and vertices.dtype == self._dtype and vertices.flags.c_contiguous:
+            self._write(vertices.view(np.uint8))  # already the file's layout: no copy
         else:
-            self._write(out.view(np.uint8))
+            for start in range(0, len(vertices), _BLOCK_ROWS):
+                block = vertices[start : start + _BLOCK_ROWS]
+                # Field by field: structured astype matches fields by position, not by name.
+                out = np.empty(len(block), dtype=self._dtype)
+                for name in self._dtype.names:
+                    out[name] = block[name]
+                if self.ascii:
+                    lines = "\n".join(" ".join(self._formats) % tuple(row) for row in out.tolist()) + "\n"
+                    self._write(lines.encode("ascii"))
+                else:
+                    self._write(out.view(np.uint8))
         self.vertices_written += len(vertices)
 
     def write_faces(self, faces: np.ndarray) -> None:
@@ -258,15 +266,17 @@ class PlyMeshWriter:
         lo, hi = int(faces.min()), int(faces.max())
         if lo < 0 or hi >= self.n_vertices:
             raise ValueError(f"face indices must be in [0, {self.n_vertices}), got [{lo}, {hi}]")
-        if self.ascii:
-            rows = np.column_stack([np.full(len(faces), 3, dtype=np.int64), faces.astype(np.int64)])
-            text = "\n".join("%d %d %d %d" % tuple(r) for r in rows.tolist()) + "\n"
-            self._write(text.encode("ascii"))
-        else:
-            rec = np.empty(len(faces), dtype=FACE_DTYPE)
-            rec["n"] = 3
-            rec["vertex_indices"] = faces
-            self._write(rec.view(np.uint8))
+        for start in range(0, len(faces), _BLOCK_ROWS):
+            block = faces[start : start + _BLOCK_ROWS]
+            if self.ascii:
+                rows = np.column_stack([np.full(len(block), 3, dtype=np.int64), block.astype(np.int64)])
+                text = "\n".join("%d %d %d %d" % tuple(r) for r in rows.tolist()) + "\n"
+                self._write(text.encode("ascii"))
+            else:
+                rec = np.empty(len(block), dtype=FACE_DTYPE)
+                rec["n"] = 3
+                rec["vertex_indices"] = block
+                self._write(rec.view(np.uint8))
         self.faces_written += len(faces)
 
     def flush(self) -> None:
