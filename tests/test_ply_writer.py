@@ -142,6 +142,25 @@ def test_same_input_same_bytes(tmp_path, ascii):
     assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
 
 
+@pytest.mark.parametrize("ascii", [False, True])
+def test_block_size_does_not_change_the_bytes(tmp_path, monkeypatch, ascii):
+    # large arrays are converted block by block; the file is the same as in one go
+    from hybrid_mesher.io import ply_writer
+
+    vertex = all_types_vertex(30)
+    wider = np.zeros(30, dtype=vertex.dtype.descr + [("extra", "f8")])  # not the file layout: copied
+    for name in vertex.dtype.names:
+        wider[name] = vertex[name]
+    faces = np.random.default_rng(2).integers(0, 30, (25, 3)).astype(np.int32)
+    write_mesh(tmp_path / "a.ply", vertex, faces, ascii=ascii)
+    monkeypatch.setattr(ply_writer, "_BLOCK_ROWS", 4)
+    write_mesh(tmp_path / "b.ply", vertex, faces, ascii=ascii)
+    with PlyMeshWriter(tmp_path / "c.ply", vertex.dtype, len(vertex), ascii=ascii) as w:
+        w.write_vertices(wider)
+        w.write_faces(faces)
+    assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes() == (tmp_path / "c.ply").read_bytes()
+
+
 def test_fields_matched_by_name_and_converted_to_little_endian(tmp_path):
     vertex, faces = tetrahedron()
     swapped = np.empty(4, dtype=[("quality", "u1"), ("z", ">f8"), ("y", ">f4"), ("x", ">f4"), ("unused", "f4")])
