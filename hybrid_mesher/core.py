@@ -125,9 +125,12 @@ def estimate_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> 
     return float(np.median(nn))
 
 
-def _own_float64(a: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-    """A new C-contiguous float64 copy of ``a`` (n, 3), or of its ``rows`` only."""
+def _own_float64(a: np.ndarray, rows: np.ndarray | None = None, copy: bool = True) -> np.ndarray:
+    """A new C-contiguous float64 copy of ``a`` (n, 3), or of its ``rows`` only; without
+    ``copy``, ``a`` itself when it already is a writeable C-contiguous float64 array."""
     if rows is None:
+        if not copy and a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+            return a
         return np.array(a, dtype=np.float64, order="C")  # np.array copies, even float64 input
     return np.take(a, rows, axis=0).astype(np.float64, copy=False)
 
@@ -190,6 +193,7 @@ def reconstruct(
     progress: ProgressCallback | None = None,
     initial_faces: np.ndarray | None = None,
     workers: int = 1,
+    copy: bool = True,
 ) -> ReconstructionResult:
     """Mesh a point cloud: ball pivoting with growing balls, then Delaunay hole filling.
 
@@ -213,6 +217,11 @@ def reconstruct(
     workers : int
         Threads pivoting the regions of a large cloud at the same time; the output does
         not depend on it.
+    copy : bool
+        False: ``points`` and ``normals``, when writeable C-contiguous float64 arrays,
+        are worked on directly instead of copied (their contents are undefined after the
+        call, and the result's normals may be ``normals`` itself): for callers that do
+        not need them afterwards, one copy of the cloud less.
 
     Returns
     -------
@@ -242,7 +251,7 @@ def reconstruct(
     every = len(keep_idx) == n_total
     rows = None if every else keep_idx  # the rows meshed; None: all of them
     # our own copy: the pivot reorders it in place, and no caller's array is ever changed
-    local = _own_float64(pts, rows)
+    local = _own_float64(pts, rows, copy)
     del pts
     # centring keeps full precision for projected coordinates with large offsets
     # (max(max, -min): |local| without an (n, 3) temporary)
@@ -259,7 +268,7 @@ def reconstruct(
     t0 = time.perf_counter()
     given = None
     if normals is not None and settings.normals in ("auto", "input"):
-        given = _own_float64(_as_float(normals), rows)  # normalised in place
+        given = _own_float64(_as_float(normals), rows, copy)  # normalised in place
     local_normals, stats.normals_source = _prepare_normals(local, given, settings)
     del given
     # reordered in place by the pivot: float64 and C-contiguous (already so, then no copy)

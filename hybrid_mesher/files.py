@@ -132,20 +132,87 @@ def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np
     return out, True
 
 
-def _append_new_points(vertex: np.ndarray, points: np.ndarray | None, normals: np.ndarray) -> np.ndarray:
-    """Vertices for points the reconstruction added after the input ones (other properties 0)."""
-    if points is None or len(points) <= len(vertex):
-        return vertex
-    n = len(vertex)
-    added = np.zeros(len(points) - n, dtype=vertex.dtype)
+def _added_vertices(dtype: np.dtype, n: int, points: np.ndarray | None, normals: np.ndarray | None) -> np.ndarray:
+    """Vertex rows of ``dtype`` for the points the reconstruction added after the ``n``
+    input ones (other properties 0)."""
+    if points is None or len(points) <= n:
+        return np.zeros(0, dtype)
+    added = np.zeros(len(points) - n, dtype=dtype)
     for k, name in enumerate(("x", "y", "z")):
         added[name] = points[n:, k]
-    if len(normals) == len(points):
+    if normals is not None and len(normals) == len(points):
         for k, name in enumerate(NORMAL_PROPERTIES):
-            if name in vertex.dtype.names:
+            if name in dtype.names:
                 added[name] = np.nan_to_num(normals[n:, k], nan=0.0)
     logger.info("%d points added by the reconstruction are written after the input points", len(added))
-    return np.concatenate([vertex, added])
+    return added
+
+
+def _append_new_points(vertex: np.ndarray, points: np.ndarray | None, normals: np.ndarray) -> np.ndarray:
+    """Vertices for points the reconstruction added after the input ones (other properties 0)."""
+    added = _added_vertices(vertex.dtype, len(vertex), points, normals)
+    return np.concatenate([vertex, added]) if len(added) else vertex
+
+
+@dataclass(frozen=True)
+class _VertexSource:
+    """A binary input whose vertex rows can be read again in chunks, and its state then."""
+
+    reader: Any  # io.chunked.PlyVertexSource
+    size: int
+    mtime_ns: int
+
+
+def _vertex_source(path: str) -> _VertexSource | None:
+    """The input as a chunked vertex source, or None when its rows cannot be read so
+    (then the vertex element stays in memory)."""
+    from .io.chunked import PlyVertexSource
+
+    try:
+        st = os.stat(path)
+        return _VertexSource(PlyVertexSource(path), st.st_size, st.st_mtime_ns)
+    except (InputError, OSError):
+        return None
+
+
+def _write_from_source(
+    source: _VertexSource,
+    out_path: str,
+    vertex_dtype: np.dtype,
+    n_used: int,
+    added_normals: np.ndarray | None,
+    new_points: np.ndarray | None,
+    result_normals: np.ndarray | None,
+    faces: np.ndarray,
+    ascii: bool,
+    comments: list[str],
+) -> tuple[int, bool]:
+    """Write the mesh with the input's finite vertex rows read again chunk by chunk
+    (the same bytes as from the vertex element in memory). Returns (vertices written,
+    normals added)."""
+    st = os.stat(source.reader.path)
+    if (st.st_size, st.st_mtime_ns) != (source.size, source.mtime_ns):
+        raise InputError(f"{source.reader.name}: the file changed while it was being meshed")
+    empty, normals_added = _output_vertices(np.zeros(0, vertex_dtype), None if added_normals is None else added_normals[:0])
+    n_added = 0 if new_points is None else max(0, len(new_points) - n_used)
+    written = 0
+    source.reader._warned_out_of_range = True  # (read_cloud has said so already)
+    with PlyMeshWriter(out_path, empty.dtype, n_used + n_added, ascii=ascii, comments=comments) as w:
+        for _, chunk in source.reader.iter_chunks():
+            ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
+            if not ok.all():
+                chunk = chunk[ok]
+            rows = None if added_normals is None else added_normals[written : written + len(chunk)]
+            w.write_vertices(_output_vertices(chunk, rows)[0])
+            written += len(chunk)
+        if written != n_used:
+            raise InputError(f"{source.reader.name}: the file changed while it was being meshed")
+        if n_added:
+            added = _added_vertices(empty.dtype, n_used, new_points, result_normals)
+            w.write_vertices(added)
+            written += len(added)
+        w.write_faces(faces)
+    return written, normals_added
 
 
 def mesh_file(
@@ -218,6 +285,9 @@ def mesh_file(
         # vertex element is the only copy of the cloud held here (reconstruct makes its
         # own float64 one)
         points, normals, vertex = cloud.points, cloud.normals, cloud.vertex
+        # a binary file's vertex rows are read again, chunk by chunk, when the output is
+        # written: the reconstruction then works on the only copy of the cloud in memory
+        source = _vertex_source(in_path) if cloud.format != "ascii" else None
         del cloud
         stats.points = len(points)
         finite = np.isfinite(points).all(axis=1)
@@ -233,10 +303,16 @@ def mesh_file(
         del finite
         stats.points_used = len(points)
         has_normals = normals is not None
+        vertex_dtype = vertex.dtype
+        copy = True
+        if source is not None:
+            points = np.array(points, dtype=np.float64, order="C")
+            normals = None if normals is None or settings.normals == "estimate" else np.array(normals, np.float64, order="C")
+            vertex, copy = None, False
 
         with timer.phase("reconstruct"):
             try:
-                result = reconstruct(points, normals, settings=settings, progress=progress, workers=workers)
+                result = reconstruct(points, normals, settings=settings, progress=progress, workers=workers, copy=copy)
             except (InputError, ReconstructionError) as e:
                 # The library speaks of arrays; name the file the arrays came from.
                 msg = str(e)
@@ -250,16 +326,23 @@ def mesh_file(
             # the result's normals are written only where the input has none (or for added points)
             result_normals = np.asarray(result.normals) if not has_normals or new_points is not None else None
             del result
-            out_vertex, stats.normals_added = _output_vertices(vertex, None if has_normals else result_normals)
-            out_vertex = _append_new_points(out_vertex, new_points, result_normals)
-            del result_normals, new_points
             comments = [f"generated by hybrid_mesher {__version__}"]
-            with PlyMeshWriter(out_path, out_vertex.dtype, len(out_vertex), ascii=ascii, comments=comments) as w:
-                w.write_vertices(out_vertex)
-                w.write_faces(faces)
+            added_normals = None if has_normals else result_normals
+            if source is None:
+                out_vertex, stats.normals_added = _output_vertices(vertex, added_normals)
+                out_vertex = _append_new_points(out_vertex, new_points, result_normals)
+                del result_normals, new_points
+                with PlyMeshWriter(out_path, out_vertex.dtype, len(out_vertex), ascii=ascii, comments=comments) as w:
+                    w.write_vertices(out_vertex)
+                    w.write_faces(faces)
+                stats.vertices_written = len(out_vertex)
+            else:
+                stats.vertices_written, stats.normals_added = _write_from_source(
+                    source, out_path, vertex_dtype, stats.points_used, added_normals, new_points, result_normals,
+                    faces, ascii, comments,
+                )
     stats.record(timer, monitor)
     stats.reconstruct_time_s = timer.phases.get("reconstruct", 0.0)
-    stats.vertices_written = len(out_vertex)
     stats.triangles = int(len(faces))
     if rstats is not None:
         stats.reconstruction = asdict(rstats)

@@ -57,7 +57,7 @@ class Stub:
         self.error = error
         self.action = action
 
-    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None, workers=1):
+    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None, workers=1, copy=True):
         self.settings = settings
         self.workers = workers
         if progress:

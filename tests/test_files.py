@@ -29,7 +29,7 @@ class StubReconstruct:
         self.calls = []
         self.error = error
 
-    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None, workers=1):
+    def __call__(self, points, normals=None, diameter=None, *, settings=None, progress=None, workers=1, copy=True):
         self.calls.append({"points": points.copy(), "normals": normals, "settings": settings, "workers": workers})
         if self.error is not None:
             raise self.error
@@ -184,7 +184,7 @@ def test_points_added_by_reconstruction_are_appended(tmp_path, monkeypatch):
     points, _ = sphere_cloud(10)
     extra_point = np.array([[5.0, 6.0, 7.0]])
 
-    def adding(points, normals=None, diameter=None, *, settings=None, progress=None, workers=1):
+    def adding(points, normals=None, diameter=None, *, settings=None, progress=None, workers=1, copy=True):
         class Result:
             faces = np.array([[0, 1, 10]], np.int32)
             normals = np.tile([0.0, 0.0, 1.0], (11, 1))
@@ -240,3 +240,38 @@ def test_a_failing_warm_up_changes_nothing(tmp_path, stub, monkeypatch, caplog):
     assert tried == [1] and not uncaught
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+
+
+@pytest.mark.parametrize("normals", [False, True], ids=["normals-added", "normals-given"])
+def test_binary_inputs_are_read_again_for_the_output_with_the_same_bytes(tmp_path, normals):
+    # a binary input's vertex rows are not kept in memory but read again when the output
+    # is written: the output is the one an ASCII input (kept in memory) gives
+    points, point_normals = sphere_cloud(600, jitter=0.01)
+    points[::97] = np.nan  # dropped rows
+    extra = {"confidence": np.linspace(0, 1, 600).astype("f4")}
+    if normals:
+        extra.update({name: (3.0 * point_normals[:, k]).astype("f4") for k, name in enumerate(("nx", "ny", "nz"))})
+    vertex = vertex_array(points.astype("f8"), extra=extra)
+    outputs = []
+    for name, kw in (("ascii", {"text": True}), ("le", {}), ("be", {"byte_order": ">"})):
+        src = write_ply_file(tmp_path / f"{name}.ply", vertex, **kw)
+        stats = mesh_file(src, tmp_path / f"{name}.out.ply", Settings(max_hole=0))
+        assert stats.vertices_written == 600 - 7 and stats.normals_added == (not normals)
+        outputs.append((tmp_path / f"{name}.out.ply").read_bytes())
+    assert outputs[0] == outputs[1] == outputs[2]
+
+
+def test_input_changed_while_meshing_is_an_error_and_writes_nothing(tmp_path, monkeypatch):
+    points, _ = sphere_cloud(40)
+    src = write_ply_file(tmp_path / "in.ply", vertex_array(points))
+    stub = StubReconstruct()
+
+    def rewriting(*args, **kwargs):
+        write_ply_file(src, vertex_array(points[:30]))  # another cloud in the same file
+        return stub(*args, **kwargs)
+
+    monkeypatch.setattr(reconstruct_module, "reconstruct", rewriting)
+    with pytest.raises(InputError) as err:
+        mesh_file(src, tmp_path / "out.ply")
+    assert str(err.value) == f"{src}: the file changed while it was being meshed"
+    assert os.listdir(tmp_path) == ["in.ply"]
