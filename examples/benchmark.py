@@ -380,6 +380,11 @@ def prepare_clouds(names: list[str], cache: Path, data: Path, radius_factor: flo
 
 
 def _hybrid_command() -> list[str]:
+    # the console script installed with this interpreter, as in a virtual environment;
+    # a version manager's shim found first on PATH would add its own start-up to the time
+    beside = Path(sys.executable).parent / "hybrid-mesh"
+    if beside.is_file() and os.access(beside, os.X_OK):
+        return [str(beside)]
     exe = shutil.which("hybrid-mesh")
     return [exe] if exe else [sys.executable, "-m", "hybrid_mesher"]
 

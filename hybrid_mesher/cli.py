@@ -328,6 +328,8 @@ def main(
 
     if verbosity >= 0:
         click.echo(_report(stats, ", ".join(input_paths), output_path, limit), err=True)
+    global _quick_exit
+    _quick_exit = not streamed  # (worker processes have their own clean-up to finish)
     if exceeded:
         raise _Failure(
             f"{output_path}: peak memory {stats.peak_memory_mb:.1f} MiB exceeded the limit of "
@@ -381,3 +383,30 @@ def _stats_record(stats: RunStats, input_path: str, output_path: str, streamed: 
 
 def _report(stats: RunStats, input_path: str, output_path: str, limit: int | None) -> str:
     return stats.format_report([("input", input_path), ("output", output_path)], memory_limit_bytes=limit)
+
+
+#: set by a finished in-core run: nothing is left to clean up but the interpreter itself
+_quick_exit = False
+
+
+def run() -> None:
+    """The ``hybrid-mesh`` entry point: :func:`main`, then, after an in-core run, an
+    immediate exit with its code.
+
+    By then the mesh file is complete and renamed and the logs are flushed; what is left
+    is the interpreter's teardown, where numba and LLVM free their state module by module
+    (0.2 s, about a tenth of meshing a million points)."""
+    try:
+        main(prog_name="hybrid-mesh")
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    if not _quick_exit:
+        sys.exit(code)
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or broken pipe: nothing more can be said
+            pass
+    os._exit(code)

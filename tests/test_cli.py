@@ -16,6 +16,7 @@ import sys
 import warnings
 
 import numpy as np
+import plyfile
 import pytest
 from click.testing import CliRunner
 from conftest import sphere_cloud, torus_cloud, vertex_array, write_ply_file
@@ -348,6 +349,25 @@ def test_memory_limit_measured_in_a_real_process(tmp_path, cloud):
     assert re.fullmatch(rf"Error: {re.escape(str(out))}: peak memory \d+\.\d MiB exceeded the limit of 47\.7 MiB "
                         r"\(--memory-limit 50MB\)\n", proc.stderr)
     assert out.is_file()
+
+
+def test_in_core_run_in_a_real_process_ends_with_its_code_and_everything_written(tmp_path, cloud):
+    # after an in-core run the process exits at once (no interpreter teardown): the mesh,
+    # the report, the JSON record and the exit code must all be there
+    out, record = tmp_path / "out.ply", tmp_path / "run.json"
+    proc = subprocess.run([sys.executable, "-m", "hybrid_mesher", str(cloud), "-o", str(out), "--stats-json", str(record)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    rows = report_rows(proc.stderr)
+    faces = plyfile.PlyData.read(str(out))["face"].count
+    assert faces > 0 and rows["triangles"].startswith(f"{faces:,}")
+    assert json.loads(record.read_text())["triangles"] == faces
+    few = write_ply_file(tmp_path / "few.ply", vertex_array(np.eye(3)[:2]))
+    proc = subprocess.run([sys.executable, "-m", "hybrid_mesher", str(few), "-o", str(tmp_path / "few.out.ply")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1
+    assert proc.stderr == f"Error: {few}: too few usable points: 2 (at least 3 are needed)\n"
+    assert not (tmp_path / "few.out.ply").exists()
 
 
 # -- options ---------------------------------------------------------------------
