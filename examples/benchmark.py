@@ -635,7 +635,8 @@ _METHOD = """\
 
 Each tool runs in its own subprocess, one run at a time, on the same PLY file.
 
-- **hybrid**: the `hybrid-mesh` command end to end, interpreter start and imports
+- **hybrid**: the `hybrid-mesh` command end to end (the console script installed
+  with the interpreter running the benchmark), interpreter start and imports
   included, with `--diameter 2r` (its first ball is the peers' smallest ball) and
   `-v` (for the stage times). Its passes grow the ball up to its default
   `--max-diameter` (2.25 times `--diameter`, a radius of 2.25 r), while the peers'
