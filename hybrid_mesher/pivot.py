@@ -219,34 +219,16 @@ def _cell_number(i, j, k, dims, keys):
     """Number of the occupied cell (i, j, k), or -1 when it is empty or out of bounds."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
         return -1
-    key = i * dims[3] + j * dims[4] + k * dims[5]
-    mask = keys.shape[0] - 1
-    h = _hash_slot(key, mask)
-    while True:
-        stored = keys[h, 0]
-        if stored == key:
-            return keys[h, 1]
-        if stored < 0:
-            return -1
-        h = (h + 1) & mask
+    return _hash_find(keys, i * dims[3] + j * dims[4] + k * dims[5])
 
 
 @numba.njit(cache=True, inline="always")
 def _cell_range(i, j, k, dims, keys, starts):
     """Range in ``order`` of the points in cell (i, j, k); empty when out of bounds."""
-    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+    c = _cell_number(i, j, k, dims, keys)
+    if c < 0:
         return 0, 0
-    key = i * dims[3] + j * dims[4] + k * dims[5]
-    mask = keys.shape[0] - 1
-    h = _hash_slot(key, mask)
-    while True:
-        stored = keys[h, 0]
-        if stored == key:
-            c = keys[h, 1]
-            return starts[c], starts[c + 1]
-        if stored < 0:
-            return 0, 0
-        h = (h + 1) & mask
+    return starts[c], starts[c + 1]
 
 
 @numba.njit(cache=True, inline="always")

@@ -708,12 +708,7 @@ def _relink(faces, nbr, g, u, w, new):
 @numba.njit(cache=True, inline="always")
 def _tangent_angle(P, x, u, w, mx, my, mz):
     """Angle at x of triangle (x, u, w) projected on the plane with unit normal m."""
-    ax = P[u, 0] - P[x, 0]
-    ay = P[u, 1] - P[x, 1]
-    az = P[u, 2] - P[x, 2]
-    bx = P[w, 0] - P[x, 0]
-    by = P[w, 1] - P[x, 1]
-    bz = P[w, 2] - P[x, 2]
+    ax, ay, az, bx, by, bz, _, _, _ = triangle_edges(P, x, u, w)
     h = ax * mx + ay * my + az * mz
     ax -= h * mx
     ay -= h * my
