@@ -196,9 +196,8 @@ def _write_from_source(
     empty, normals_added = _output_vertices(np.zeros(0, vertex_dtype), None if added_normals is None else added_normals[:0])
     n_added = 0 if new_points is None else max(0, len(new_points) - n_used)
     written = 0
-    source.reader._warned_out_of_range = True  # (read_cloud has said so already)
     with PlyMeshWriter(out_path, empty.dtype, n_used + n_added, ascii=ascii, comments=comments) as w:
-        for _, chunk in source.reader.iter_chunks():
+        for _, chunk in source.reader.iter_chunks(warn=False):  # (read_cloud has warned)
             ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
             if not ok.all():
                 chunk = chunk[ok]

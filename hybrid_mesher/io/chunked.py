@@ -166,7 +166,9 @@ class PlyVertexSource:
     def __repr__(self) -> str:
         return f"PlyVertexSource({str(self.path)!r}, format={self.format!r}, n_vertices={self.n_vertices})"
 
-    def iter_chunks(self, chunk_points: int = DEFAULT_CHUNK_POINTS) -> Iterator[tuple[int, np.ndarray]]:
+    def iter_chunks(
+        self, chunk_points: int = DEFAULT_CHUNK_POINTS, *, warn: bool = True
+    ) -> Iterator[tuple[int, np.ndarray]]:
         """Yield the vertex rows in order, ``chunk_points`` at a time.
 
         Each call opens the file anew, so several passes may run one after another.
@@ -175,6 +177,9 @@ class PlyVertexSource:
         ----------
         chunk_points : int
             Rows per chunk (the last chunk may be shorter).
+        warn : bool
+            Log the count of out-of-range coordinates (once per source); False when
+            the caller has reported them already.
 
         Yields
         ------
@@ -202,7 +207,7 @@ class PlyVertexSource:
                 yield start, chunk
         except OSError as e:  # e.g. the file went away between two passes
             raise InputError(f"{self.name}: cannot read: {e.strerror or e}") from None
-        if out_of_range and not self._warned_out_of_range:
+        if out_of_range and warn and not self._warned_out_of_range:
             self._warned_out_of_range = True
             logger.warning(
                 "%s: %d points with a coordinate beyond +-%.0e are treated as non-finite", self.name, out_of_range,
