@@ -54,6 +54,10 @@ class Settings:
     rotate_ball : bool
         When the ball reaches nothing on the normal side of an edge, pivot it on the
         other side ("ball rotated in 3D").
+    insert_unreached : bool
+        After hole filling, insert the points no ball reached (noise just under the
+        surface the ball rolled over) into the faces they lie on, when within a quarter of
+        the initial ball diameter of them along their normal.
     region_points : int
         Points per region of the first pivoting pass: clouds of at least twice as many are
         cut into ``n // region_points`` slabs (at most 16) pivoted in parallel threads
@@ -70,6 +74,7 @@ class Settings:
     normal_neighbors: int = 16
     max_hole: int = 24
     rotate_ball: bool = True
+    insert_unreached: bool = True
     region_points: int = 250_000
 
     DEFAULT_MAX_DIAMETER_FACTOR = 2.25

@@ -41,6 +41,7 @@ class ReconstructionStats:
     holes_found: int = 0
     holes_filled: int = 0
     points_added_by_filling: int = 0
+    points_inserted: int = 0
     triangles: int = 0
     normals_time_s: float = 0.0
     pivot_time_s: float = 0.0
@@ -184,6 +185,38 @@ def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: S
     return estimated, "estimated"
 
 
+#: unreached points are inserted into the surface when at most this many initial ball
+#: diameters away from it along their normal (about half the spacing of a lattice)
+INSERT_DISTANCE = 0.25
+
+
+def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float) -> tuple[np.ndarray, int]:
+    """Insert the points no face uses into the faces they lie on.
+
+    Parameters
+    ----------
+    points, normals : (n, 3) float64
+    faces : (m, 3) int
+    max_distance : float
+        Largest distance from a point to its face along the point's normal.
+
+    Returns
+    -------
+    faces : (m', 3) int32
+        ``faces`` with the faces split by the inserted points (two more per point).
+    inserted : int
+    """
+    used = np.zeros(len(points), bool)
+    used[faces.ravel()] = True
+    unreached = np.flatnonzero(~used)
+    if len(unreached) == 0:
+        return faces, 0
+    from .scans import INSERTED, insert_points
+
+    result = insert_points(points, normals, faces, unreached, max_distance=max_distance)
+    return result.faces, int(np.count_nonzero(result.status == INSERTED))
+
+
 def reconstruct(
     points: np.ndarray,
     normals: np.ndarray | None = None,
@@ -278,9 +311,11 @@ def reconstruct(
         progress("normals", 1, 1)
 
     if settings.diameter is None:
-        spacing = estimate_spacing(local)
-        d0 = 2.0 * spacing
-        logger.info("ball diameter %.6g chosen from the point spacing %.6g", d0, spacing)
+        from .spacing import estimate_spacing_profile, log_chosen_diameter
+
+        measured = estimate_spacing_profile(local)
+        d0 = measured.diameter
+        log_chosen_diameter(measured)
     else:
         d0 = settings.diameter
     stats.diameter = d0
@@ -332,6 +367,8 @@ def reconstruct(
     stats.fill_time_s = time.perf_counter() - t0
     if progress:
         progress("holes", 1, 1)
+    if settings.insert_unreached and len(faces_local):
+        faces_local, stats.points_inserted = _insert_unreached(local, local_normals, faces_local, INSERT_DISTANCE * d0)
     del local
 
     if every:

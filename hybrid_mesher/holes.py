@@ -581,6 +581,107 @@ def _dp_triangulation(p, nref, rim_normals, forbidden, min_quality, rim_min_cos,
     return tris
 
 
+@numba.njit(cache=True)
+def _key_in_sorted(keys, key):
+    """Whether ``key`` is in the sorted array ``keys`` (binary search)."""
+    lo = 0
+    hi = keys.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo < keys.shape[0] and keys[lo] == key
+
+
+@numba.njit(cache=True)
+def _key_in_table(table, key):
+    """Whether ``key`` (>= 0) is in the open-addressing table (-1 = empty slot)."""
+    mask = table.shape[0] - 1
+    h = (key * 0x9E3779B97F4A7C15) & mask
+    while table[h] != -1:
+        if table[h] == key:
+            return True
+        h = (h + 1) & mask
+    return False
+
+
+@numba.njit(cache=True)
+def _table_add(table, key):
+    mask = table.shape[0] - 1
+    h = (key * 0x9E3779B97F4A7C15) & mask
+    while table[h] != -1:
+        if table[h] == key:
+            return
+        h = (h + 1) & mask
+    table[h] = key
+
+
+@numba.njit(cache=True)
+def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys, n, added, min_quality, rim_min_cos, shape_weight, tris, ok):
+    """Close loops by their minimum-area triangulation, one after the other.
+
+    Loop ``l`` is ``loop_vertices[loop_starts[l]:loop_starts[l + 1]]`` (distinct vertices, the
+    hole on the right of every edge) with the area vector ``loop_nref[l]`` of the faces around
+    it and the unit normals ``rim_normals`` of the face across each loop edge. A patch may not
+    use a diagonal that is already an edge of the mesh (``edge_keys``, sorted ``lo * n + hi``)
+    or of an earlier patch (``added``, a hash table that accepted patches extend). Patch
+    triangles face ``loop_nref``, are not degenerate and do not fold back over a loop edge, so
+    every accepted patch is an oriented disk bordered by its loop that keeps the mesh an
+    oriented manifold. Patch faces go to ``tris`` from row ``loop_starts[l] - 2 * l``;
+    ``ok[l]`` says whether loop ``l`` was closed."""
+    for l in range(loop_starts.shape[0] - 1):
+        s0 = loop_starts[l]
+        k = loop_starts[l + 1] - s0
+        nref = loop_nref[l]
+        p = np.empty((k, 3))
+        for i in range(k):
+            v = loop_vertices[s0 + i]
+            p[i, 0] = P[v, 0]
+            p[i, 1] = P[v, 1]
+            p[i, 2] = P[v, 2]
+        # any patch's area vector is the reversed loop's Newell vector: it must face nref too
+        wx = 0.0
+        wy = 0.0
+        wz = 0.0
+        for i in range(k):
+            a = p[(k - i) % k]
+            b = p[(2 * k - i - 1) % k]
+            wx += a[1] * b[2] - a[2] * b[1]
+            wy += a[2] * b[0] - a[0] * b[2]
+            wz += a[0] * b[1] - a[1] * b[0]
+        if wx * nref[0] + wy * nref[1] + wz * nref[2] <= 0.0:
+            ok[l] = False
+            continue
+        forbidden = np.zeros((k, k), np.bool_)
+        for i in range(k):
+            vi = loop_vertices[s0 + i]
+            for j in range(i + 2, k):
+                if i == 0 and j == k - 1:
+                    continue
+                vj = loop_vertices[s0 + j]
+                key = min(vi, vj) * n + max(vi, vj)
+                forbidden[i, j] = _key_in_sorted(edge_keys, key) or _key_in_table(added, key)
+        local = _dp_triangulation(p, nref, rim_normals[s0 : s0 + k], forbidden, min_quality, rim_min_cos, shape_weight)
+        if local.shape[0] == 0:
+            ok[l] = False
+            continue
+        ok[l] = True
+        row = s0 - 2 * l
+        for t in range(k - 2):
+            for c in range(3):
+                tris[row + t, c] = loop_vertices[s0 + local[t, c]]
+            # interior edges (diagonals) of the patch: taken from now on
+            for c in range(3):
+                x = local[t, c]
+                y = local[t, (c + 1) % 3]
+                if (y - x) % k != 1 and (x - y) % k != 1:
+                    vx = loop_vertices[s0 + x]
+                    vy = loop_vertices[s0 + y]
+                    _table_add(added, min(vx, vy) * n + max(vx, vy))
+
+
 # --------------------------------------------------------------------------------------------
 # filling
 # --------------------------------------------------------------------------------------------
@@ -889,6 +990,61 @@ def _fill_triangles(points, b: _Boundary, edges: np.ndarray, filler: _Filler) ->
     return ok
 
 
+def _fill_simple_loops(points, b: _Boundary, candidates: np.ndarray, filler: _Filler) -> tuple[np.ndarray, list]:
+    """Close, in compiled code, the candidate loops that need nothing but their own vertices:
+    no repeated vertex, and no unreached point or fragment rim near them (those go through
+    :meth:`_Filler.fill`, which can insert points and join fragments).
+
+    Returns the loop ids tried and, for each, its patch (t, 3) or None when none fits; the
+    accepted patches' edges are registered with ``filler``."""
+    ids = np.flatnonzero(candidates)
+    if len(ids) == 0:
+        return ids, []
+    starts, sizes = b.cycle_starts[ids], np.diff(b.cycle_starts)[ids]
+    pos = np.repeat(starts - np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes) + np.arange(sizes.sum())
+    edges = b.cycle_edges[pos]
+    verts = b.b_from[edges]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    loop_of = np.repeat(np.arange(len(ids)), sizes)
+    # repeated vertices: a loop touching itself is no polygon
+    order = np.lexsort((verts, loop_of))
+    same = (verts[order][1:] == verts[order][:-1]) & (loop_of[order][1:] == loop_of[order][:-1])
+    simple = np.ones(len(ids), bool)
+    simple[loop_of[order][1:][same]] = False
+    p = points[verts]
+    centre = np.add.reduceat(p, offsets[:-1], axis=0) / sizes[:, None]
+    radius = np.sqrt(np.maximum.reduceat(((p - centre[loop_of]) ** 2).sum(axis=1), offsets[:-1]))
+    reach = radius * math.hypot(1.0, PLANE_DISTANCE_FACTOR)
+    if filler.tree is not None:
+        simple &= filler.tree.query_ball_point(centre, reach, return_length=True) == 0
+    if filler.rim_tree is not None:
+        own = np.add.reduceat(np.isin(verts, filler.rim_idx), offsets[:-1])
+        simple &= filler.rim_tree.query_ball_point(centre, reach, return_length=True) <= own
+    ids, keep = ids[simple], np.repeat(simple, sizes)
+    sizes = sizes[simple]
+    if len(ids) == 0:
+        return ids, []
+    verts, edges = verts[keep], edges[keep]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    nref = np.add.reduceat(b.b_area[edges], offsets[:-1], axis=0)
+    rim = _unit(b.b_area[edges])
+    n = np.int64(max(len(points), 1))
+    n_inner = int((sizes - 3).sum())
+    added = np.full(1 << max(4, int(math.ceil(math.log2(4 * n_inner + 16)))), -1, np.int64)
+    tris = np.empty((int((sizes - 2).sum()), 3), np.int64)
+    ok = np.zeros(len(ids), np.bool_)
+    _fill_batch(
+        np.ascontiguousarray(points), verts.astype(np.int64), offsets, np.ascontiguousarray(nref), np.ascontiguousarray(rim),
+        filler.edge_keys, n, added, filler.min_quality, RIM_MIN_COS, SHAPE_WEIGHT, tris, ok,
+    )
+    tri_offsets = offsets - 2 * np.arange(len(offsets))
+    out = [tris[tri_offsets[j] : tri_offsets[j + 1]] if ok[j] else None for j in range(len(ids))]
+    accepted = [t for t in out if t is not None]
+    if accepted:
+        filler.accept(np.concatenate(accepted), np.zeros(0, np.int64))
+    return ids, out
+
+
 def _fill_round(points, normals, faces, unreached, max_hole_edges, required_edges=None):
     """One filling round over the closed loops of ``faces``.
 
@@ -936,6 +1092,13 @@ def _fill_round(points, normals, faces, unreached, max_hole_edges, required_edge
         for i in tri_ids[~ok].tolist():
             failed[i] = "its triangle faces away or folds back"
         handled = set(tri_ids.tolist())
+    batch_ids, batch_tris = _fill_simple_loops(points, b, eligible & (sizes >= 4), filler)
+    for i, tris in zip(batch_ids.tolist(), batch_tris):
+        if tris is None:
+            failed[i] = "no minimum-area triangulation within the constraints"
+        else:
+            patches[i] = tris
+    handled.update(batch_ids.tolist())
     for i in np.flatnonzero(eligible).tolist():
         if i in handled:
             continue

@@ -54,7 +54,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from . import core
+from . import core, spacing
 from .config import Settings
 from .errors import ConfigError, HybridMesherError, InputError, OutputError, ReconstructionError
 from .files import check_output_path
@@ -69,6 +69,17 @@ from .slices import (
     plan_slices_from_histogram,
     scan_bounds,
     slice_workspace,
+)
+from .spacing import (
+    PROFILE_QUERY,
+    PROFILE_REACH,
+    SpacingEstimate,
+    log_chosen_diameter,
+    profile_from_neighbours,
+    profile_rows,
+    rough_spacing,
+    sample_rows,
+    spacing_from_neighbours,
 )
 from .stats import PeakMemoryMonitor, RunStats, RunTimer
 
@@ -104,7 +115,7 @@ BACK_WINDOW = 0.5
 #: of one parity (meshed at the same time) never share a point
 MIN_CORE_OVERLAPS = 2.0
 #: points whose nearest-neighbour distance gives the spacing (as in the in-core path)
-SPACING_SAMPLE = 20_000
+SPACING_SAMPLE = spacing.SPACING_SAMPLE
 #: faces remapped and appended to the output at a time
 _FACE_CHUNK = 262_144
 
@@ -135,18 +146,18 @@ def estimate_spacing_streaming(
     n_finite: int,
     chunk_points: int = DEFAULT_CHUNK_POINTS,
     sample: int = SPACING_SAMPLE,
-) -> float:
-    """Median nearest-neighbour distance of sampled points, as
-    :func:`hybrid_mesher.core.estimate_spacing` measures it, without holding the cloud.
+) -> SpacingEstimate:
+    """Median spacing and initial ball radius of sampled points, as
+    :func:`hybrid_mesher.spacing.estimate_spacing_profile` measures them, without holding
+    the cloud.
 
     The same points are sampled (the same pseudo-random choice among the finite rows in
-    file order), so for a file without duplicate points both give the same value. A
+    file order), so for a file without duplicate points both give the same values. A
     first pass reads the sampled points; the median distance among them, scaled by
     ``sqrt(m / n)``, is a rough spacing (at least about half the true one). A second
-    pass collects every point within 4 rough spacings of a sampled point, and the
-    nearest neighbours of the sampled points are found among those at full density.
-    Sampling by position in the file rather than every k-th row matters: files are often
-    in scan-line or lattice order, where every k-th row has a spacing of its own.
+    pass collects every point within 4 rough spacings of a sampled point, and within
+    ``PROFILE_REACH`` rough spacings of a profiled one, and the neighbours of the sampled
+    points are found among those at full density.
 
     Parameters
     ----------
@@ -160,14 +171,11 @@ def estimate_spacing_streaming(
 
     Returns
     -------
-    float
+    SpacingEstimate
     """
     from scipy.spatial import cKDTree
 
-    if n_finite > sample:
-        chosen = np.sort(np.random.default_rng(0).choice(n_finite, sample, replace=False))
-    else:
-        chosen = np.arange(n_finite)
+    chosen = sample_rows(n_finite, sample)
 
     def finite_chunks():
         rank = 0  # rows counted among the finite ones, as the in-core path numbers them
@@ -182,27 +190,34 @@ def estimate_spacing_streaming(
         lo, hi = np.searchsorted(chosen, [rank, rank + len(pts)])
         parts.append(pts[chosen[lo:hi] - rank])
     centres = np.concatenate(parts)
-    distinct = np.unique(centres, axis=0)
-    if len(distinct) < 2:
-        # as in core, where duplicates are dropped first
-        raise InputError(f"{source.name}: too few usable points: {len(distinct)} (at least 3 are needed)")
-    d, _ = cKDTree(distinct).query(distinct, k=2, workers=-1)
-    rough = float(np.median(d[:, 1]) * np.sqrt(len(distinct) / max(n_finite, 1)))
+    try:
+        rough = rough_spacing(centres, n_finite)
+    except InputError as exc:  # as in core, where duplicates are dropped first
+        raise InputError(f"{source.name}: {exc}") from None
     reach = 4.0 * rough
+    profile_reach = PROFILE_REACH * rough
+    profiled = centres[profile_rows(len(centres))]
     centre_tree = cKDTree(centres)
-    near = []
+    profile_tree = cKDTree(profiled)
+    near, near_profile = [], []
     for _, pts in finite_chunks():
         dist, _ = centre_tree.query(pts, k=1, distance_upper_bound=reach, workers=-1)
         near.append(pts[dist <= reach])
+        dist, _ = profile_tree.query(pts, k=1, distance_upper_bound=profile_reach, workers=-1)
+        near_profile.append(pts[dist <= profile_reach])
     local = np.concatenate(near)
-    # the nearest point at a non-zero distance (exact duplicates are meshed once)
     kk = min(8, len(local))
     d, _ = cKDTree(local).query(centres, k=kk, distance_upper_bound=reach, workers=-1)
-    d = np.where(d > 0, d, np.inf).min(axis=1)
-    if not np.isfinite(d).any():
-        return rough
     # a neighbour beyond the reach counts as far (it is above the median anyway)
-    return float(np.median(d))
+    spacing = spacing_from_neighbours(d.reshape(len(centres), -1))
+    if not np.isfinite(spacing):
+        spacing = rough
+    del local, d
+    local = np.concatenate(near_profile)
+    q = min(PROFILE_QUERY, len(local))
+    dq, iq = cKDTree(local).query(profiled, k=q, distance_upper_bound=profile_reach, workers=-1)
+    radius = profile_from_neighbours(profiled, local, iq.reshape(len(profiled), -1), dq.reshape(len(profiled), -1))
+    return SpacingEstimate(spacing, radius)
 
 
 class SliceMesh(NamedTuple):
@@ -246,7 +261,7 @@ def mesh_slice(
     """
     from .holes import fill_holes
 
-    given = replace(settings, max_hole=0, normals="auto", viewpoint=None)
+    given = replace(settings, max_hole=0, normals="auto", viewpoint=None, insert_unreached=False)
     result = core.reconstruct(points, normals, settings=given, initial_faces=initial_faces)
     faces = result.faces.astype(np.int64)
     n_init = len(initial_faces)
@@ -936,9 +951,9 @@ def mesh_file_streaming(
             raise InputError(f"{source.name}: too few usable points: {bounds.n_finite} (at least 3 are needed)")
         if settings.diameter is None:
             with timer.phase("read"):
-                spacing = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
-            settings = replace(settings, diameter=2.0 * spacing)
-            logger.info("ball diameter %.6g chosen from the point spacing %.6g", settings.diameter, spacing)
+                measured = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
+            settings = replace(settings, diameter=measured.diameter)
+            log_chosen_diameter(measured)
         diameters = settings.diameters(settings.diameter)
         stats.diameter = settings.diameter
         stats.diameters = diameters

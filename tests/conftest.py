@@ -92,10 +92,66 @@ def plane_grid_cloud(
     return points, normals
 
 
+def random_sphere_cloud(n: int = 10000, radius: float = 1.0, noise: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Independent, area-uniform random points on a sphere (a Poisson-like sample, as
+    resampled and merged scans are), optionally moved along the normal by Gaussian noise of
+    ``noise`` times the mean spacing ``sqrt(area / n)``.
+
+    Returns
+    -------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        Outward unit normals of the sphere at the (unmoved) points.
+    """
+    rng = np.random.default_rng(seed)
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points = radius * normals
+    if noise:
+        spacing = radius * np.sqrt(4.0 * np.pi / n)
+        points = points + normals * rng.normal(0.0, noise * spacing, size=(n, 1))
+    return points, normals
+
+
+def random_torus_cloud(
+    n: int = 20000, major: float = 1.0, minor: float = 0.35, bands: int = 0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Independent, area-uniform random points on a torus around the z axis.
+
+    With ``bands`` > 0 the ring is cut into ``2 * bands`` equal sectors, every other one
+    sampled at a quarter of the density of the rest (density varying 4x).
+
+    Returns
+    -------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        Outward unit normals (away from the tube's centre circle).
+    """
+    rng = np.random.default_rng(seed)
+    us, vs, have = [], [], 0
+    while have < n:
+        m = 2 * (n - have) + 1000
+        u, v = rng.uniform(0.0, 2.0 * np.pi, m), rng.uniform(0.0, 2.0 * np.pi, m)
+        weight = (major + minor * np.cos(v)) / (major + minor)  # area element of the torus
+        if bands:
+            sparse = np.floor(u / (2.0 * np.pi) * 2 * bands) % 2 == 1
+            weight = weight * np.where(sparse, 0.25, 1.0)
+        keep = rng.uniform(size=m) < weight
+        us.append(u[keep])
+        vs.append(v[keep])
+        have += int(keep.sum())
+    u, v = np.concatenate(us)[:n], np.concatenate(vs)[:n]
+    normals = np.column_stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)])
+    ring = np.column_stack([major * np.cos(u), major * np.sin(u), np.zeros(n)])
+    return ring + minor * normals, normals
+
+
 CLOUDS: dict[str, Callable[..., tuple[np.ndarray, np.ndarray]]] = {
     "sphere": sphere_cloud,
     "torus": torus_cloud,
     "plane": plane_grid_cloud,
+    "random-sphere": random_sphere_cloud,
+    "random-torus": random_torus_cloud,
 }
 
 

@@ -1,0 +1,101 @@
+"""Irregular sampling with default options: random samples, 4x density bands, noise.
+
+Evenly spaced lattices flatter ball pivoting; these clouds are independent random samples of
+their surfaces (as resampled scans, merged scans and LiDAR are), meshed with the default
+options only. A closed surface must come out closed: no boundary edge, every point used, one
+component of the right Euler characteristic, an oriented manifold.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import random_sphere_cloud, random_torus_cloud
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from hybrid_mesher import Settings, reconstruct
+from hybrid_mesher.spacing import delaunay_radii, estimate_spacing_profile
+from hybrid_mesher.topology import directed_edges, mesh_report
+
+
+def _components_and_euler(faces: np.ndarray, n: int) -> tuple[int, int]:
+    """Face components (through shared edges) and Euler characteristic V - E + F."""
+    d = directed_edges(faces)
+    und = np.sort(d, axis=1)
+    keys, inverse = np.unique(und[:, 0] * n + und[:, 1], return_inverse=True)
+    face_of = np.tile(np.arange(len(faces)), 3)
+    order = np.argsort(inverse, kind="stable")
+    same = inverse[order][1:] == inverse[order][:-1]
+    a, b = face_of[order][:-1][same], face_of[order][1:][same]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(faces), len(faces)))
+    n_components, _ = connected_components(graph, directed=False)
+    return int(n_components), int(len(np.unique(faces)) - len(keys) + len(faces))
+
+
+CLOSED = {
+    # (cloud, Euler characteristic)
+    "random-sphere": (lambda: random_sphere_cloud(10000), 2),
+    "random-sphere-noise": (lambda: random_sphere_cloud(10000, noise=0.1, seed=1), 2),
+    "random-torus": (lambda: random_torus_cloud(20000), 0),
+    "random-torus-4x-bands": (lambda: random_torus_cloud(20000, bands=4, seed=2), 0),
+}
+
+
+@pytest.mark.parametrize("given_normals", [True, False], ids=["true-normals", "no-normals"])
+@pytest.mark.parametrize("name", sorted(CLOSED))
+def test_random_closed_surfaces_come_out_watertight_with_default_options(name, given_normals):
+    make, euler = CLOSED[name]
+    points, normals = make()
+    result = reconstruct(points, normals if given_normals else None)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean, report
+    assert report.edges_boundary == 0, report
+    assert report.vertices_used == len(points), report
+    assert _components_and_euler(result.faces, len(points)) == (1, euler)
+
+
+def test_initial_ball_follows_the_spread_of_the_spacing():
+    """On a lattice the initial diameter is twice the spacing; on a random sample of the same
+    surface the ball must be larger relative to the spacing (there it rests on 97 % of the
+    Delaunay triangles, against a circumradius spread of Gamma(2) in lambda pi R^2)."""
+    n = 20000
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    phi = 2.0 * np.pi * k / ((1.0 + 5.0**0.5) / 2.0)
+    lattice = np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+    even = estimate_spacing_profile(lattice)
+    assert even.diameter == pytest.approx(2.0 * even.spacing)
+    random = estimate_spacing_profile(random_sphere_cloud(n)[0])
+    # Poisson theory: the 97 % quantile of the circumradius is 2.8 median spacings
+    assert 2.5 < random.diameter / (2.0 * random.spacing) < 3.1
+
+
+def test_delaunay_radii_of_a_square_grid_are_half_its_diagonal():
+    g = np.arange(-3, 4, dtype=np.float64)
+    x, y = np.meshgrid(g, g)
+    grid = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    neighbours = grid[np.argsort(np.linalg.norm(grid, axis=1))][1:17]  # the centre is (0, 0, 0)
+    radii = delaunay_radii(np.zeros((1, 3)), neighbours[None], np.ones((1, 16), bool))
+    assert len(radii) > 0
+    np.testing.assert_allclose(radii, np.sqrt(0.5))
+
+
+def test_a_real_opening_stays_open_when_the_sampling_is_random():
+    """A random sample of a sphere with a cap cut away: the cap's rim stays one open loop (the
+    opening holds no points), everything else closes."""
+    points, normals = random_sphere_cloud(20000, seed=3)
+    keep = points[:, 2] < 0.8  # a cap of radius 0.6: about 40 ball diameters across
+    points, normals = points[keep], normals[keep]
+    result = reconstruct(points, normals)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean, report
+    assert report.boundary_loops == 1, report
+    assert report.vertices_used == len(points)
+
+
+def test_explicit_diameters_keep_their_meaning():
+    points, normals = random_sphere_cloud(5000)
+    result = reconstruct(points, normals, settings=Settings(diameter=0.1, max_diameter=0.2))
+    assert [p.diameter for p in result.stats.passes] == pytest.approx([0.1, 0.15, 0.2])
