@@ -596,26 +596,14 @@ def _key_in_sorted(keys, key):
 
 
 @numba.njit(cache=True)
-def _key_in_table(table, key):
-    """Whether ``key`` (>= 0) is in the open-addressing table (-1 = empty slot)."""
+def _table_slot(table, key):
+    """Slot of ``key`` (>= 0) in the open-addressing table (-1 = empty), or the empty slot
+    where it would go."""
     mask = table.shape[0] - 1
     h = (key * 0x9E3779B97F4A7C15) & mask
-    while table[h] != -1:
-        if table[h] == key:
-            return True
+    while table[h] != -1 and table[h] != key:
         h = (h + 1) & mask
-    return False
-
-
-@numba.njit(cache=True)
-def _table_add(table, key):
-    mask = table.shape[0] - 1
-    h = (key * 0x9E3779B97F4A7C15) & mask
-    while table[h] != -1:
-        if table[h] == key:
-            return
-        h = (h + 1) & mask
-    table[h] = key
+    return h
 
 
 @numba.njit(cache=True)
@@ -662,7 +650,7 @@ def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys
                     continue
                 vj = loop_vertices[s0 + j]
                 key = min(vi, vj) * n + max(vi, vj)
-                forbidden[i, j] = _key_in_sorted(edge_keys, key) or _key_in_table(added, key)
+                forbidden[i, j] = _key_in_sorted(edge_keys, key) or added[_table_slot(added, key)] == key
         local = _dp_triangulation(p, nref, rim_normals[s0 : s0 + k], forbidden, min_quality, rim_min_cos, shape_weight)
         if local.shape[0] == 0:
             ok[l] = False
@@ -679,7 +667,8 @@ def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys
                 if (y - x) % k != 1 and (x - y) % k != 1:
                     vx = loop_vertices[s0 + x]
                     vy = loop_vertices[s0 + y]
-                    _table_add(added, min(vx, vy) * n + max(vx, vy))
+                    key = min(vx, vy) * n + max(vx, vy)
+                    added[_table_slot(added, key)] = key
 
 
 # --------------------------------------------------------------------------------------------
@@ -1045,26 +1034,36 @@ def _fill_simple_loops(points, b: _Boundary, candidates: np.ndarray, filler: _Fi
     return ids, out
 
 
-def _fill_round(points, normals, faces, unreached, max_hole_edges, required_edges=None):
+def _loops_holding(b: _Boundary, keys: np.ndarray) -> np.ndarray:
+    """(n_cycles,) bool: which cycles of ``b`` hold one of the directed boundary edges ``keys``
+    (sorted ``from * n + to``)."""
+    n = np.int64(max(b.n_vertices, 1))
+    seq, starts = b.cycle_edges, b.cycle_starts
+    sizes = np.diff(starts)
+    hit = np.isin(b.b_from[seq] * n + b.b_to[seq], keys)
+    has = np.zeros(len(sizes), bool)
+    nz = sizes > 0
+    has[nz] = np.add.reduceat(hit, starts[:-1][nz]) > 0
+    return has
+
+
+def _fill_round(points, normals, faces, unreached, max_hole_edges, required_edges=None, excluded_edges=None):
     """One filling round over the closed loops of ``faces``.
 
     With ``required_edges`` (sorted directed-edge keys ``from * n + to``), only loops holding
-    one of those boundary half-edges are attempted. Returns the boundary, the patches by loop
-    id, the loop ids closed as fragments inside a patch, the loops left open (id -> reason),
-    the points inserted and the eligibility mask."""
+    one of those boundary half-edges are attempted; with ``excluded_edges``, no loop holding one
+    of those is. Returns the boundary, the patches by loop id, the loop ids closed as fragments
+    inside a patch, the loops left open (id -> reason), the points inserted and the eligibility
+    mask."""
     b = _boundary(points, faces)
     starts = b.cycle_starts
     sizes = np.diff(starts)
     closed = b.cycle_closed
     eligible = closed & (sizes >= 3) & (sizes <= max_hole_edges)
     if required_edges is not None and eligible.any():
-        n = np.int64(max(len(points), 1))
-        seq = b.cycle_edges
-        hit = np.isin(b.b_from[seq] * n + b.b_to[seq], required_edges)
-        has = np.zeros(len(sizes), bool)
-        nz = sizes > 0
-        has[nz] = np.add.reduceat(hit, starts[:-1][nz]) > 0
-        eligible &= has
+        eligible &= _loops_holding(b, required_edges)
+    if excluded_edges is not None and len(excluded_edges) and eligible.any():
+        eligible &= ~_loops_holding(b, excluded_edges)
     patches: dict[int, np.ndarray] = {}
     failed: dict[int, str] = {}
     joined: set[int] = set()  # outer rims of fragments inside a hole, closed by that hole's patch
@@ -1158,6 +1157,132 @@ def _is_oriented_manifold(faces: np.ndarray, n: int) -> bool:
     ukey = np.minimum(d[:, 0], d[:, 1]) * nk + np.maximum(d[:, 0], d[:, 1])
     _, counts = np.unique(ukey, return_counts=True)
     return len(np.unique(dkey)) == len(dkey) and bool((counts <= 2).all())
+
+
+#: a loop opened up by removing the faces around a stubborn hole may have up to this many
+#: times ``max_hole_edges`` edges
+RING_GROWTH = 3
+#: rounds of opening up stubborn loops (a loop whose faces around it are folded may need two)
+RING_ROUNDS = 2
+
+
+def _ring_round(points, normals, faces, removable, unreached, max_hole_edges):
+    """Close small loops that no patch fits as they are (a diagonal the patch needs is already
+    an edge elsewhere, a loop pinched or folded by noise) by opening them up: the faces around
+    the loop's vertices are removed, and the larger loop left is filled with the loop's former
+    vertices as points inside it. Faces around a loop go only if every loop opened by removing
+    them gets a patch; a loop merged by the removal with a loop that was too large (a real
+    opening) is never filled.
+
+    Returns
+    -------
+    removed : (r,) int64
+        Rows of ``faces`` removed.
+    removed_label : (r,) int64
+        For each, which of ``patches`` replaces it.
+    patches : list of (t, 3) int64
+    """
+    empty = np.zeros(0, np.int64)
+    n = len(points)
+    nk = np.int64(max(n, 1))
+    b = _boundary(points, faces)
+    sizes = np.diff(b.cycle_starts)
+    small = b.cycle_closed & (sizes >= 3) & (sizes <= max_hole_edges)
+    if not small.any():
+        return empty, empty, []
+    loop_of_edge = np.repeat(np.arange(len(sizes)), sizes)
+    on_small = small[loop_of_edge]
+    # each vertex of a small loop, labelled with its loop (-2: on two loops, left alone)
+    label = np.full(n, -1, np.int64)
+    v, lid = b.b_from[b.cycle_edges[on_small]], loop_of_edge[on_small]
+    first = np.full(n, -1, np.int64)
+    first[v[::-1]] = lid[::-1]
+    label[v] = lid
+    label[v[label[v] != first[v]]] = -2
+    corner = label[faces]
+    ring = (corner >= 0).any(axis=1)
+    owner = np.where(ring, corner.max(axis=1), -1)
+    # a face touching two loops, a shared vertex, or a face that must stay: skip the loops involved
+    bad_face = ring & (((corner >= 0) & (corner != owner[:, None])).any(axis=1) | (corner == -2).any(axis=1))
+    if removable is not None:
+        bad_face |= ring & ~removable
+    bad_loop = np.zeros(len(sizes), bool)
+    bad_loop[corner[bad_face][corner[bad_face] >= 0]] = True
+    ring &= ~bad_loop[np.maximum(owner, 0)]
+    if not ring.any():
+        return empty, empty, []
+    ring_ids = np.flatnonzero(ring)
+    rf = faces[ring_ids]
+    d = directed_edges(rf)
+    reversed_keys = d[:, 1] * nk + d[:, 0]
+    ring_loop = np.tile(owner[ring_ids], 3)
+    required = np.unique(reversed_keys)
+    # boundary edges of loops too large to fill: a merged loop holding one is left alone
+    large = b.cycle_closed & (sizes > max_hole_edges)
+    excluded = np.unique((b.b_from * nk + b.b_to)[b.cycle_edges[large[loop_of_edge]]])
+    keep = np.ones(len(faces), bool)
+    keep[ring_ids] = False
+    rest = faces[keep]
+    used = np.zeros(n, bool)
+    used[rest.ravel()] = True
+    unreached2 = ~used if unreached is None else (unreached | ~used)
+    b2, patches2, joined2, _, _, _ = _fill_round(
+        points, normals, rest, unreached2, RING_GROWTH * max_hole_edges, required_edges=required, excluded_edges=excluded
+    )
+    # which opened loop each ring edge now borders; a small loop's ring goes if all its opened loops closed
+    seq2 = b2.cycle_edges
+    opened_key = (b2.b_from[seq2] * nk + b2.b_to[seq2])
+    opened_loop = np.repeat(np.arange(len(b2.cycle_starts) - 1), np.diff(b2.cycle_starts))
+    order = np.argsort(opened_key)
+    pos = np.searchsorted(opened_key[order], reversed_keys)
+    found = (pos < len(order)) & (opened_key[order][np.minimum(pos, len(order) - 1)] == reversed_keys)
+    edge_opened = np.where(found, opened_loop[order][np.minimum(pos, len(order) - 1)], -1)
+    closed2 = np.zeros(len(b2.cycle_starts) - 1, bool)
+    closed2[list(patches2)] = True
+    closed2[list(joined2)] = True
+    # groups: small loops and the opened loops their rings border, joined through shared edges
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n_small, n_open = len(sizes), len(closed2)
+    link = edge_opened >= 0
+    g = coo_matrix(
+        (np.ones(int(link.sum())), (ring_loop[link], n_small + edge_opened[link])), shape=(n_small + n_open,) * 2
+    )
+    _, comp = connected_components(g, directed=False)
+    comp_ok = np.ones(comp.max() + 1, bool)
+    np.logical_and.at(comp_ok, comp[n_small:], closed2)
+    ring_comp = comp[owner[ring_ids]]
+    gone = comp_ok[ring_comp]
+    if not gone.any():
+        return empty, empty, []
+    accepted = [i for i in sorted(patches2) if comp_ok[comp[n_small + i]]]
+    if not accepted:
+        return empty, empty, []
+    label_of_comp = {c: j for j, c in enumerate(sorted({int(comp[n_small + i]) for i in accepted}))}
+    patches = [[] for _ in label_of_comp]
+    for i in accepted:
+        patches[label_of_comp[int(comp[n_small + i])]].append(patches2[i])
+    patches = [np.concatenate(p) for p in patches]
+    removed = ring_ids[gone]
+    removed_label = np.array([label_of_comp.get(int(c), -1) for c in ring_comp[gone]], np.int64)
+    # a ring whose patch did not survive (its loop was only joined) stays
+    stay = removed_label < 0
+    removed, removed_label = removed[~stay], removed_label[~stay]
+    keep = np.ones(len(faces), bool)
+    keep[removed] = False
+    touched = np.zeros(n, bool)
+    touched[faces[removed].ravel()] = True
+    for t in patches:
+        touched[t.ravel()] = True
+    around = faces[keep]
+    around = around[touched[around].any(axis=1)]
+    if not _is_oriented_manifold(np.concatenate([around] + patches), n):
+        logger.debug("opening up stubborn loops dropped: the patches would not form an oriented manifold")
+        return empty, empty, []
+    logger.debug("opened up %d stubborn loops: %d faces replaced by %d", len(label_of_comp), len(removed),
+                 sum(len(t) for t in patches))
+    return removed.astype(np.int64), removed_label, patches
 
 
 def fill_holes(
@@ -1288,6 +1413,29 @@ def fill_holes(
                 faces = faces[keep]
             elif len(gone):
                 logger.debug("flap removal dropped: the patches would not form an oriented manifold")
+    for _ in range(RING_ROUNDS if failed else 0):
+        current = np.concatenate([faces] + new).astype(np.int64, copy=False) if new else faces
+        kept_rows = np.setdiff1d(np.arange(len(faces) + len(removed)), removed)  # input rows of ``faces``
+        can_go = np.zeros(len(current), bool)
+        can_go[: len(faces)] = True if removable is None else removable[kept_rows]
+        used = np.zeros(n, bool)
+        used[current.ravel()] = True
+        unreached3 = ~used if unreached is None else (unreached | ~used)
+        gone, gone_label, new3 = _ring_round(points, normals, current, can_go, unreached3, max_hole_edges)
+        if not len(gone):
+            break
+        if len(gone):
+            used_before = used.copy()
+            keep = np.ones(len(faces), bool)
+            keep[gone] = False
+            removed = np.concatenate([removed, kept_rows[gone]])
+            removed_label = np.concatenate([removed_label, len(new) + gone_label])
+            faces = faces[keep]
+            new = new + new3
+            filled_count += len(new3)
+            inserted = np.zeros(n, bool)
+            inserted[np.concatenate(new3).ravel()] = True
+            points_added += int((inserted & ~used_before).sum())
     out = np.concatenate([faces] + new).astype(np.int64, copy=False) if new else faces.copy()
     labels = np.repeat(np.arange(len(new), dtype=np.int64), [len(t) for t in new])
     faces_added = len(labels)

@@ -244,6 +244,16 @@ def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     return _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
 
 
+@numba.njit(cache=True)
+def _block_points(here, ci, cj, ck, dims, keys, starts, rows):
+    """Points in the 3 x 3 x 3 cells around cell (ci, cj, ck)."""
+    total = 0
+    for r in range(9 if here >= 0 else 27):
+        lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
+        total += hi - lo
+    return total
+
+
 @numba.njit(cache=True, inline="always")
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
@@ -553,7 +563,7 @@ def _turn(y, x, eps):
 
 
 @numba.njit(cache=True)
-def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, side, min_agree, fold_cos, eps):
+def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, side, min_agree, fold_cos, eps, max_block):
     """Pivot the ball around front edge e; return the first point it hits (or -1).
 
     The edge a->b belongs to face (a, b, c); the new face is (b, a, k). With side=+1 the
@@ -591,6 +601,8 @@ def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, row
     best_angle = 1e300
     best_agrees = False
     here = _cell_number(ci, cj, ck, dims, keys)
+    if _block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
+        return -1  # the ball is far larger than the spacing here: it is not needed here
     for r in range(9 if here >= 0 else 27):
         lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
         for s in range(lo, hi):
@@ -713,9 +725,21 @@ def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, sta
     return True
 
 
+#: passes after the first pivot an edge (or seed at a vertex) only where the 3 x 3 x 3 grid
+#: cells around it hold at most this many points. On a surface those cells hold about
+#: 8-14 (r / s)^2 points for a ball of radius r and spacing s, so this bounds r / s at about
+#: 9: a larger ball is only tried where the local spacing is sparse enough to call for it,
+#: never in dense parts (already meshed by the first ball) or in volume clutter (vegetation),
+#: where it would only cost time.
+MAX_BLOCK_POINTS = 1000
+#: a seed triangle at a vertex is looked for among this many of its nearest unused neighbours
+SEED_NEIGHBOURS = 16
+
+
 @numba.njit(cache=True)
 def _find_seed(
-    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, own_lo, own_hi
+    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, own_lo, own_hi,
+    max_block,
 ):
     """A seed triangle at unused vertex v: two unused neighbours in the owned range
     [own_lo, own_hi), normals agreeing, an empty ball on the normal side (all points count).
@@ -730,6 +754,8 @@ def _find_seed(
     rz = 0.0
     n_ref = 0
     here = _cell_number(ci, cj, ck, dims, keys)
+    if _block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
+        return -1, -1, -1
     for r in range(9 if here >= 0 else 27):
         lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
         for s in range(lo, hi):
@@ -757,6 +783,12 @@ def _find_seed(
                 nb[pos] = q
                 nbd[pos] = d2
                 count += 1
+    # no unit normal can agree with the neighbourhood better than its mean does: where the
+    # normals scatter (vegetation, clutter) no seed is possible, and none is looked for
+    if rx * rx + ry * ry + rz * rz <= (seed_agreement * n_ref) ** 2:
+        return -1, -1, -1
+    # a seed lies among the nearest neighbours: farther pairs only cost empty-ball tests
+    count = min(count, SEED_NEIGHBOURS)
     for x in range(count):
         for y in range(x + 1, count):
             u = nb[x]
@@ -819,6 +851,7 @@ def _run_pass(
     eps,
     margin,
     max_neighbors,
+    max_block,
 ):
     """One pass at one ball radius: pivot every front edge, then seed new components.
 
@@ -863,11 +896,11 @@ def _run_pass(
                 continue
             a = ev[e, 0]
             b = ev[e, 1]
-            k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, 3, fold_cos, eps)
+            k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, 3, fold_cos, eps, max_block)
             if k >= 0 and (k < own_lo or k >= own_hi):
                 continue  # another region's point: the pass over all points decides
             if k < 0 and rotate:
-                k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, 2, fold_cos, eps)
+                k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, 2, fold_cos, eps, max_block)
                 if k >= 0 and (k < own_lo or k >= own_hi):
                     continue
             if k < 0 or not _face_allowed(P, N, b, a, k, vhead, ev, eopp, eopp2, enext, enf):
@@ -882,7 +915,8 @@ def _run_pass(
             v = order[counters[5]]
             if own_lo <= v < own_hi and vhead[v] == -1:
                 s0, s1, s2 = _find_seed(
-                    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd, own_lo, own_hi
+                    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd, own_lo, own_hi,
+                    max_block,
                 )
                 if s0 >= 0:
                     if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 3:
@@ -982,8 +1016,17 @@ class _Front:
         return int(np.count_nonzero(self.enf[: self.counters[1]] == 1))
 
 
-def _pass(P, N, radius: float, grid: _Grid, front: _Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int]):
-    """One pivoting pass on a front, growing it as needed; returns (triangles added, seeds)."""
+def _pass(
+    P, N, radius: float, grid: _Grid, front: _Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int],
+    max_block: int = -1,
+):
+    """One pivoting pass on a front, growing it as needed; returns (triangles added, seeds).
+
+    With ``max_block`` >= 0, an edge or seed whose 3 x 3 x 3 grid cells hold more points is
+    left alone: there the spacing is much finer than this ball needs (or the points are
+    volume clutter rather than a surface)."""
+    if max_block < 0:
+        max_block = np.iinfo(np.int64).max
     added = seeds = 0
     resume = False
     while True:
@@ -1007,6 +1050,7 @@ def _pass(P, N, radius: float, grid: _Grid, front: _Front, rotate_ball: bool, ma
             TOLERANCES.angle_epsilon,
             TOLERANCES.empty_ball_margin,
             max_neighbors,
+            np.int64(max_block),
         )
         added, seeds = added + int(a), seeds + int(s)
         if not status:
@@ -1300,7 +1344,8 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
         else:
             t0 = time.perf_counter()
             grid = first if i == 0 else _build_grid(P, 2.0 * radius)
-            added, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, (0, n))
+            # the larger balls of later passes only go where the spacing calls for them
+            added, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, (0, n), MAX_BLOCK_POINTS if i else -1)
             del grid
             logger.debug("pass over all points, diameter %.6g: %.2f s", d, time.perf_counter() - t0)
         if i == 0:

@@ -236,7 +236,7 @@ def rough_spacing(sampled: np.ndarray, n_usable: int) -> float:
     return float(np.median(d[:, 1]) * np.sqrt(len(distinct) / max(n_usable, 1)))
 
 
-def estimate_spacing_profile(points: np.ndarray, tree=None) -> SpacingEstimate:
+def estimate_spacing_profile(points: np.ndarray, tree=None, sample: int = SPACING_SAMPLE) -> SpacingEstimate:
     """Median spacing and initial ball radius of an in-memory cloud.
 
     Parameters
@@ -245,6 +245,8 @@ def estimate_spacing_profile(points: np.ndarray, tree=None) -> SpacingEstimate:
         Finite points (repeated points are skipped as neighbours).
     tree : scipy.spatial.cKDTree, optional
         A tree over ``points``, when the caller has one.
+    sample : int
+        Points whose nearest neighbour is measured (a fixed choice, see :func:`sample_rows`).
 
     Returns
     -------
@@ -257,7 +259,7 @@ def estimate_spacing_profile(points: np.ndarray, tree=None) -> SpacingEstimate:
     """
     from scipy.spatial import cKDTree
 
-    chosen = sample_rows(len(points))
+    chosen = sample_rows(len(points), sample)
     centres = points[chosen]
     tree = cKDTree(points) if tree is None else tree
     d, _ = tree.query(centres, k=min(8, len(points)), workers=-1)

@@ -74,8 +74,23 @@ def test_spacing_estimate_from_a_sample_matches_full_cloud(tmp_path):
     from hybrid_mesher.core import estimate_spacing
 
     full = estimate_spacing(points)
-    sampled = estimate_spacing_streaming(PlyVertexSource(path), len(points), chunk_points=3000)
+    sampled = estimate_spacing_streaming(PlyVertexSource(path), len(points), chunk_points=3000).spacing
     assert sampled == pytest.approx(full, rel=0.15)
+
+
+def test_streamed_ball_estimate_is_the_in_core_one(tmp_path):
+    """The streamed path measures the same sampled points with the same neighbours (collected
+    chunk by chunk), so it chooses the same initial diameter as the in-core path."""
+    from conftest import random_sphere_cloud
+
+    from hybrid_mesher.spacing import estimate_spacing_profile
+
+    points = random_sphere_cloud(30000, seed=4)[0].astype(np.float32).astype(np.float64)
+    path = write_ply_file(tmp_path / "r.ply", vertex_array(points))
+    streamed = estimate_spacing_streaming(PlyVertexSource(path), len(points), chunk_points=4000)
+    in_core = estimate_spacing_profile(points)
+    assert streamed == in_core
+    assert streamed.diameter > 5 * streamed.spacing  # random sampling: a ball well above 2 spacings
 
 
 def test_spacing_estimate_does_not_depend_on_the_row_order(tmp_path):
@@ -92,7 +107,7 @@ def test_spacing_estimate_does_not_depend_on_the_row_order(tmp_path):
     full = estimate_spacing(points)
     for order in (np.arange(n), np.random.default_rng(0).permutation(n)):
         path = write_ply_file(tmp_path / "lattice.ply", vertex_array(points[order]))
-        streamed = estimate_spacing_streaming(PlyVertexSource(path), n, chunk_points=7000, sample=3000)
+        streamed = estimate_spacing_streaming(PlyVertexSource(path), n, chunk_points=7000, sample=3000).spacing
         assert streamed == pytest.approx(full, rel=0.02)
         # the same points are sampled as in core: the same value, whatever the chunks
         assert streamed == estimate_spacing(points[order].astype(np.float32).astype(np.float64), sample=3000)
