@@ -1,4 +1,10 @@
-"""Synthetic benchmark clouds: a bumpy sphere sampled evenly, written to binary PLY in chunks.
+"""Synthetic benchmark clouds: an evenly sampled bumpy sphere, and random samples of surfaces.
+
+Two families, both written as binary little-endian PLY (float32 ``x y z``, optionally
+float32 ``nx ny nz``) and cached: a file whose header comment does not name the current
+generator and parameters is regenerated.
+
+*Lattice* (``sphere_<count>.ply``): a bumpy sphere sampled evenly, written in chunks.
 
 The surface is a sphere of radius ``R`` whose radius varies smoothly with direction,
 ``r(u) = R (1 + h(u))``, where ``h`` is a sum of a few long-wavelength cosines (a
@@ -11,9 +17,24 @@ Every point depends only on its index, the total count and the fixed parameters,
 a file is the same whatever the chunk size, and generating it never holds more than
 one chunk in memory: a 10 M point cloud is written 1 M points at a time.
 
+*Random* (:func:`ensure_random_cloud`): independent, area-uniform random samples, the
+spacing a real scan or a resampled surface has rather than a lattice's:
+
+* ``bunny-random``: samples of the Stanford Bunny mesh (``bun_zipper.ply``), faces chosen
+  with probability proportional to their area, uniform barycentric coordinates; the
+  normal of a sample is its face's unit normal (the mesh winds counter-clockwise seen
+  from outside);
+* ``torus-random``: samples of a torus of radii ``R = 1``, ``r = 0.35``;
+* ``torus-bands``: the same torus cut into 8 equal sectors around its axis, every other
+  sector sampled at a quarter of the density of the others.
+
+These come from a seeded :class:`numpy.random.Generator` (the whole cloud at once: a
+file is the same for the same count and seed, whatever the machine).
+
 Run as a script to write one cloud::
 
     python examples/clouds.py 1m /tmp/sphere_1m.ply --normals
+    python examples/clouds.py 200k /tmp/torus.ply --kind torus-random
 """
 
 from __future__ import annotations
@@ -35,6 +56,11 @@ __all__ = [
     "bumpy_sphere_chunk",
     "write_bumpy_sphere",
     "ensure_bumpy_sphere",
+    "RANDOM_KINDS",
+    "mesh_surface_samples",
+    "torus_samples",
+    "write_cloud",
+    "ensure_random_cloud",
 ]
 
 logger = logging.getLogger(__name__)
@@ -279,20 +305,312 @@ def ensure_bumpy_sphere(
     return path
 
 
+# ---------------------------------------------------------------------------------
+# random samples of surfaces
+# ---------------------------------------------------------------------------------
+
+#: identifies the random generators and their parameters in the PLY header
+RANDOM_TAG = "hybrid_mesher benchmark cloud: random surface samples v1"
+
+#: random cloud kinds: name -> what is sampled
+RANDOM_KINDS = {
+    "bunny-random": "Stanford Bunny mesh bun_zipper.ply",
+    "torus-random": "torus R=1 r=0.35",
+    "torus-bands": "torus R=1 r=0.35, 8 sectors, every other one at 1/4 density",
+}
+
+TORUS_R = 1.0
+TORUS_TUBE = 0.35
+TORUS_SECTORS = 8
+TORUS_THIN_KEEP = 0.25
+
+
+def mesh_surface_samples(
+    vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` independent area-uniform random points on a triangle mesh, with their face normals.
+
+    A face is chosen with probability proportional to its area, then a point uniformly
+    inside it: barycentric ``(u, v)`` uniform on the unit square, reflected to
+    ``(1 - u, 1 - v)`` when ``u + v > 1``.
+
+    Parameters
+    ----------
+    vertices : (m, 3) float
+    faces : (f, 3) int
+        Counter-clockwise seen from the side the normals should face.
+    n : int
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        Unit normal of each point's face.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(b - a, c - a)
+    double_area = np.linalg.norm(cross, axis=1)
+    if not double_area.sum() > 0:
+        raise ValueError("the mesh has no area to sample")
+    face = rng.choice(len(f), size=n, p=double_area / double_area.sum())
+    u, w = rng.random(n), rng.random(n)
+    flip = u + w > 1.0
+    u[flip], w[flip] = 1.0 - u[flip], 1.0 - w[flip]
+    points = a[face] + u[:, None] * (b[face] - a[face]) + w[:, None] * (c[face] - a[face])
+    # faces of zero area are never chosen, so the division is safe
+    normals = cross[face] / double_area[face][:, None]
+    return points, normals
+
+
+def torus_samples(
+    n: int,
+    rng: np.random.Generator,
+    *,
+    bands: bool = False,
+    major: float = TORUS_R,
+    minor: float = TORUS_TUBE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` independent area-uniform random points on a torus around the z axis, with normals.
+
+    Angles ``(u, v)`` are drawn uniformly and kept with probability
+    ``(R + r cos v) / (R + r)`` (the area element relative to its largest value).
+    With ``bands``, the ring is cut into ``TORUS_SECTORS`` equal sectors of ``u`` and a
+    point in an odd sector is kept with a further probability ``TORUS_THIN_KEEP``: every
+    other sector has a quarter of the density. Candidates are drawn in batches until
+    ``n`` are kept, so the cloud has exactly ``n`` points.
+
+    Parameters
+    ----------
+    n : int
+    rng : numpy.random.Generator
+    bands : bool
+    major, minor : float
+        ``R`` (centre of the tube to the axis) and ``r`` (tube radius).
+
+    Returns
+    -------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        Outward unit normals.
+    """
+    rate = major / (major + minor)
+    if bands:
+        rate *= 0.5 * (1.0 + TORUS_THIN_KEEP)
+    us, vs, have = [], [], 0
+    while have < n:
+        m = int(1.1 * (n - have) / rate) + 1024
+        u = rng.random(m) * (2.0 * np.pi)
+        v = rng.random(m) * (2.0 * np.pi)
+        keep_p = (major + minor * np.cos(v)) / (major + minor)
+        if bands:
+            sector = np.minimum((u * (TORUS_SECTORS / (2.0 * np.pi))).astype(np.int64), TORUS_SECTORS - 1)
+            keep_p = np.where(sector % 2 == 1, keep_p * TORUS_THIN_KEEP, keep_p)
+        keep = rng.random(m) < keep_p
+        us.append(u[keep])
+        vs.append(v[keep])
+        have += int(keep.sum())
+    u = np.concatenate(us)[:n]
+    v = np.concatenate(vs)[:n]
+    cu, su, cv, sv = np.cos(u), np.sin(u), np.cos(v), np.sin(v)
+    ring = major + minor * cv
+    points = np.column_stack([ring * cu, ring * su, minor * sv])
+    normals = np.column_stack([cv * cu, cv * su, sv])
+    return points, normals
+
+
+def torus_mesh(nu: int, nv: int, *, major: float = TORUS_R, minor: float = TORUS_TUBE) -> tuple[np.ndarray, np.ndarray]:
+    """A closed triangulated torus on an ``nu x nv`` grid of its angles, outward (counter-clockwise).
+
+    Returns
+    -------
+    vertices : (nu * nv, 3) float64
+    faces : (2 * nu * nv, 3) int64
+    """
+    u = np.arange(nu) * (2.0 * np.pi / nu)
+    v = np.arange(nv) * (2.0 * np.pi / nv)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    ring = major + minor * np.cos(vv)
+    vertices = np.column_stack([(ring * np.cos(uu)).ravel(), (ring * np.sin(uu)).ravel(), (minor * np.sin(vv)).ravel()])
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    i1, j1 = (i + 1) % nu, (j + 1) % nv
+    a, b, c, d = i * nv + j, i1 * nv + j, i1 * nv + j1, i * nv + j1
+    # u grows along the ring, v around the tube: (d/du x d/dv) points outward
+    faces = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])]).astype(np.int64)
+    return vertices, faces
+
+
+def write_cloud(
+    path: str | os.PathLike, points: np.ndarray, normals: np.ndarray | None, comments: list[str]
+) -> Path:
+    """Write points (and normals) as binary little-endian float32 PLY; the file appears only when complete.
+
+    Parameters
+    ----------
+    path : str or path-like
+    points : (n, 3) float
+    normals : (n, 3) float or None
+    comments : list of str
+        Header comment lines.
+    """
+    dtype = _vertex_dtype(normals is not None)
+    block = np.empty(len(points), dtype=dtype)
+    for i, name in enumerate(_FLOAT_FIELDS):
+        block[name] = points[:, i]
+    if normals is not None:
+        for i, name in enumerate(_NORMAL_FIELDS):
+            block[name] = normals[:, i]
+    with PlyMeshWriter(path, dtype, len(points), comments=comments) as writer:
+        writer.write_vertices(block)
+    return Path(path)
+
+
+def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, comments: list[str]) -> Path:
+    """Write a triangle mesh as binary little-endian PLY (float32 vertices, int32 faces)."""
+    dtype = _vertex_dtype(False)
+    block = np.empty(len(vertices), dtype=dtype)
+    for i, name in enumerate(_FLOAT_FIELDS):
+        block[name] = vertices[:, i]
+    with PlyMeshWriter(path, dtype, len(vertices), comments=comments) as writer:
+        writer.write_vertices(block)
+        writer.write_faces(np.asarray(faces, dtype=np.int32))
+    return Path(path)
+
+
+def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (m, 3) float64 and triangles (f, 3) int64 of a PLY mesh."""
+    import plyfile
+
+    ply = plyfile.PlyData.read(str(path))
+    vertex = ply["vertex"].data
+    vertices = np.column_stack([np.asarray(vertex[c], dtype=np.float64) for c in ("x", "y", "z")])
+    face = ply["face"].data
+    name = "vertex_indices" if "vertex_indices" in face.dtype.names else face.dtype.names[0]
+    lists = face[name]
+    if len(lists) and not all(len(t) == 3 for t in lists):
+        raise ValueError(f"{path}: not a triangle mesh")
+    faces = np.array(lists.tolist(), dtype=np.int64).reshape(-1, 3)
+    return vertices, faces
+
+
+def _source_id(path: Path) -> str:
+    return f"{path.name}:{path.stat().st_size}"
+
+
+def random_cloud_path(cache: str | os.PathLike, kind: str, n: int, normals: bool) -> Path:
+    """Cache file of a random cloud: ``cache/<kind>_<label>[_normals].ply`` (``-`` becomes ``_``)."""
+    return Path(cache) / f"{kind.replace('-', '_')}_{count_label(n)}{'_normals' if normals else ''}.ply"
+
+
+def ensure_random_cloud(
+    cache: str | os.PathLike,
+    kind: str,
+    n: int,
+    *,
+    normals: bool,
+    mesh: str | os.PathLike | None = None,
+    seed: int = 0,
+) -> Path:
+    """Path of a cached random cloud in folder ``cache``, generating it if needed.
+
+    Parameters
+    ----------
+    cache : str or path-like
+    kind : str
+        One of :data:`RANDOM_KINDS`.
+    n : int
+        Number of points.
+    normals : bool
+        Also write the normals (the face's for the bunny, exact for the torus).
+    mesh : str or path-like, optional
+        The mesh sampled by ``bunny-random`` (``bun_zipper.ply``); its name and size are
+        part of the cache key.
+    seed : int
+        Seed of the :class:`numpy.random.Generator`.
+
+    Returns
+    -------
+    Path
+        :func:`random_cloud_path`. A file whose header does not name the current
+        generator, kind, count, normals, seed (and source mesh) is regenerated.
+    """
+    if kind not in RANDOM_KINDS:
+        raise ValueError(f"unknown random cloud {kind!r} (choose from {', '.join(RANDOM_KINDS)})")
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    path = random_cloud_path(cache, kind, n, normals)
+    desc = f"{RANDOM_TAG} kind={kind} n={n} normals={'yes' if normals else 'no'} seed={seed}"
+    if kind == "bunny-random":
+        if mesh is None:
+            raise ValueError("bunny-random needs the mesh to sample")
+        mesh = Path(mesh)
+        desc += f" mesh={_source_id(mesh)}"
+    comments = _header_comments(path) if path.exists() else None
+    if comments is not None and desc in comments:
+        return path
+    logger.info("writing %s (%d points%s)", path, n, ", with normals" if normals else "")
+    rng = np.random.default_rng(seed)
+    if kind == "bunny-random":
+        vertices, faces = read_mesh(mesh)
+        pts, nrm = mesh_surface_samples(vertices, faces, n, rng)
+    else:
+        pts, nrm = torus_samples(n, rng, bands=kind == "torus-bands")
+    write_cloud(path, pts, nrm if normals else None, [desc])
+    return path
+
+
+def ensure_torus_truth(cache: str | os.PathLike, nu: int = 512, nv: int = 192) -> Path:
+    """Cached triangulation of the benchmark torus, the ground truth of the torus clouds.
+
+    ``meshcheck.py --truth`` takes the truth's median vertex spacing as its F-score
+    threshold, so the default grid has a spacing of about 0.012 (0.3 % of the torus's
+    diagonal, as the bunny mesh's 1 mm is of the bunny's), while its chord error,
+    under ``r (1 - cos(pi / nv)) = 5e-5``, stays far below the distances measured.
+    """
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"torus_truth_{nu}x{nv}.ply"
+    desc = f"{RANDOM_TAG} truth torus R={TORUS_R} r={TORUS_TUBE} grid={nu}x{nv}"
+    comments = _header_comments(path) if path.exists() else None
+    if comments is None or desc not in comments:
+        logger.info("writing %s", path)
+        write_mesh(path, *torus_mesh(nu, nv), [desc])
+    return path
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Write a bumpy-sphere point cloud as PLY.")
+    parser = argparse.ArgumentParser(description="Write a benchmark point cloud as PLY.")
     parser.add_argument("count", help="number of points, e.g. 200k, 1m, 10m")
     parser.add_argument("output", help="PLY file to write")
-    parser.add_argument("--normals", action="store_true", help="also write exact normals nx ny nz")
-    parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="points per chunk [%(default)s]")
-    parser.add_argument("--seed", type=int, default=0, help="jitter sequence [%(default)s]")
-    parser.add_argument("--ascii", action="store_true", help="write ASCII instead of binary PLY")
+    parser.add_argument(
+        "--kind", default="sphere", choices=("sphere", *RANDOM_KINDS),
+        help="bumpy-sphere lattice or a random cloud [%(default)s]",
+    )
+    parser.add_argument("--mesh", help="mesh sampled by --kind bunny-random (bun_zipper.ply)")
+    parser.add_argument("--normals", action="store_true", help="also write normals nx ny nz")
+    parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="points per chunk (sphere) [%(default)s]")
+    parser.add_argument("--seed", type=int, default=0, help="jitter sequence or random seed [%(default)s]")
+    parser.add_argument("--ascii", action="store_true", help="write ASCII instead of binary PLY (sphere)")
     args = parser.parse_args(argv)
     try:
         n = parse_count(args.count)
     except ValueError as e:
         parser.error(str(e))
-    write_bumpy_sphere(args.output, n, normals=args.normals, chunk=args.chunk, seed=args.seed, ascii=args.ascii)
+    if args.kind == "sphere":
+        write_bumpy_sphere(args.output, n, normals=args.normals, chunk=args.chunk, seed=args.seed, ascii=args.ascii)
+        return
+    if args.kind == "bunny-random" and not args.mesh:
+        parser.error("--kind bunny-random needs --mesh")
+    desc = f"{RANDOM_TAG} kind={args.kind} n={n} normals={'yes' if args.normals else 'no'} seed={args.seed}"
+    rng = np.random.default_rng(args.seed)
+    if args.kind == "bunny-random":
+        pts, nrm = mesh_surface_samples(*read_mesh(args.mesh), n, rng)
+    else:
+        pts, nrm = torus_samples(n, rng, bands=args.kind == "torus-bands")
+    write_cloud(args.output, pts, nrm if args.normals else None, [desc])
 
 
 if __name__ == "__main__":
