@@ -3,7 +3,7 @@
 Every tool runs in its own subprocess, one after the other, on the same clouds:
 
 * ``hybrid``: the ``hybrid-mesh`` command, end to end (interpreter start included),
-  with ``--diameter 2r``;
+  with its default options (it chooses its ball diameters from the cloud);
 * ``open3d``: Open3D's ``create_from_point_cloud_ball_pivoting`` with radii
   ``[r, 2r, 4r]``, after ``estimate_normals`` + ``orient_normals_consistent_tangent_plane``
   when the cloud has no normals;
@@ -12,17 +12,26 @@ Every tool runs in its own subprocess, one after the other, on the same clouds:
   the previous one), after ``compute_normal_for_point_clouds`` when the cloud has no
   normals.
 
-``r`` is 1.5 times the median nearest-neighbour distance of the cloud, rounded to
-two significant digits (1.5 mm on the Stanford Bunny). The parent samples the RSS
+``r`` is ``--radius-factor`` (1.5) times the median nearest-neighbour distance of the
+cloud, rounded to two significant digits (1.5 mm on the Stanford Bunny). The parent samples the RSS
 of the child's whole process tree every 20 ms (psutil) and reads the child's
 ``ru_maxrss`` when it reaps it (``os.wait4``, the per-child form of
-``getrusage(RUSAGE_CHILDREN)``). Each output is then checked by ``meshcheck.py --json``.
+``getrusage(RUSAGE_CHILDREN)``). Each output is then checked by ``meshcheck.py --json``,
+with ``--truth`` the surface a random cloud was sampled from.
+
+The clouds (``examples/clouds.py``): *random* clouds, independent area-uniform samples
+of a surface (``bunny-random-1m[-normals]`` from the bunny mesh, ``torus-random-200k``,
+``torus-bands-200k``: any count can be given, e.g. ``torus-random-20k``), which are the
+headline; *lattices*, the evenly spaced bumpy sphere (``1m``, ``1m-normals``, ``10m``),
+which flatter ball pivoting; and the real scans (``bunny``, ``lidar``). A separate line
+times the hole filling alone (``examples/hole_fill_benchmark.py``).
 
 Open3D and PyMeshLab are imported only inside the peer subprocesses; a peer that is
 not installed is skipped. Examples::
 
-    python examples/benchmark.py --clouds bunny,200k,200k-normals --markdown docs/benchmarks.md
-    python examples/benchmark.py --clouds 1m --tools hybrid,meshlab --timeout 900
+    python examples/benchmark.py --markdown docs/benchmarks.md
+    python examples/benchmark.py --clouds torus-random-20k,bunny --tools hybrid --hole-fill 100k
+    python examples/benchmark.py --clouds 1m --tools hybrid,meshlab --timeout 900 --hole-fill 0
 """
 
 from __future__ import annotations
@@ -63,7 +72,11 @@ REAL_CLOUDS = {
 }
 #: small cloud for the unmeasured warm-up runs
 WARMUP_CLOUD = REPO_ROOT / "examples" / "data" / "bunny_res3.ply"
-DEFAULT_CLOUDS = "bunny,lidar,1m,1m-normals,10m"
+#: the random clouds lead (the headline), then a lattice and the scans
+DEFAULT_CLOUDS = "bunny-random-1m,bunny-random-1m-normals,torus-random-200k,torus-bands-200k,1m-normals,bunny,lidar"
+#: the mesh the ``bunny-random`` clouds are sampled from, below the shared data folder
+BUNNY_MESH = "bunny/bun_zipper.ply"
+HOLE_FILL_SCRIPT = REPO_ROOT / "examples" / "hole_fill_benchmark.py"
 TOOLS = ("hybrid", "open3d", "meshlab")
 #: tool -> module that must be importable for the tool to run
 PEER_MODULES = {"open3d": "open3d", "meshlab": "pymeshlab"}
@@ -80,8 +93,13 @@ CHECK_FIELDS = (
     "boundary_loops",
     "vertices_used_fraction",
 )
+#: meshcheck fields with ``--truth``, for the accuracy table
+TRUTH_FIELDS = ("chamfer_over_diag", "hausdorff_over_diag", "fscore_at_spacing", "recall_at_spacing")
 _MIB = 2**20
 _SYNTHETIC = re.compile(r"(\d+(?:\.\d+)?[km]?)(-normals)?", re.IGNORECASE)
+_RANDOM = re.compile(r"(bunny-random|torus-random|torus-bands)-(\d+(?:\.\d+)?[km]?)(-normals)?", re.IGNORECASE)
+#: cloud kind -> how the markdown tables label it, in table order
+KIND_LABELS = {"random": "random", "scan": "scan", "lattice": "lattice"}
 
 
 # ---------------------------------------------------------------------------------
@@ -244,7 +262,8 @@ def run_measured(
 
     from hybrid_mesher.stats import tree_rss_bytes
 
-    out_path, err_path = log_stem.with_suffix(".out"), log_stem.with_suffix(".err")
+    # appended, not with_suffix: "bunny.hybrid" and "bunny.open3d" must not share "bunny.out"
+    out_path, err_path = log_stem.parent / (log_stem.name + ".out"), log_stem.parent / (log_stem.name + ".err")
     logger.info("$ %s", shlex.join(cmd))
     # Linux carries the high-water mark of the memory a child starts from (this
     # process's) into the child's ru_maxrss across fork and exec: below this process's
@@ -303,6 +322,12 @@ class Cloud:
     spacing: float = 0.0
     radius: float = 0.0
     problem: str = ""
+    kind: str = "scan"  # "random", "scan" or "lattice"
+    truth: Path | None = None  # the surface it was sampled from, for meshcheck --truth
+
+    @property
+    def label(self) -> str:
+        return f"{self.name} ({KIND_LABELS[self.kind]})"
 
     @property
     def radii(self) -> list[float]:
@@ -351,15 +376,42 @@ def median_spacing(path: Path, *, max_points: int = 2_000_000, queries: int = 20
     return n, has_normals, float(np.median(dist))
 
 
+def cloud_kind(name: str) -> str:
+    """``"random"``, ``"scan"`` or ``"lattice"`` for a cloud name accepted by ``--clouds``."""
+    key = name.lower()
+    if key in REAL_CLOUDS:
+        return "scan"
+    return "random" if _RANDOM.fullmatch(key) else "lattice"
+
+
 def prepare_clouds(names: list[str], cache: Path, data: Path, radius_factor: float) -> list[Cloud]:
+    """Generate (or find in ``cache``) and measure the clouds; the random ones come first."""
+    names = sorted(names, key=lambda name: cloud_kind(name) != "random")
     out = []
     for name in names:
         key = name.lower()
+        kind = cloud_kind(name)
+        truth = None
         if key in REAL_CLOUDS:
             path = data / REAL_CLOUDS[key]
             if not path.is_file():
-                out.append(Cloud(name, None, problem=f"missing: {path}"))
+                out.append(Cloud(name, None, problem=f"missing: {path}", kind=kind))
                 continue
+        elif kind == "random":
+            m = _RANDOM.fullmatch(key)
+            clouds = _clouds_module()
+            n = clouds.parse_count(m.group(2))
+            source = m.group(1)
+            t = time.perf_counter()
+            if source == "bunny-random":
+                truth = data / BUNNY_MESH
+                if not truth.is_file():
+                    out.append(Cloud(name, None, problem=f"missing: {truth}", kind=kind))
+                    continue
+            else:
+                truth = clouds.ensure_torus_truth(cache)
+            path = clouds.ensure_random_cloud(cache, source, n, normals=bool(m.group(3)), mesh=truth)
+            logger.info("%s: %s ready in %.1f s", name, path, time.perf_counter() - t)
         else:
             m = _SYNTHETIC.fullmatch(key)
             clouds = _clouds_module()
@@ -369,7 +421,7 @@ def prepare_clouds(names: list[str], cache: Path, data: Path, radius_factor: flo
             logger.info("%s: %s ready in %.1f s", name, path, time.perf_counter() - t)
         n, has_normals, spacing = median_spacing(path)
         radius = _round_sig(radius_factor * spacing, 2)
-        out.append(Cloud(name, path, n, has_normals, spacing, radius))
+        out.append(Cloud(name, path, n, has_normals, spacing, radius, kind=kind, truth=truth))
         logger.info("%s: %d points, normals %s, spacing %.4g, r %.4g", name, n, has_normals, spacing, radius)
     return out
 
@@ -391,9 +443,9 @@ def _hybrid_command() -> list[str]:
 
 def tool_command(tool: str, cloud: Cloud, output: Path, args: argparse.Namespace) -> list[str]:
     if tool == "hybrid":
-        diameter = f"{2 * cloud.radius:.6g}"
+        # default options: the command picks its own ball diameters from the cloud;
         # -v adds the line with the read / reconstruct / write times (stderr only)
-        cmd = _hybrid_command() + [str(cloud.path), "-o", str(output), "--diameter", diameter, "-v"]
+        cmd = _hybrid_command() + [str(cloud.path), "-o", str(output), "-v"]
         return cmd + shlex.split(args.hybrid_args)
     return [
         sys.executable,
@@ -426,6 +478,7 @@ def _parse_peer_result(stdout_path: str) -> dict[str, Any]:
 _REPORT_POINTS = re.compile(r"^points +([0-9,]+) read,")
 _REPORT_TRIANGLES = re.compile(r"^triangles +([0-9,]+) \(")
 _REPORT_WALL = re.compile(r"^wall time +([0-9.]+) s\s*$")
+_REPORT_DIAMETERS = re.compile(r"^diameters +(\S.*?)\s*$")
 #: the -v line with the stage times, e.g. "(read 0.01 s, reconstruct 0.45 s, write 0.00 s)"
 _STAGES = re.compile(r"\(read ([0-9.]+) s, reconstruct ([0-9.]+) s, write ([0-9.]+) s\)\s*$")
 
@@ -442,14 +495,20 @@ def _parse_hybrid_summary(stderr_path: str) -> dict[str, Any]:
             m = pattern.search(line)
             if m and key not in out:
                 out[key] = kind(m.group(1).replace(",", ""))
+        m = _REPORT_DIAMETERS.search(line)
+        if m and "diameters" not in out:
+            out["diameters"] = m.group(1)
         m = _STAGES.search(line)
         if m and "reconstruct_s" not in out:
             out.update(read_s=float(m.group(1)), reconstruct_s=float(m.group(2)), write_s=float(m.group(3)))
     return out
 
 
-def meshcheck(mesh: Path, log_stem: Path, args: argparse.Namespace) -> dict[str, Any]:
-    run = run_measured([sys.executable, str(args.meshcheck), str(mesh), "--json"], log_stem, timeout=args.check_timeout)
+def meshcheck(mesh: Path, log_stem: Path, args: argparse.Namespace, truth: Path | None = None) -> dict[str, Any]:
+    cmd = [sys.executable, str(args.meshcheck), str(mesh), "--json"]
+    if truth is not None:
+        cmd += ["--truth", str(truth)]
+    run = run_measured(cmd, log_stem, timeout=args.check_timeout)
     if run.status != "ok":
         return {"check_status": run.status, "check_error": run.stderr_tail()}
     try:
@@ -457,6 +516,7 @@ def meshcheck(mesh: Path, log_stem: Path, args: argparse.Namespace) -> dict[str,
     except (ValueError, IndexError) as e:
         return {"check_status": "failed", "check_error": f"unreadable meshcheck output: {e}"}
     out = {k: report.get(k) for k in CHECK_FIELDS}
+    out.update({k: report[k] for k in TRUTH_FIELDS if k in report})
     out["check_status"] = "ok"
     out["check_s"] = round(run.wall_s, 3)
     return out
@@ -488,7 +548,7 @@ def warm_up(args: argparse.Namespace) -> None:
 
 
 def run_one(tool: str, cloud: Cloud, args: argparse.Namespace) -> dict[str, Any]:
-    row: dict[str, Any] = {"cloud": cloud.name, "points": cloud.points, "tool": tool}
+    row: dict[str, Any] = {"cloud": cloud.name, "kind": cloud.kind, "points": cloud.points, "tool": tool}
     module = PEER_MODULES.get(tool)
     if module and importlib.util.find_spec(module) is None:
         row.update(status="skipped", note=f"{module} not installed")
@@ -516,7 +576,7 @@ def run_one(tool: str, cloud: Cloud, args: argparse.Namespace) -> dict[str, Any]
     for key in ("total_s", "import_s", "read_s", "normals_s", "orient_s", "reconstruct_s", "write_s"):
         if key in inner:
             row[key] = round(float(inner[key]), 3)
-    for key in ("triangles", "normals_source", "faces_dropped"):
+    for key in ("triangles", "normals_source", "faces_dropped", "diameters"):
         if key in inner:
             row[key] = inner[key]
     if run.status == "timeout":
@@ -527,11 +587,42 @@ def run_one(tool: str, cloud: Cloud, args: argparse.Namespace) -> dict[str, Any]
     if run.status == "ok" and not output.is_file():
         row.update(status="failed", note="no output file")
     if row["status"] == "ok":
-        row.update(meshcheck(output, log_dir / f"{cloud.name}.{tool}.meshcheck", args))
+        row.update(meshcheck(output, log_dir / f"{cloud.name}.{tool}.meshcheck", args, cloud.truth))
         if args.delete_outputs:
             output.unlink(missing_ok=True)
     print(_console_line(row), flush=True)
     return row
+
+
+def run_hole_fill(points: int, args: argparse.Namespace) -> dict[str, Any]:
+    """Run ``examples/hole_fill_benchmark.py`` in a subprocess and collect its result.
+
+    Only its ``fill_holes`` call is timed (``fill_s``, ``loops_per_s``); ``wall_s`` and
+    ``peak_mb`` also cover building the mesh and cutting the holes.
+    """
+    log_dir = args.cache / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, str(HOLE_FILL_SCRIPT), "--points", str(points), "--json"]
+    run = run_measured(cmd, log_dir / "hole_fill", timeout=args.timeout)
+    res: dict[str, Any] = {"points": points, "command": shlex.join(cmd)}
+    res.update(_parse_peer_result(run.stdout_path))
+    res.update(status=run.status, wall_s=round(run.wall_s, 3), peak_mb=round(run.peak_rss_bytes / _MIB, 1))
+    if run.status == "ok" and "holes_filled" not in res:
+        res["status"] = "failed"
+    if res["status"] != "ok":
+        res["note"] = run.stderr_tail()[:300]
+    print(hole_fill_line(res), flush=True)
+    return res
+
+
+def hole_fill_line(res: dict[str, Any]) -> str:
+    """``hole filling: N small loops, M filled, X loops/s`` (or why there is no figure)."""
+    if res.get("status") != "ok":
+        return f"hole filling: {res.get('status')} ({res.get('note', '')})"
+    return (
+        f"hole filling: {res['loops']:,} small loops, {res['holes_filled']:,} filled,"
+        f" {res['loops_per_s']:,.0f} loops/s"
+    )
 
 
 # ---------------------------------------------------------------------------------
@@ -560,6 +651,8 @@ COLUMNS = [
 
 def _cell(row: dict[str, Any], key: str) -> str:
     value = row.get(key)
+    if key == "cloud" and row.get("kind") in KIND_LABELS:
+        return f"{value} ({KIND_LABELS[row['kind']]})"
     if key == "faces" and value is None:
         value = row.get("triangles")
     if value is None:
@@ -630,21 +723,22 @@ def machine_info() -> dict[str, str]:
     }
 
 
-_METHOD = """\
+def _method(args: argparse.Namespace) -> str:
+    f = f"{args.radius_factor:g}"
+    radii = ", ".join(f"{args.radius_factor * k:g}" for k in RADIUS_STEPS)
+    return f"""\
 ## Method
 
 Each tool runs in its own subprocess, one run at a time, on the same PLY file.
 
 - **hybrid**: the `hybrid-mesh` command end to end (the console script installed
   with the interpreter running the benchmark), interpreter start and imports
-  included, with `--diameter 2r` (its first ball is the peers' smallest ball) and
-  `-v` (for the stage times). Its passes grow the ball up to its default
-  `--max-diameter` (2.25 times `--diameter`, a radius of 2.25 r), while the peers'
-  largest ball has radius 4 r; give `--hybrid-args` to change that. Normals are the
-  file's when it has them, otherwise the command estimates them. Each tool first runs
-  once, unmeasured, on `examples/data/bunny_res3.ply`, so that `hybrid-mesh`'s
-  compiled kernels are cached and the libraries are in the page cache, as in any
-  run after the first.
+  included, with its default options (it chooses its ball diameters from the
+  cloud's spacing; the clouds table shows them) and `-v` (for the stage times).
+  Normals are the file's when it has them, otherwise the command estimates them.
+  Each tool first runs once, unmeasured, on `examples/data/bunny_res3.ply`, so that
+  `hybrid-mesh`'s compiled kernels are cached and the libraries are in the page
+  cache, as in any run after the first.
 - **open3d**: `open3d.io.read_point_cloud`; when the file has no normals,
   `estimate_normals(KDTreeSearchParamKNN(k))` then
   `orient_normals_consistent_tangent_plane(k)`; then
@@ -662,9 +756,30 @@ The peers are skipped on clouds of more than `--peer-max-points` (2 million by
 default): Open3D needs about 2.5 GB and two minutes per million points without
 normals here, MeshLab minutes per million.
 
-`r` is 1.5 times the cloud's median nearest-neighbour distance, rounded to two
-significant digits (1.5 mm on the bunny). `k` is the number of neighbours for normal
-estimation (16, as `hybrid-mesh` uses).
+`r` is {f} times the cloud's median nearest-neighbour distance (`--radius-factor`),
+rounded to two significant digits: the peers' radii are {radii} times the median
+spacing. `k` is the number of neighbours for normal estimation (16, as `hybrid-mesh`
+uses). On a random cloud the median nearest-neighbour distance is about half the
+mean spacing of a lattice of the same density, so the same factor gives a smaller
+ball relative to the gaps a ball must cross.
+
+Clouds (`examples/clouds.py`, float32 binary PLY, cached in `--cache`):
+
+- **random** (the headline): independent, area-uniform random samples of a surface,
+  from a seeded generator. `bunny-random-N`: faces of the Stanford Bunny mesh
+  (`bunny/bun_zipper.ply`) chosen with probability proportional to their area,
+  uniform barycentric coordinates; `-normals`: each sample carries its face's unit
+  normal. `torus-random-N`: a torus of radii 1 and 0.35 (angles drawn uniformly and
+  kept with probability proportional to the area element). `torus-bands-N`: the same
+  torus cut into 8 equal sectors around its axis, every other sector sampled at a
+  quarter of the density of the others (N points in all). The torus clouds have no
+  normals: every tool estimates them. Each mesh of a random cloud is also compared with
+  the surface sampled (`meshcheck.py --truth`: the bunny mesh, or a 512 x 192
+  triangulation of the torus).
+- **lattice**: a bumpy sphere of radius 1 (a Fibonacci lattice with a small
+  deterministic jitter, radius varying by up to 6 %), with exact normals in the
+  `-normals` variants. Evenly spaced points are the easy case for ball pivoting.
+- **scan**: the real scans `bunny` (the vertices of `bun_zipper.ply`) and `lidar`.
 
 Columns:
 
@@ -688,7 +803,153 @@ Columns:
   `faces`, `edges_boundary`, `boundary_loops`, `edges_nonmanifold` (edges in more
   than two faces), `edges_orientation_conflict` (directed edges used twice) and
   `vertices_used_fraction` (vertices in at least one face).
+- Accuracy: `meshcheck.py --truth`: 200,000 random points on the mesh and on the
+  true surface each; chamfer (mean of the two mean distances) and Hausdorff distance
+  over the diagonal of the true surface's bounding box; F-score and recall at a
+  threshold of the true mesh's median vertex spacing.
+
+Hole filling (`examples/hole_fill_benchmark.py`): the `--hole-fill` point bumpy-sphere
+lattice is triangulated as the convex hull of its directions (closed, oriented), then
+small holes are cut at random, each its own simple loop of 3 to 24 edges with a ring of
+untouched vertices around it: single faces, vertex stars, the stars of an edge's two
+ends, and two-ring disks. Only `hybrid_mesher.holes.fill_holes(points, normals, faces,
+max_hole_edges=24)` is timed, after an unmeasured call on a small mesh; loops/s is
+loops filled divided by that time.
+
+Ratios: hybrid's wall time (the whole `hybrid-mesh` process) over Open3D's own work:
+its ball pivoting alone on a cloud with normals; normal estimation, orientation and
+ball pivoting on a cloud without. The whole-process ratio and the peak-memory ratio
+are beside it.
 """
+
+
+def _ok(rows: list[dict[str, Any]], cloud: str, tool: str) -> dict[str, Any] | None:
+    for r in rows:
+        if r.get("cloud") == cloud and r.get("tool") == tool and r.get("status") == "ok":
+            return r
+    return None
+
+
+def _ratio(a: Any, b: Any) -> str:
+    return f"{a / b:.2f}" if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b > 0 else "-"
+
+
+def open3d_work_s(row: dict[str, Any], has_normals: bool) -> float | None:
+    """Open3D's own work: ball pivoting, plus normal estimation and orientation when the file has no normals."""
+    keys = ("reconstruct_s",) if has_normals else ("normals_s", "orient_s", "reconstruct_s")
+    if any(row.get(k) is None for k in keys):
+        return None
+    return float(sum(row[k] for k in keys))
+
+
+def accuracy_section(rows: list[dict[str, Any]]) -> list[str]:
+    body = [
+        [
+            _cell(r, "cloud"),
+            r["tool"],
+            f"{r['chamfer_over_diag']:.3g}",
+            f"{r['hausdorff_over_diag']:.3g}",
+            f"{r['fscore_at_spacing']:.4f}" if r.get("fscore_at_spacing") is not None else "-",
+            f"{r['recall_at_spacing']:.4f}" if r.get("recall_at_spacing") is not None else "-",
+        ]
+        for r in rows
+        if r.get("chamfer_over_diag") is not None
+    ]
+    if not body:
+        return []
+    return [
+        "## Accuracy against the sampled surface",
+        "",
+        markdown_table(
+            ["cloud", "tool", "chamfer / diagonal", "Hausdorff / diagonal", "F-score", "recall"], body, right={2, 3, 4, 5}
+        ),
+        "",
+    ]
+
+
+def ratio_section(rows: list[dict[str, Any]], clouds: list[Cloud]) -> list[str]:
+    """Hybrid against Open3D on each random cloud, and a random cloud against the lattice of its size."""
+    body = []
+    for c in clouds:
+        h, o = _ok(rows, c.name, "hybrid"), _ok(rows, c.name, "open3d")
+        if c.kind != "random" or h is None:
+            continue
+        work = open3d_work_s(o, c.has_normals) if o else None
+        body.append(
+            [
+                c.label,
+                "BPA" if c.has_normals else "normals + orientation + BPA",
+                f"{h['wall_s']:.2f}",
+                "-" if work is None else f"{work:.2f}",
+                _ratio(h["wall_s"], work),
+                _ratio(h["wall_s"], o and o.get("wall_s")),
+                _ratio(h.get("peak_mb"), o and o.get("peak_mb")),
+            ]
+        )
+    pairs = []
+    for c in clouds:
+        m = _RANDOM.fullmatch(c.name.lower())
+        if not m or m.group(1) != "bunny-random" or not m.group(3):
+            continue
+        lattice = next((d for d in clouds if d.kind == "lattice" and d.name.lower() == f"{m.group(2)}-normals"), None)
+        if lattice is None:
+            continue
+        for tool in ("hybrid", "open3d"):
+            r, l = _ok(rows, c.name, tool), _ok(rows, lattice.name, tool)
+            if r and l:
+                pairs.append([tool, c.label, lattice.label, f"{r['wall_s']:.2f}", f"{l['wall_s']:.2f}",
+                              _ratio(r["wall_s"], l["wall_s"])])
+    if not body and not pairs:
+        return []
+    out = ["## Ratios", ""]
+    if body:
+        out += [
+            "hybrid-mesh's whole run against Open3D on each random cloud (below 1: hybrid-mesh is faster",
+            "or smaller).",
+            "",
+            markdown_table(
+                ["cloud", "Open3D work timed", "hybrid wall s", "Open3D work s", "hybrid wall / Open3D work",
+                 "hybrid wall / Open3D wall", "hybrid peak / Open3D peak"],
+                body,
+                right={2, 3, 4, 5, 6},
+            ),
+            "",
+        ]
+    if pairs:
+        out += [
+            "Random samples against the lattice of the same size, both with normals (wall time of the",
+            "whole process):",
+            "",
+            markdown_table(["tool", "random cloud", "lattice", "random wall s", "lattice wall s", "random / lattice"],
+                           pairs, right={3, 4, 5}),
+            "",
+        ]
+    return out
+
+
+def hole_fill_section(args: argparse.Namespace) -> list[str]:
+    res = getattr(args, "hole_fill_result", None)
+    if not res:
+        return []
+    out = ["## Hole filling", "", f"**{hole_fill_line(res)}**", ""]
+    if res.get("status") == "ok":
+        kinds = ", ".join(f"{v:,} {k}" for k, v in res.get("kinds", {}).items())
+        out += [
+            markdown_table(
+                ["sphere points", "faces with holes", "loops", "loop edges", "filled", "fill_holes s", "loops/s",
+                 "loops left", "process wall s", "process peak MB"],
+                [[f"{res['points']:,}", f"{res['faces']:,}", f"{res['loops']:,}",
+                  f"{res['loop_edges_min']}-{res['loop_edges_max']}", f"{res['holes_filled']:,}",
+                  f"{res['fill_s']:.2f}", f"{res['loops_per_s']:,.0f}", f"{res['loops_left']:,}",
+                  f"{res['wall_s']:.1f}", f"{res['peak_mb']:.0f}"]],
+                right=set(range(10)),
+            ),
+            "",
+            f"Holes cut: {kinds}. The process time and memory also cover building the mesh and",
+            "cutting the holes; only `fill_holes` is in the loops/s.",
+            "",
+        ]
+    return out
 
 
 def write_markdown(
@@ -699,8 +960,10 @@ def write_markdown(
         parts += [f"**{args.note}**", ""]
     parts += [
         "`hybrid-mesh` against the ball pivoting of Open3D and PyMeshLab on the same clouds.",
-        "Regenerate this page with the command below (add clouds with `--clouds`, e.g.",
-        f"`--clouds {DEFAULT_CLOUDS}`, the default).",
+        "The random clouds (independent random samples of a surface) are the headline; the",
+        "lattices (evenly spaced points, the easy case for ball pivoting) and the real scans",
+        "follow. Regenerate this page with the command below (choose clouds with `--clouds`,",
+        f"e.g. `--clouds {DEFAULT_CLOUDS}`, the default).",
         "",
         "## Run",
         "",
@@ -715,10 +978,11 @@ def write_markdown(
         "## Clouds and parameters",
         "",
     ]
+    chosen = {r["cloud"]: r["diameters"] for r in rows if r.get("tool") == "hybrid" and r.get("diameters")}
     body = []
     for c in clouds:
         if c.path is None:
-            body.append([c.name, c.problem, "-", "-", "-", "-", "-", "-"])
+            body.append([c.label, c.problem, "-", "-", "-", "-", "-", "-"])
             continue
         try:
             shown = str(c.path.relative_to(SHARED_DATA))
@@ -726,26 +990,25 @@ def write_markdown(
             shown = c.path.name
         body.append(
             [
-                c.name,
+                c.label,
                 f"`{shown}`",
                 f"{c.points:,}",
                 "yes" if c.has_normals else "no",
                 f"{c.spacing:.4g}",
                 f"{c.radius:.4g}",
                 ", ".join(f"{r:.4g}" for r in c.radii),
-                f"{2 * c.radius:.4g}",
+                chosen.get(c.name, "-"),
             ]
         )
     parts += [
         markdown_table(
-            ["cloud", "file", "points", "normals", "median spacing", "r", "peer radii", "hybrid --diameter"],
+            ["cloud", "file", "points", "normals", "median spacing", "r", "peer radii", "hybrid diameters (its choice)"],
             body,
-            right={2, 4, 5, 7},
+            right={2, 4, 5},
         ),
         "",
-        "Synthetic clouds (`200k`, `1m`, ...) are a bumpy sphere of radius 1 (`examples/clouds.py`:",
-        "a Fibonacci lattice with a small deterministic jitter, radius varying by up to 6 %),",
-        "float32 binary PLY, with exact normals in the `-normals` variants.",
+        "Random clouds: independent area-uniform samples of the bunny mesh or of a torus;",
+        "lattices: the evenly spaced bumpy sphere (see Method).",
         "",
         "## Results",
         "",
@@ -756,6 +1019,7 @@ def write_markdown(
         ),
         "",
     ]
+    parts += accuracy_section(rows) + ratio_section(rows, clouds) + hole_fill_section(args)
     notes = [r for r in rows if r.get("status") not in ("ok", "skipped") and r.get("note")]
     notes += [r for r in rows if r.get("check_status") not in (None, "ok")]
     if notes:
@@ -766,7 +1030,7 @@ def write_markdown(
         parts.append("")
     if args.hybrid_args:
         parts += [f"Extra `hybrid-mesh` options: `{args.hybrid_args}`.", ""]
-    parts += [_METHOD]
+    parts += [_method(args)]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(parts))
 
@@ -785,13 +1049,15 @@ def _split_list(text: str, allowed: tuple[str, ...] | None, what: str) -> list[s
             raise argparse.ArgumentTypeError(f"unknown {what} {item!r} (choose from {', '.join(allowed)})")
         if allowed is None and item.lower() not in REAL_CLOUDS:
             m = _SYNTHETIC.fullmatch(item)
+            r = _RANDOM.fullmatch(item)
             try:
-                if not m:
+                if not (m or r):
                     raise ValueError("not a count")
-                _clouds_module().parse_count(m.group(1))
+                _clouds_module().parse_count(m.group(1) if m else r.group(2))
             except ValueError:
                 raise argparse.ArgumentTypeError(
-                    f"unknown cloud {item!r}: {', '.join(REAL_CLOUDS)}, or a synthetic count like 200k, 1m, 10m-normals"
+                    f"unknown cloud {item!r}: {', '.join(REAL_CLOUDS)}, a random cloud like bunny-random-1m-normals,"
+                    " torus-random-200k, torus-bands-200k, or a lattice count like 200k, 1m, 10m-normals"
                 ) from None
     return items
 
@@ -805,8 +1071,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--clouds",
         default=DEFAULT_CLOUDS,
         type=lambda s: _split_list(s, None, "cloud"),
-        help="comma-separated: bunny, lidar, and synthetic bumpy spheres given by their point count "
-        "(200k, 1m, 10m; add -normals for the variant with exact normals)",
+        help="comma-separated: random clouds bunny-random-N, torus-random-N, torus-bands-N (N a count "
+        "like 20k or 1m; bunny-random-N-normals with face normals), lattices given by their point count "
+        "(200k, 1m, 10m; add -normals for exact normals), and the scans bunny, lidar",
+    )
+    p.add_argument(
+        "--hole-fill", default="1m", metavar="POINTS",
+        help="points of the sphere of the hole-filling line (examples/hole_fill_benchmark.py); 0 to skip it",
     )
     p.add_argument(
         "--tools", default=",".join(TOOLS), type=lambda s: _split_list(s, TOOLS, "tool"), help="tools to run"
@@ -843,6 +1114,13 @@ def main(argv: list[str] | None = None) -> int:
     if not args.meshcheck.is_file():
         print(f"error: meshcheck not found: {args.meshcheck}", file=sys.stderr)
         return 2
+    hole_fill_points = 0
+    if args.hole_fill.strip() not in ("0", ""):
+        try:
+            hole_fill_points = _clouds_module().parse_count(args.hole_fill)
+        except ValueError as e:
+            print(f"error: --hole-fill: {e}", file=sys.stderr)
+            return 2
     args.cache.mkdir(parents=True, exist_ok=True)
     command = "python " + shlex.join([os.path.relpath(__file__, os.getcwd())] + argv)
     info = machine_info()
@@ -857,18 +1135,25 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for tool in args.tools:
             rows.append(run_one(tool, cloud, args))
+    args.hole_fill_result = run_hole_fill(hole_fill_points, args) if hole_fill_points else None
     if hasattr(os, "getloadavg"):
         info["load average at end (1/5/15 min)"] = " / ".join(f"{v:.2f}" for v in os.getloadavg())
     print()
     print(text_table(rows))
+    if args.hole_fill_result:
+        print(hole_fill_line(args.hole_fill_result))
     if args.json:
         args.json.write_text(
             json.dumps(
                 {
                     "command": command,
                     "machine": info,
-                    "clouds": [dataclasses.asdict(c) | {"path": str(c.path), "radii": c.radii} for c in clouds],
+                    "clouds": [
+                        dataclasses.asdict(c) | {"path": str(c.path), "truth": c.truth and str(c.truth), "radii": c.radii}
+                        for c in clouds
+                    ],
                     "runs": rows,
+                    "hole_fill": args.hole_fill_result,
                 },
                 indent=1,
             )
