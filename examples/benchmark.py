@@ -1135,7 +1135,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for tool in args.tools:
             rows.append(run_one(tool, cloud, args))
-    args.hole_fill_result = run_hole_fill(hole_fill_points, args) if hole_fill_points else None
+    # the hole filling is hybrid-mesh's own: no line when hybrid is not among the tools
+    run_fill = hole_fill_points and "hybrid" in args.tools
+    args.hole_fill_result = run_hole_fill(hole_fill_points, args) if run_fill else None
     if hasattr(os, "getloadavg"):
         info["load average at end (1/5/15 min)"] = " / ".join(f"{v:.2f}" for v in os.getloadavg())
     print()
