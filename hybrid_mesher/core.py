@@ -27,6 +27,8 @@ class PassStats:
     diameter: float
     triangles_added: int
     seeds: int
+    #: points this pass gave their first face
+    points_reached: int = 0
 
 
 @dataclass
@@ -347,7 +349,7 @@ def reconstruct(
         in_place=True,  # both arrays are this function's own (sorted by cell, then restored)
     )
     stats.pivot_time_s = time.perf_counter() - t0
-    stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds) for p in pivoted.passes]
+    stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds, p.points_reached) for p in pivoted.passes]
     faces_local = pivoted.faces
     pivoted_boundary = pivoted.boundary_edges
     del pivoted
@@ -357,9 +359,14 @@ def reconstruct(
     if settings.max_hole > 0 and pivoted_boundary != 0:
         from .holes import fill_holes  # (and scipy.spatial: only when there are holes)
 
-        used = np.zeros(len(local), bool)
-        used[faces_local.ravel()] = True
-        filled = fill_holes(local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=~used)
+        unreached = np.ones(len(local), bool)
+        unreached[faces_local.ravel()] = False
+        # points no ball reached are inserted afterwards anyway: small loops need not take them
+        # (which keeps nearly every loop on the compiled path)
+        filled = fill_holes(
+            local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=unreached,
+            insert_later=settings.insert_unreached,
+        )
         faces_local = np.asarray(filled.faces)
         stats.holes_found = filled.holes_found
         stats.holes_filled = filled.holes_filled

@@ -346,6 +346,8 @@ def mesh_file(
     if rstats is not None:
         stats.reconstruction = asdict(rstats)
         stats.diameters = [float(p.diameter) for p in getattr(rstats, "passes", [])]
+        stats.points_reached = [int(p.points_reached) for p in getattr(rstats, "passes", [])]
+        stats.points_inserted = int(getattr(rstats, "points_inserted", 0))
         stats.holes_filled = int(getattr(rstats, "holes_filled", 0))
         stats.points_used = int(getattr(rstats, "points_used", stats.points_used))
     logger.info(

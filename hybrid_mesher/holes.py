@@ -54,6 +54,9 @@ PLANE_DISTANCE_FACTOR = 0.5
 SHAPE_WEIGHT = 0.01
 #: loops longer than this are not triangulated by the O(k^3) dynamic programme (Delaunay only)
 MAX_DP_EDGES = 400
+#: loops of up to this many edges without other surface near them are closed in compiled
+#: batches by their minimum-area triangulation; longer ones (rare) by Delaunay in Python
+BATCH_MAX_EDGES = 24
 #: a fan walk around a vertex gives up after this many faces (only reached on broken topology)
 _FAN_MAX_STEPS = 1024
 
@@ -979,10 +982,13 @@ def _fill_triangles(points, b: _Boundary, edges: np.ndarray, filler: _Filler) ->
     return ok
 
 
-def _fill_simple_loops(points, b: _Boundary, candidates: np.ndarray, filler: _Filler) -> tuple[np.ndarray, list]:
+def _fill_simple_loops(
+    points, b: _Boundary, candidates: np.ndarray, filler: _Filler, insert_later: bool = False
+) -> tuple[np.ndarray, list]:
     """Close, in compiled code, the candidate loops that need nothing but their own vertices:
-    no repeated vertex, and no unreached point or fragment rim near them (those go through
-    :meth:`_Filler.fill`, which can insert points and join fragments).
+    no repeated vertex, and no unreached point (unless ``insert_later``: the caller inserts
+    them into the patches) or fragment rim near them (those go through :meth:`_Filler.fill`,
+    which can insert points and join fragments).
 
     Returns the loop ids tried and, for each, its patch (t, 3) or None when none fits; the
     accepted patches' edges are registered with ``filler``."""
@@ -1004,7 +1010,7 @@ def _fill_simple_loops(points, b: _Boundary, candidates: np.ndarray, filler: _Fi
     centre = np.add.reduceat(p, offsets[:-1], axis=0) / sizes[:, None]
     radius = np.sqrt(np.maximum.reduceat(((p - centre[loop_of]) ** 2).sum(axis=1), offsets[:-1]))
     reach = radius * math.hypot(1.0, PLANE_DISTANCE_FACTOR)
-    if filler.tree is not None:
+    if filler.tree is not None and not insert_later:
         simple &= filler.tree.query_ball_point(centre, reach, return_length=True) == 0
     if filler.rim_tree is not None:
         own = np.add.reduceat(np.isin(verts, filler.rim_idx), offsets[:-1])
@@ -1047,7 +1053,9 @@ def _loops_holding(b: _Boundary, keys: np.ndarray) -> np.ndarray:
     return has
 
 
-def _fill_round(points, normals, faces, unreached, max_hole_edges, required_edges=None, excluded_edges=None):
+def _fill_round(
+    points, normals, faces, unreached, max_hole_edges, required_edges=None, excluded_edges=None, insert_later=False
+):
     """One filling round over the closed loops of ``faces``.
 
     With ``required_edges`` (sorted directed-edge keys ``from * n + to``), only loops holding
@@ -1091,7 +1099,9 @@ def _fill_round(points, normals, faces, unreached, max_hole_edges, required_edge
         for i in tri_ids[~ok].tolist():
             failed[i] = "its triangle faces away or folds back"
         handled = set(tri_ids.tolist())
-    batch_ids, batch_tris = _fill_simple_loops(points, b, eligible & (sizes >= 4), filler)
+    batch_ids, batch_tris = _fill_simple_loops(
+        points, b, eligible & (sizes >= 4) & (sizes <= BATCH_MAX_EDGES), filler, insert_later
+    )
     for i, tris in zip(batch_ids.tolist(), batch_tris):
         if tris is None:
             failed[i] = "no minimum-area triangulation within the constraints"
@@ -1229,6 +1239,8 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges):
     b2, patches2, joined2, _, _, _ = _fill_round(
         points, normals, rest, unreached2, RING_GROWTH * max_hole_edges, required_edges=required, excluded_edges=excluded
     )
+    if not patches2 or len(b2.cycle_edges) == 0:
+        return empty, empty, []
     # which opened loop each ring edge now borders; a small loop's ring goes if all its opened loops closed
     seq2 = b2.cycle_edges
     opened_key = (b2.b_from[seq2] * nk + b2.b_to[seq2])
@@ -1293,6 +1305,7 @@ def fill_holes(
     max_hole_edges: int,
     unreached: np.ndarray | None = None,
     removable: np.ndarray | None = None,
+    insert_later: bool = False,
 ) -> HoleFillResult:
     """Close the small holes of a triangle mesh with Delaunay patches.
 
@@ -1319,6 +1332,9 @@ def fill_holes(
     removable : (m,) bool or None
         Which input faces may be removed as flaps (default: all); faces already written
         elsewhere must stay.
+    insert_later : bool
+        The caller inserts the unreached points into the mesh afterwards: small loops near
+        them need not take them (their patches stay on the compiled path).
 
     Returns
     -------
@@ -1341,7 +1357,9 @@ def fill_holes(
         if removable.shape != (len(faces),):
             raise InputError(f"removable must have shape ({len(faces)},), got {removable.shape}")
     n = len(points)
-    b, patches, joined, failed, points_added, eligible = _fill_round(points, normals, faces, unreached, max_hole_edges)
+    b, patches, joined, failed, points_added, eligible = _fill_round(
+        points, normals, faces, unreached, max_hole_edges, insert_later=insert_later
+    )
     closed = b.cycle_closed
     sizes = np.diff(b.cycle_starts)
     holes_found = int(closed.sum())

@@ -49,6 +49,8 @@ class PivotPass:
     diameter: float
     triangles_added: int
     seeds: int
+    #: points this pass gave their first face
+    points_reached: int = 0
 
 
 @dataclass(frozen=True)
@@ -1336,6 +1338,8 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
             del rank_of
 
     passes: list[PivotPass] = []
+    # points of given faces were reached before the first pass; the regions' ones by it
+    reached_before = 0 if n_regions > 1 else int(np.count_nonzero(vhead != -1))
     for i, d in enumerate(diameters):
         radius = 0.5 * float(d)
         if not (front.enf[: front.counters[1]] == 1).any() and (vhead != -1).all():
@@ -1350,7 +1354,9 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
             logger.debug("pass over all points, diameter %.6g: %.2f s", d, time.perf_counter() - t0)
         if i == 0:
             added, seeds = added + region_added, seeds + region_seeds
-        passes.append(PivotPass(float(d), int(added), int(seeds)))
+        reached = int(np.count_nonzero(vhead != -1))
+        passes.append(PivotPass(float(d), int(added), int(seeds), reached - reached_before))
+        reached_before = reached
         logger.info("pass diameter %.6g: %d triangles (%d seeds)", d, added, seeds)
         if on_pass is not None:
             on_pass(len(passes), len(diameters))

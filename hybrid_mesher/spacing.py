@@ -54,6 +54,8 @@ PROFILE_NEIGHBOURS = 16
 PROFILE_QUERY = 32
 #: the initial ball rests on this fraction of the sampled Delaunay triangles
 BALL_QUANTILE = 0.97
+#: nearest neighbours of a sampled point are searched within this many rough spacings
+NEAREST_REACH = 4.0
 #: neighbours of a profiled point are searched within this many rough spacings
 #: (the streamed path collects the points that close to a profiled point)
 PROFILE_REACH = 8.0
@@ -262,11 +264,13 @@ def estimate_spacing_profile(points: np.ndarray, tree=None, sample: int = SPACIN
     chosen = sample_rows(len(points), sample)
     centres = points[chosen]
     tree = cKDTree(points) if tree is None else tree
-    d, _ = tree.query(centres, k=min(8, len(points)), workers=-1)
+    rough = rough_spacing(centres, len(points))
+    # the reaches of the streamed path, which only collects the points that near a sampled one
+    d, _ = tree.query(centres, k=min(8, len(points)), distance_upper_bound=NEAREST_REACH * rough, workers=-1)
     spacing = spacing_from_neighbours(d.reshape(len(centres), -1))
     if not np.isfinite(spacing):
-        raise InputError("all points are identical")
-    reach = PROFILE_REACH * rough_spacing(centres, len(points))
+        spacing = rough
+    reach = PROFILE_REACH * rough
     prof = centres[profile_rows(len(centres))]
     q = min(PROFILE_QUERY, len(points))
     dq, iq = tree.query(prof, k=q, distance_upper_bound=reach, workers=-1)

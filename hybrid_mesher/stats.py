@@ -229,6 +229,10 @@ class RunStats:
         Spatial slices (1 for an in-core run).
     diameters : list of float
         Ball diameters of the pivoting passes.
+    points_reached : list of int
+        Points each pass gave their first face (in core; empty for a streamed run).
+    points_inserted : int
+        Points no ball reached, inserted into the faces they lie on (in core).
     holes_filled : int
         Boundary loops closed by hole filling.
     io_time_s : dict of str to float
@@ -248,6 +252,8 @@ class RunStats:
     triangles: int = 0
     slices: int = 1
     diameters: list[float] = field(default_factory=list)
+    points_reached: list[int] = field(default_factory=list)
+    points_inserted: int = 0
     holes_filled: int = 0
     io_time_s: dict[str, float] = field(default_factory=lambda: {"read": 0.0, "write": 0.0})
     cpu_time_s: float = 0.0
@@ -284,6 +290,7 @@ class RunStats:
         """
         d = {f.name: getattr(self, f.name) for f in fields(RunStats)}
         d["diameters"] = [float(x) for x in self.diameters]
+        d["points_reached"] = [int(x) for x in self.points_reached]
         d["io_time_s"] = dict(self.io_time_s)
         d["faces_per_point"] = self.faces_per_point
         return d
@@ -308,6 +315,9 @@ class RunStats:
             peak += f" (limit {memory_limit_bytes / _MIB:.1f} MiB{over})"
         io = self.io_time_s
         diam = ", ".join(f"{d:.4g}" for d in self.diameters) or "-"
+        if self.points_reached:
+            reached = ", ".join(f"{k:,}" for k in self.points_reached)
+            diam += f" (points reached {reached}; {self.points_inserted:,} inserted)"
         rows = list(extra) + [
             ("points", f"{self.points:,} read, {self.points_used:,} used, {self.points_dropped:,} dropped"),
             ("triangles", f"{self.triangles:,} ({self.faces_per_point:.2f} per point)"),

@@ -71,6 +71,7 @@ from .slices import (
     slice_workspace,
 )
 from .spacing import (
+    NEAREST_REACH,
     PROFILE_QUERY,
     PROFILE_REACH,
     SpacingEstimate,
@@ -194,7 +195,7 @@ def estimate_spacing_streaming(
         rough = rough_spacing(centres, n_finite)
     except InputError as exc:  # as in core, where duplicates are dropped first
         raise InputError(f"{source.name}: {exc}") from None
-    reach = 4.0 * rough
+    reach = NEAREST_REACH * rough
     profile_reach = PROFILE_REACH * rough
     profiled = centres[profile_rows(len(centres))]
     centre_tree = cKDTree(centres)

@@ -100,7 +100,7 @@ def test_run_stats_json_and_report():
     assert stats.faces_per_point == 2.0
     d = json.loads(stats.to_json())
     assert list(d) == ["points", "points_used", "points_dropped", "triangles", "slices", "diameters",
-                       "holes_filled", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
+                       "points_reached", "points_inserted", "holes_filled", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
                        "faces_per_point"]
     assert d["io_time_s"] == {"read": 1.25, "write": 0.5}
     assert d["faces_per_point"] == 2.0
@@ -123,6 +123,8 @@ def test_run_stats_defaults_and_record():
     stats = RunStats()
     assert stats.faces_per_point == 0.0
     assert "diameters     -" in stats.format_report()
+    reached = RunStats(diameters=[0.5, 0.75], points_reached=[1200, 34], points_inserted=5)
+    assert "diameters     0.5, 0.75 (points reached 1,200, 34; 5 inserted)" in reached.format_report()
     timer = RunTimer()
     timer.add("read", 2.0)
     with PeakMemoryMonitor() as mem:

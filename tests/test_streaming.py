@@ -27,8 +27,8 @@ def _faces(path: Path) -> tuple[int, np.ndarray]:
 @pytest.fixture(scope="module")
 def torus_file(tmp_path_factory) -> Path:
     # a long torus, so slices along x cut it many times
-    points, normals = torus_cloud(160, 24)
-    points[:, 0] *= 2.0
+    points, normals = torus_cloud(320, 24)
+    points[:, 0] *= 4.0
     path = tmp_path_factory.mktemp("stream") / "torus.ply"
     return write_ply_file(path, vertex_array(points))
 
@@ -59,10 +59,10 @@ def test_streamed_normals_stay_oriented_across_seams(torus_file, tmp_path):
     f = np.vstack(ply["face"]["vertex_indices"])
     a, b, c = p[f[:, 0]], p[f[:, 1]], p[f[:, 2]]
     centre = (a + b + c) / 3
-    ring = centre * [0.5, 1.0, 0.0]
+    ring = centre * [0.25, 1.0, 0.0]
     ring /= np.linalg.norm(ring, axis=1, keepdims=True)
-    outward = centre * [0.5, 1.0, 1.0] - ring
-    n = np.cross(b - a, c - a) * [0.5, 1.0, 1.0]
+    outward = centre * [0.25, 1.0, 1.0] - ring
+    n = np.cross(b - a, c - a) * [0.25, 1.0, 1.0]
     # every face agrees with one orientation: all outward or all inward
     agree = (n * outward).sum(axis=1) > 0
     assert agree.all() or (~agree).all()
