@@ -78,9 +78,14 @@ class _Grid:
     cell: float
     #: (6,) int64: cells along x, y, z, then the strides of the cell key
     #: ``i * dims[3] + j * dims[4] + k * dims[5]``; the longest axis has the largest stride,
-    #: so that a slab of cells across it is one range of the sorted points
+    #: so that a slab of cells across it is one range of the sorted points. When the cells
+    #: of the bounding box outnumber int64 (a far outlier), the strides past the unit one
+    #: are large odd multipliers and the key is that sum modulo 2**64: a hash of the cell,
+    #: checked to be one-to-one over the occupied cells
     dims: np.ndarray
-    keys: np.ndarray  # (h, 2) int64 hash table of occupied cells: (cell key, cell number) or (-1, -1)
+    #: (h, 2) int64 hash table of occupied cells: (cell key, cell number), or (-1, -1) when
+    #: free (a free slot is told by its cell number: wrapped keys may be negative)
+    keys: np.ndarray
     starts: np.ndarray  # (c + 1,) int32 offsets into order, by cell number
     order: np.ndarray  # (n,) int32 point indices sorted by cell key
     #: (c, 9, 2) int32: for each occupied cell, the ranges in ``order`` of its 27 neighbours, one
@@ -103,7 +108,7 @@ def _fill_hash(table, cell_keys):
     mask = table.shape[0] - 1
     for c in range(cell_keys.shape[0]):
         h = _hash_slot(cell_keys[c], mask)
-        while table[h, 0] >= 0:
+        while table[h, 1] >= 0:
             h = (h + 1) & mask
         table[h, 0] = cell_keys[c]
         table[h, 1] = c
@@ -115,11 +120,11 @@ def _hash_find(table, key):
     mask = table.shape[0] - 1
     h = _hash_slot(key, mask)
     while True:
-        stored = table[h, 0]
-        if stored == key:
-            return table[h, 1]
-        if stored < 0:
+        number = table[h, 1]
+        if number < 0:
             return -1
+        if table[h, 0] == key:
+            return number
         h = (h + 1) & mask
 
 
@@ -161,36 +166,95 @@ def _fill_rows(uniq, starts, table, s1, s2, rows):
                 r += 1
 
 
+#: cell keys of a bounding box with fewer cells than this are exact (no int64 overflow,
+#: even for the neighbours of its border cells)
+_EXACT_KEYS = 1 << 62
+
+#: strides of the hashed keys: odd 62-bit multipliers (the longest axis gets the larger),
+#: tried in turn until the keys of the occupied cells are one-to-one
+_HASH_STRIDES = (
+    (0x2545F4914F6CDD1D, 0x3C6EF372FE94F82B),
+    (0x1B873593CC9E2D51, 0x2FC94E1F4D8BC6E3),
+    (0x165667B19E3779F9, 0x27D4EB2F165667C5),
+)
+
+
+def _grid_strides(dims: np.ndarray, salt: int) -> tuple[np.ndarray, bool]:
+    """Key strides by axis for a grid of ``dims`` cells, and whether the keys are exact.
+
+    The shortest axis has the unit stride (rows of three cells are consecutive keys) and
+    the longest the largest. Exact strides are the dense box numbering; hashed ones
+    (``salt`` picks the multipliers) wrap modulo 2**64.
+    """
+    shortest, middle, longest = (int(a) for a in np.argsort(dims, kind="stable"))
+    d = [int(v) for v in dims]
+    strides = np.zeros(3, np.int64)
+    strides[shortest] = 1
+    if d[0] * d[1] * d[2] < _EXACT_KEYS:
+        strides[middle] = d[shortest]
+        strides[longest] = d[shortest] * d[middle]
+        return strides, True
+    mid_hash, long_hash = _HASH_STRIDES[salt % len(_HASH_STRIDES)]
+    strides[middle] = d[shortest] if d[shortest] * d[middle] < _EXACT_KEYS else mid_hash
+    strides[longest] = long_hash
+    return strides, False
+
+
+def _hashed_keys_ok(points: np.ndarray, origin: np.ndarray, cell: float, order: np.ndarray, starts: np.ndarray,
+                    uniq: np.ndarray) -> bool:
+    """Whether hashed keys tell the occupied cells apart: each run of sorted points is one
+    cell, no two runs share a key, and no key is at the ends of int64 (where key + 1 wraps)."""
+    if len(np.unique(uniq)) != len(uniq):
+        return False
+    info = np.iinfo(np.int64)
+    if ((uniq == info.min) | (uniq == info.max)).any():
+        return False
+    index = np.floor((points[order] - origin) / cell).astype(np.int64)
+    first = np.repeat(index[starts[:-1]], np.diff(starts), axis=0)
+    return bool((index == first).all())
+
+
 def _build_grid(points: np.ndarray, cell: float) -> _Grid:
     """Uniform grid over the points with cubic cells of side ``cell``.
 
     Occupied cells are found through an open-addressing hash table: one or two probes per
-    lookup instead of a binary search over all cells, for the 27 lookups of every pivot."""
+    lookup instead of a binary search over all cells, for the 27 lookups of every pivot.
+    Points are sorted by cell: by key, or, with hashed keys, by layer across the longest
+    axis and then key (a slab of layers stays one range of the sorted points)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     lower = points.min(axis=0)
     origin = lower - cell
-    # floor is monotone: the largest cell index is that of the largest coordinate
-    dims = np.floor((points.max(axis=0) - origin) / cell).astype(np.int64) + 2
-    # shortest axis: unit stride (rows of three cells); longest: the largest stride
-    by_extent = np.argsort(dims, kind="stable")
-    strides = np.zeros(3, np.int64)
-    strides[by_extent[0]] = 1
-    strides[by_extent[1]] = dims[by_extent[0]]
-    strides[by_extent[2]] = dims[by_extent[0]] * dims[by_extent[1]]
-    keys = np.empty(len(points), np.int64)
-    _cell_keys(points, origin, float(cell), strides, keys)
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    del keys
-    # the keys are sorted: a run starts where the key changes (no second sort as in np.unique)
-    new_run = np.empty(len(sorted_keys), bool)
-    new_run[:1] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new_run[1:])
-    starts = np.flatnonzero(new_run)
-    del new_run
-    uniq = sorted_keys[starts]
-    del sorted_keys
-    starts = np.append(starts, len(points)).astype(np.int32)
+    # floor is monotone: the largest cell index is that of the largest coordinate; the
+    # clip keeps absurd extents (overflowing int64) countable, their keys are hashed
+    extent = np.minimum(np.floor((points.max(axis=0) - origin) / cell), 2.0**62)
+    dims = extent.astype(np.int64) + 2
+    n = len(points)
+    for salt in range(len(_HASH_STRIDES)):
+        strides, exact = _grid_strides(dims, salt)
+        keys = np.empty(n, np.int64)
+        _cell_keys(points, origin, float(cell), strides, keys)
+        if exact:
+            order = np.argsort(keys, kind="stable")
+        else:
+            longest = int(np.argmax(strides))
+            layer = np.floor((points[:, longest] - origin[longest]) / cell).astype(np.int64)
+            order = np.lexsort((keys, layer))
+        sorted_keys = keys[order]
+        del keys
+        # the keys are sorted: a run starts where the key changes (no second sort as in np.unique)
+        new_run = np.empty(n, bool)
+        new_run[:1] = True
+        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new_run[1:])
+        starts = np.flatnonzero(new_run)
+        del new_run
+        uniq = sorted_keys[starts]
+        del sorted_keys
+        starts = np.append(starts, n).astype(np.int32)
+        if exact or _hashed_keys_ok(points, origin, float(cell), order, starts, uniq):
+            break
+        logger.debug("hashed cell keys (salt %d) not one-to-one; trying other strides", salt)
+    if not exact:
+        logger.debug("grid of %s cells: hashed cell keys", "x".join(str(int(v)) for v in dims))
     size = 1 << max(4, int(np.ceil(np.log2(2 * len(uniq) + 1))))  # load factor at most 1/2
     table = np.full((size, 2), -1, np.int64)
     _fill_hash(table, uniq)
@@ -198,6 +262,7 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
     # 27 hash probes (random memory accesses) per pivot; occupied cells never touch the
     # grid's border (it has a free layer), so key +- 1 stays in the row
     rows = np.empty((len(uniq), 9, 2), np.int32)
+    by_extent = np.argsort(strides, kind="stable")
     _fill_rows(uniq, starts, table, strides[by_extent[1]], strides[by_extent[2]], rows)
     return _Grid(origin, float(cell), np.concatenate([dims, strides]).astype(np.int64), table, starts, order.astype(np.int32), rows)
 

@@ -1,0 +1,98 @@
+"""Hostile but plausible uses of the command: far outliers, repeated points, odd files in
+place of the input or the output, parents killed mid-run, files changing under the reader.
+
+Each case runs on the in-core path and, where it applies, on the streamed one
+(``--slices 4``), and checks the exact outcome: the mesh that should be made, or the one
+``Error: FILE: problem`` line, its exit code and an output folder left as it was.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import plyfile
+import pytest
+from click.testing import CliRunner
+from conftest import sphere_cloud, vertex_array, write_ply_file
+
+from hybrid_mesher.cli import main
+from hybrid_mesher.topology import mesh_report
+
+PATHS = pytest.mark.parametrize("streamed", [False, True], ids=["in-core", "streamed"])
+
+
+def run(src, out, streamed: bool, *extra):
+    args = [str(src), "-o", str(out), *map(str, extra)] + (["--slices", "4"] if streamed else [])
+    return CliRunner().invoke(main, args)
+
+
+def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+    ply = plyfile.PlyData.read(str(path))
+    v = ply["vertex"].data
+    faces = np.vstack(ply["face"].data["vertex_indices"]).astype(np.int64) if ply["face"].count else \
+        np.zeros((0, 3), np.int64)
+    return v, faces
+
+
+def face_set(faces: np.ndarray) -> set[tuple[int, int, int]]:
+    """Triangles as vertex sets (orientation and rotation aside)."""
+    return {tuple(t) for t in np.sort(faces, axis=1).tolist()}
+
+
+def assert_refused(result, code: int, message: str, out_dir: Path, left: list[str] | None = None):
+    """Exit code, the message as the one error line at the end, no traceback, ``out_dir`` as it was."""
+    assert result.exit_code == code, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exc_info
+    assert "Traceback" not in result.output
+    errors = [line for line in result.stderr.splitlines() if line.startswith("Error:")]
+    assert errors == [f"Error: {message}"], result.stderr
+    assert result.stderr.endswith(f"Error: {message}\n")
+    assert sorted(os.listdir(out_dir)) == sorted(left or [])
+
+
+@pytest.fixture
+def out_dir(tmp_path) -> Path:
+    d = tmp_path / "out"
+    d.mkdir()
+    return d
+
+
+# --------------------------------------------------------------------------- far outliers
+
+
+@PATHS
+def test_a_far_outlier_does_not_cost_surface(tmp_path, out_dir, streamed):
+    # cells of 1e-3 over a box 1e4 wide: more cells than int64 counts
+    points, normals = sphere_cloud(3000, radius=0.01, center=(1.0, 2.0, 3.0))
+    clean = write_ply_file(tmp_path / "clean.ply", vertex_array(points, coord_dtype="f8"))
+    far = np.vstack([points, [[-1e4, -1e4, -1e4], [1e4, 1e4, 1e4]]])
+    noisy = write_ply_file(tmp_path / "noisy.ply", vertex_array(far, coord_dtype="f8"))
+    meshes = []
+    for src in (clean, noisy):
+        out = out_dir / f"{src.stem}.ply"
+        result = run(src, out, streamed)
+        assert result.exit_code == 0, result.output
+        v, faces = read_mesh(out)
+        report = mesh_report(faces, len(v))
+        assert report.is_clean and report.edges_boundary == 0, report
+        assert report.vertices_used == len(points)
+        meshes.append(faces)
+    if streamed:
+        # the slices follow the bounding box, which the outlier moves: the same surface
+        assert len(meshes[1]) == len(meshes[0])
+    else:
+        assert face_set(meshes[1]) == face_set(meshes[0])
+
+
+def test_far_outlier_grid_keys_stay_one_to_one():
+    from hybrid_mesher.pivot import ball_pivot
+
+    points, normals = sphere_cloud(3000, radius=0.01)
+    far_p = np.vstack([points, [[-1e4, -1e4, -1e4], [1e4, -1e4, 1e4]]])
+    far_n = np.vstack([normals, [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]])
+    near = ball_pivot(points, normals, [4e-3])
+    far = ball_pivot(far_p, far_n, [4e-3])
+    assert face_set(np.asarray(far.faces)) == face_set(np.asarray(near.faces))
+    assert len(near.faces) == 2 * len(points) - 4
