@@ -14,7 +14,7 @@ from . import __version__
 from .config import Settings
 from .errors import InputError, OutputError, ReconstructionError
 from .io.ply_reader import NORMAL_PROPERTIES, point_arrays, read_cloud
-from .io.ply_writer import PlyMeshWriter
+from .io.ply_writer import PlyMeshWriter, output_target
 from .stats import PeakMemoryMonitor, RunStats, RunTimer
 
 __all__ = ["MeshFileStats", "mesh_file", "check_output_path"]
@@ -99,15 +99,15 @@ def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathL
     Raises
     ------
     OutputError
-        ``output_path`` is the input file, is a directory, or its folder is missing
-        or not writable.
+        ``output_path`` is empty, the input file, a directory, an existing file that
+        is not a regular one (a device, a FIFO), or its folder (that of its target,
+        for a symbolic link) is missing or not writable.
     """
     out = os.fspath(output_path)
-    if _same_file(os.fspath(input_path), out):
+    if out != "" and _same_file(os.fspath(input_path), out):
         raise OutputError(f"{out}: output path is the input file")
-    if os.path.isdir(out):
-        raise OutputError(f"{out}: is a directory")
-    folder = os.path.dirname(os.path.abspath(out))
+    target = output_target(out)
+    folder = os.path.dirname(os.path.abspath(target))
     if not os.path.isdir(folder):
         raise OutputError(f"{out}: output folder does not exist")
     if not os.access(folder, os.W_OK):

@@ -343,18 +343,21 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
     """
     from .errors import OutputError  # late, like _version: keeps this module import-light
 
+    from .io.ply_writer import output_target
+
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
+    target = output_target(path)  # through a symlink; never over a device or a FIFO
+    folder = os.path.dirname(os.path.abspath(target))
     text = json.dumps(data, indent=2) + "\n"
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(target)}.", suffix=".tmp", dir=folder)
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
         mask = os.umask(0)
         os.umask(mask)
         os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except OSError as e:
         if tmp is not None:
             with contextlib.suppress(OSError):

@@ -59,7 +59,7 @@ from .config import Settings
 from .errors import ConfigError, HybridMesherError, InputError, OutputError, ReconstructionError
 from .files import check_output_path
 from .io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource, xyz
-from .io.ply_writer import PlyMeshWriter
+from .io.ply_writer import PlyMeshWriter, output_target
 from .slices import (
     SliceFile,
     SlicePlan,
@@ -967,7 +967,9 @@ def mesh_file_streaming(
             "%d slices along %s, overlap %.6g, %d worker process%s", plan.n_slices, "xyz"[plan.axis], overlap,
             stats.workers, "es" if stats.workers > 1 else "",
         )
-        with slice_workspace(out_path.parent if str(out_path.parent) else None) as work, _Runner(stats.workers, source.name) as runner:
+        # next to the file written (the target of a symbolic link), on the same disk
+        target = Path(output_target(out_path))
+        with slice_workspace(target.parent if str(target.parent) else None) as work, _Runner(stats.workers, source.name) as runner:
             with timer.phase("read"):
                 files = bucket_points(source, plan, work, chunk_points)
             writer = PlyMeshWriter(out_path, source.vertex_dtype, bounds.n_finite, ascii=ascii)

@@ -96,3 +96,61 @@ def test_far_outlier_grid_keys_stay_one_to_one():
     far = ball_pivot(far_p, far_n, [4e-3])
     assert face_set(np.asarray(far.faces)) == face_set(np.asarray(near.faces))
     assert len(near.faces) == 2 * len(points) - 4
+
+
+# --------------------------------------------------------------------------- what -o may replace
+
+
+@pytest.fixture
+def small_cloud(tmp_path) -> Path:
+    points, _ = sphere_cloud(400)
+    return write_ply_file(tmp_path / "small.ply", vertex_array(points))
+
+
+def _special_file(path: Path, kind: str) -> None:
+    if kind == "fifo":
+        os.mkfifo(path)
+    else:
+        try:  # the same device as /dev/null
+            os.mknod(path, 0o666 | __import__("stat").S_IFCHR, os.makedev(1, 3))
+        except (PermissionError, AttributeError):
+            pytest.skip("creating a device node needs privileges")
+
+
+@PATHS
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+@pytest.mark.parametrize("option", ["-o", "--stats-json"])
+def test_output_that_is_not_a_regular_file_is_refused(small_cloud, out_dir, streamed, kind, option):
+    special = out_dir / "special"
+    _special_file(special, kind)
+    mesh = out_dir / "mesh.ply"
+    args = ["--stats-json", special] if option == "--stats-json" else []
+    result = run(small_cloud, special if option == "-o" else mesh, streamed, *args)
+    assert_refused(result, 1, f"{special}: not a regular file (refusing to replace it)", out_dir, ["special"])
+    assert special.exists() and not special.is_file()
+
+
+@PATHS
+def test_output_symlink_is_written_through(small_cloud, tmp_path, out_dir, streamed):
+    target_dir = tmp_path / "elsewhere"
+    target_dir.mkdir()
+    target = target_dir / "target.ply"
+    target.write_bytes(b"old")
+    link = out_dir / "mesh.ply"
+    link.symlink_to(target)
+    json_target = target_dir / "run.json"
+    json_link = out_dir / "run.json"
+    json_link.symlink_to(json_target)
+    result = run(small_cloud, link, streamed, "--stats-json", json_link)
+    assert result.exit_code == 0, result.output
+    assert link.is_symlink() and json_link.is_symlink()
+    assert sorted(os.listdir(target_dir)) == ["run.json", "target.ply"]
+    v, faces = read_mesh(target)
+    assert mesh_report(faces, len(v)).is_clean and len(faces) > 0
+    assert '"triangles"' in json_target.read_text()
+
+
+@PATHS
+def test_empty_output_path_is_refused_before_any_work(small_cloud, out_dir, streamed):
+    result = run(small_cloud, "", streamed)
+    assert_refused(result, 1, "'': output path is empty", out_dir)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import stat
 import tempfile
 from collections.abc import Iterable
 from types import TracebackType
@@ -12,7 +13,7 @@ import numpy as np
 
 from ..errors import OutputError
 
-__all__ = ["PlyMeshWriter", "write_mesh", "FACE_DTYPE", "FACE_COUNT_WIDTH"]
+__all__ = ["PlyMeshWriter", "write_mesh", "output_target", "FACE_DTYPE", "FACE_COUNT_WIDTH"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +46,34 @@ _BUFFER_BYTES = 1 << 20
 
 #: rows converted for output at a time: the temporaries stay small for any mesh size
 _BLOCK_ROWS = 1 << 18
+
+
+def output_target(path: str | os.PathLike) -> str:
+    """The file that writing ``path`` replaces: ``path``, or the end of its symlinks.
+
+    A write goes to a temporary file next to that target, renamed over it: a symbolic
+    link is written through (and kept), and only a regular file or a new path is ever
+    replaced.
+
+    Raises
+    ------
+    OutputError
+        ``path`` is empty, a directory, or an existing file that is not a regular one
+        (a device, a FIFO, a socket); the message names ``path``.
+    """
+    path = os.fspath(path)
+    if path == "":
+        raise OutputError("'': output path is empty")
+    target = os.path.realpath(path) if os.path.islink(path) else path
+    try:
+        mode = os.stat(target).st_mode
+    except OSError:
+        return target  # a new file (or a folder problem, reported when it is created)
+    if stat.S_ISDIR(mode):
+        raise OutputError(f"{path}: is a directory")
+    if not stat.S_ISREG(mode):
+        raise OutputError(f"{path}: not a regular file (refusing to replace it)")
+    return target
 
 
 def _current_umask() -> int:
@@ -135,15 +164,15 @@ class PlyMeshWriter:
         self._closed = False
         self._file = None
         self._tmp_path: str | None = None
+        self._target = self.path
 
-        if os.path.isdir(self.path):
-            raise OutputError(f"{self.path}: is a directory")
-        folder = os.path.dirname(os.path.abspath(self.path))
+        self._target = output_target(self.path)
+        folder = os.path.dirname(os.path.abspath(self._target))
         if not os.path.isdir(folder):
             raise OutputError(f"{self.path}: output folder does not exist")
         try:
             fd, self._tmp_path = tempfile.mkstemp(
-                prefix=f".{os.path.basename(self.path)}.", suffix=".tmp", dir=folder
+                prefix=f".{os.path.basename(self._target)}.", suffix=".tmp", dir=folder
             )
         except OSError as e:
             raise self._error(e) from None
@@ -316,7 +345,7 @@ class PlyMeshWriter:
                 # mkstemp creates 0600; give the result the usual permissions.
                 os.fchmod(self._file.fileno(), 0o666 & ~_current_umask())
             self._file.close()
-            os.replace(self._tmp_path, self.path)
+            os.replace(self._tmp_path, self._target)
         except OSError as e:
             self.abort()
             raise self._error(e) from None
