@@ -818,7 +818,8 @@ def load_slice(slice_file: SliceFile) -> SliceData:
     Returns
     -------
     SliceData
-        ``(global_index, points, normals, in_core)``.
+        ``(global_index, points, normals, in_core)``; of repeated points (exact
+        duplicates, which are meshed once) only the first in input order.
 
     Raises
     ------
@@ -834,4 +835,12 @@ def load_slice(slice_file: SliceFile) -> SliceData:
     pts = np.ascontiguousarray(rec["xyz"], dtype=np.float64)
     nrm = np.ascontiguousarray(rec["normal"], dtype=np.float32) if slice_file.has_normals else None
     core = rec["core"].astype(bool)
+    # as in core, repeated points are dropped before the normals and the pivot see them
+    # (every copy of a point falls in the same slices, and records are in input order)
+    from .core import _first_occurrences
+
+    first = _first_occurrences(pts, np.arange(len(pts)))
+    if len(first) < len(pts):
+        gidx, pts, core = gidx[first], pts[first], core[first]
+        nrm = None if nrm is None else nrm[first]
     return SliceData(gidx, pts, nrm, core)

@@ -188,13 +188,29 @@ def estimate_spacing_streaming(
         raise InputError(f"{source.name}: too few usable points: {len(distinct)} (at least 3 are needed)")
     d, _ = cKDTree(distinct).query(distinct, k=2, workers=-1)
     rough = float(np.median(d[:, 1]) * np.sqrt(len(distinct) / max(n_finite, 1)))
-    reach = 4.0 * rough
     centre_tree = cKDTree(centres)
-    near = []
-    for _, pts in finite_chunks():
-        dist, _ = centre_tree.query(pts, k=1, distance_upper_bound=reach, workers=-1)
-        near.append(pts[dist <= reach])
-    local = np.concatenate(near)
+
+    def near(reach: float) -> np.ndarray:
+        found = []
+        for _, pts in finite_chunks():
+            dist, _ = centre_tree.query(pts, k=1, distance_upper_bound=reach, workers=-1)
+            found.append(pts[dist <= reach])
+        return np.concatenate(found)
+
+    reach = 4.0 * rough
+    local = near(reach)
+    first = core._first_occurrences(local, np.arange(len(local)))
+    if len(first) < len(local):
+        # repeated points (exact duplicates are meshed once): the nearest distinct point,
+        # and the density of distinct points; each centre's copies are all within reach
+        copies = cKDTree(local).query_ball_point(centres, r=0.0, return_length=True, workers=-1)
+        share = float(np.mean(1.0 / np.maximum(copies, 1)))  # distinct points per finite row
+        if share < 0.5:
+            # the rough spacing took the copies for density: measure again, farther
+            reach = 4.0 * rough / np.sqrt(share)
+            local = near(reach)
+            first = core._first_occurrences(local, np.arange(len(local)))
+        local = local[first]
     # the nearest point at a non-zero distance (exact duplicates are meshed once)
     kk = min(8, len(local))
     d, _ = cKDTree(local).query(centres, k=kk, distance_upper_bound=reach, workers=-1)

@@ -154,3 +154,30 @@ def test_output_symlink_is_written_through(small_cloud, tmp_path, out_dir, strea
 def test_empty_output_path_is_refused_before_any_work(small_cloud, out_dir, streamed):
     result = run(small_cloud, "", streamed)
     assert_refused(result, 1, "'': output path is empty", out_dir)
+
+
+# --------------------------------------------------------------------------- repeated points
+
+
+def _run_json(src, out, *extra) -> dict:
+    js = Path(out).with_suffix(".json")
+    result = CliRunner().invoke(main, [str(src), "-o", str(out), "--stats-json", str(js), *map(str, extra)])
+    assert result.exit_code == 0, result.output
+    import json
+
+    return json.loads(js.read_text())
+
+
+@pytest.mark.parametrize("slices", ["1", "4"])
+def test_repeated_points_are_meshed_once_when_streamed(tmp_path, out_dir, slices):
+    points, _ = sphere_cloud(3000, jitter=0.002)
+    src = write_ply_file(tmp_path / "tiled.ply", vertex_array(np.tile(points, (10, 1))))
+    core = _run_json(src, out_dir / "core.ply")
+    streamed = _run_json(src, out_dir / "streamed.ply", "--slices", slices)
+    # the same spacing, measured on another sample of the same distinct points
+    assert streamed["diameters"][0] == pytest.approx(core["diameters"][0], rel=0.02)
+    v, faces = read_mesh(out_dir / "streamed.ply")
+    report = mesh_report(faces, len(v))
+    assert report.is_clean and report.edges_boundary == 0, report
+    assert len(faces) == core["triangles"] == 2 * len(points) - 4
+    assert faces.max() < len(points)  # the first copy of each point is the one meshed
