@@ -693,6 +693,9 @@ class SliceData(NamedTuple):
 def slice_workspace(parent: str | os.PathLike[str] | None = None) -> Iterator[Path]:
     """A temporary folder for slice files, removed on exit, error or KeyboardInterrupt.
 
+    Folders of earlier runs that ended without removing theirs (killed) are removed
+    first: a live run holds a lock on its folder's ``lock`` file.
+
     Parameters
     ----------
     parent : path, optional
@@ -703,8 +706,19 @@ def slice_workspace(parent: str | os.PathLike[str] | None = None) -> Iterator[Pa
     ------
     pathlib.Path
     """
-    with tempfile.TemporaryDirectory(prefix=".hybrid_mesher-slices-", dir=parent) as d:
-        yield Path(d)
+    from .io.ply_writer import hold_lock, remove_abandoned
+
+    prefix = ".hybrid_mesher-slices-"
+    # workspaces of runs that were killed (SIGKILL, power loss) are removed by the next one
+    remove_abandoned(parent if parent is not None else tempfile.gettempdir(), prefix)
+    with tempfile.TemporaryDirectory(prefix=prefix, dir=parent) as d:
+        # locked while this run lives, so that a later run tells it from an abandoned one
+        fd = os.open(os.path.join(d, "lock"), os.O_WRONLY | os.O_CREAT, 0o600)
+        try:
+            hold_lock(fd)
+            yield Path(d)
+        finally:
+            os.close(fd)
 
 
 def bucket_points(

@@ -699,9 +699,24 @@ def _resolve_orientation(
 # --------------------------------------------------------------------------- processes
 
 
-def _ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C is the parent's to handle (it stops the workers)."""
+#: seconds between a worker's checks that its parent is alive
+_PARENT_POLL_S = 0.5
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Watchdog thread of a worker: end the process as soon as its parent is gone."""
+    while os.getppid() == parent:
+        time.sleep(_PARENT_POLL_S)
+    os._exit(1)  # nobody is left to take the result; the work files are the parent's
+
+
+def _init_worker(parent: int) -> None:
+    """Worker initializer: Ctrl-C is the parent's to handle (it stops the workers), and a
+    parent killed outright (SIGKILL), which stops nothing, takes the workers with it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if os.getppid() != parent:  # gone already
+        os._exit(1)
+    threading.Thread(target=_exit_with_parent, args=(parent,), name="hybrid-mesher-parent-watch", daemon=True).start()
 
 
 def _warm_up() -> None:
@@ -784,7 +799,8 @@ class _Runner:
         if self.workers > 1:
             with _sigint_ignored():
                 self._pool = ProcessPoolExecutor(
-                    self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_sigint
+                    self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                    initargs=(os.getpid(),),
                 )
                 # start every worker now: they load their libraries while this process buckets
                 for _ in range(self.workers):

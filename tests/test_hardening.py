@@ -181,3 +181,68 @@ def test_repeated_points_are_meshed_once_when_streamed(tmp_path, out_dir, slices
     assert report.is_clean and report.edges_boundary == 0, report
     assert len(faces) == core["triangles"] == 2 * len(points) - 4
     assert faces.max() < len(points)  # the first copy of each point is the one meshed
+
+
+# --------------------------------------------------------------------------- killed runs
+
+
+def _alive(pids: list[int]) -> list[int]:
+    import psutil
+
+    alive = []
+    for pid in pids:
+        try:
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                alive.append(pid)
+        except psutil.NoSuchProcess:
+            pass
+    return alive
+
+
+def test_sigkill_of_the_parent_ends_its_workers_and_a_later_run_cleans_up(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+    from conftest import torus_cloud
+
+    points, _ = torus_cloud(290, 48, major=3.0, minor=0.5)
+    src = write_ply_file(tmp_path / "t.ply", vertex_array(points))
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    out = out_dir / "m.ply"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    p = subprocess.Popen([sys.executable, "-m", "hybrid_mesher", str(src), "-o", str(out), "--slices", "4",
+                          "--workers", "2"], stderr=subprocess.PIPE, env=env)
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    while p.poll() is None and time.monotonic() < deadline:
+        names = os.listdir(out_dir)
+        workers = [c.pid for c in psutil.Process(p.pid).children(recursive=True)]
+        if len(workers) >= 2 and any(n.startswith(".hybrid_mesher-slices-") for n in names) and \
+                any(n.endswith(".tmp") for n in names):
+            break
+        time.sleep(0.02)
+    if p.poll() is not None:
+        pytest.skip("the run ended before it could be killed")
+    p.send_signal(signal.SIGKILL)
+    p.wait(30)
+    deadline = time.monotonic() + 20
+    while _alive(workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _alive(workers) == []
+    left = sorted(os.listdir(out_dir))
+    assert any(n.startswith(".hybrid_mesher-slices-") for n in left) and any(n.endswith(".tmp") for n in left)
+    # as if killed a while ago (a younger work file may be a run just starting)
+    old = time.time() - 60
+    for name in left:
+        path = out_dir / name
+        for f in [path / "lock"] if path.is_dir() else [path]:
+            if f.exists():
+                os.utime(f, (old, old))
+    result = run(src, out, True)
+    assert result.exit_code == 0, result.output
+    assert sorted(os.listdir(out_dir)) == ["m.ply"]
+    assert "removed work files left by an ended run" in result.stderr

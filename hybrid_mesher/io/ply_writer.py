@@ -13,7 +13,16 @@ import numpy as np
 
 from ..errors import OutputError
 
-__all__ = ["PlyMeshWriter", "write_mesh", "output_target", "FACE_DTYPE", "FACE_COUNT_WIDTH"]
+__all__ = [
+    "PlyMeshWriter",
+    "write_mesh",
+    "output_target",
+    "hold_lock",
+    "is_abandoned",
+    "remove_abandoned",
+    "FACE_DTYPE",
+    "FACE_COUNT_WIDTH",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -74,6 +83,74 @@ def output_target(path: str | os.PathLike) -> str:
     if not stat.S_ISREG(mode):
         raise OutputError(f"{path}: not a regular file (refusing to replace it)")
     return target
+
+
+#: a work file younger than this is never taken for abandoned (its run may be just
+#: taking its lock)
+_ABANDONED_AGE_S = 5.0
+
+
+def hold_lock(fd: int) -> None:
+    """Hold an exclusive advisory lock on the open file ``fd`` for as long as it is open.
+
+    The system releases it when the process ends, however it ends (SIGKILL too): a
+    work file whose lock can be taken belongs to no running process."""
+    try:
+        import fcntl
+
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except (ImportError, OSError):  # no advisory locks here: work files are then never cleaned
+        pass
+
+
+def is_abandoned(path: str | os.PathLike) -> bool:
+    """True when the work file ``path`` is older than a few seconds and no process holds
+    its lock (see :func:`hold_lock`): its run has ended without removing it."""
+    try:
+        import fcntl
+        import time
+
+        if time.time() - os.stat(path).st_mtime < _ABANDONED_AGE_S:
+            return False
+        fd = os.open(path, os.O_RDONLY)
+    except (ImportError, OSError):
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+
+
+def remove_abandoned(folder: str | os.PathLike, prefix: str, suffix: str = "") -> list[str]:
+    """Remove the abandoned work files ``prefix*suffix`` in ``folder`` (see
+    :func:`is_abandoned`; a folder counts by its ``lock`` file). Returns their names."""
+    import shutil
+
+    removed = []
+    try:
+        names = sorted(n for n in os.listdir(folder) if n.startswith(prefix) and n.endswith(suffix))
+    except OSError:
+        return removed
+    for name in names:
+        path = os.path.join(folder, name)
+        is_dir = os.path.isdir(path) and not os.path.islink(path)
+        if not is_abandoned(os.path.join(path, "lock") if is_dir else path):
+            continue
+        try:
+            if is_dir:
+                shutil.rmtree(path)
+            else:
+                os.unlink(path)
+        except OSError as e:
+            logger.warning("%s: cannot remove the work file of an ended run: %s", path, e.strerror or e)
+            continue
+        removed.append(name)
+    if removed:
+        logger.warning("%s: removed work files left by an ended run: %s", folder, ", ".join(removed))
+    return removed
 
 
 def _current_umask() -> int:
@@ -170,12 +247,14 @@ class PlyMeshWriter:
         folder = os.path.dirname(os.path.abspath(self._target))
         if not os.path.isdir(folder):
             raise OutputError(f"{self.path}: output folder does not exist")
+        prefix = f".{os.path.basename(self._target)}."
+        # the temporary files of runs that were killed (nothing else removes them)
+        remove_abandoned(folder, prefix, ".tmp")
         try:
-            fd, self._tmp_path = tempfile.mkstemp(
-                prefix=f".{os.path.basename(self._target)}.", suffix=".tmp", dir=folder
-            )
+            fd, self._tmp_path = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=folder)
         except OSError as e:
             raise self._error(e) from None
+        hold_lock(fd)  # while it is open: a later run tells it from an abandoned one
         self._file = os.fdopen(fd, "wb", buffering=_BUFFER_BYTES)
 
         lines = ["ply", f"format {'ascii' if self.ascii else 'binary_little_endian'} 1.0"]
