@@ -246,3 +246,54 @@ def test_sigkill_of_the_parent_ends_its_workers_and_a_later_run_cleans_up(tmp_pa
     assert result.exit_code == 0, result.output
     assert sorted(os.listdir(out_dir)) == ["m.ply"]
     assert "removed work files left by an ended run" in result.stderr
+
+
+# --------------------------------------------------------------------------- files changing under the reader
+
+_TRUNCATE_WHILE_READING = r"""
+import os, sys
+import numpy as np
+from hybrid_mesher.io import ply_reader
+path, keep = sys.argv[1], int(sys.argv[2])
+def cut():
+    os.truncate(path, keep)
+# the file is cut once its size has been checked and its rows are about to be read:
+# right after a memory map of them is made, or right after the reader's own size check
+real_memmap = np.memmap
+class memmap(real_memmap):
+    def __new__(cls, *a, **k):
+        m = real_memmap.__new__(cls, *a, **k)
+        if m.dtype.names:  # the rows (not a probe of whether the file can be mapped)
+            cut()
+        return m
+np.memmap = memmap
+if hasattr(ply_reader, "_check_room"):
+    real_check = ply_reader._check_room
+    def check(*a):
+        real_check(*a)
+        cut()
+    ply_reader._check_room = check
+from hybrid_mesher.cli import run
+sys.argv = ["hybrid-mesh", path, "-o", sys.argv[3]]
+run()
+"""
+
+
+def test_input_truncated_while_it_is_read_in_core(tmp_path):
+    import subprocess
+    import sys
+
+    points, _ = sphere_cloud(200_000)
+    src = write_ply_file(tmp_path / "big.ply", vertex_array(points))
+    data = src.read_bytes()
+    header = data.index(b"end_header\n") + len(b"end_header\n")
+    keep = header + 12 * 1000 + 5  # 1000 whole rows and a piece of the next
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent.parent),
+                                                        os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-c", _TRUNCATE_WHILE_READING, str(src), str(keep), str(out_dir / "m.ply")],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert p.returncode == 1, (p.returncode, p.stderr)
+    assert p.stderr == f"Error: {src}: truncated data: element 'vertex': row 1000: early end-of-file\n"
+    assert os.listdir(out_dir) == []

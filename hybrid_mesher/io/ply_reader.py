@@ -226,9 +226,9 @@ def _cut_in_last_line(e: Exception, stream: BinaryIO, start: int) -> bool:
 def _read_element_plyfile(elt: plyfile.PlyElement, stream: BinaryIO, ply: plyfile.PlyData) -> np.ndarray:
     data_stream = io.TextIOWrapper(stream, "ascii") if ply.text else stream
     try:
-        # Binary elements without list properties are memory-mapped (copy-on-write)
-        # and copied out below; that is much faster than plyfile's row-wise reader.
-        elt._read(data_stream, ply.text, ply.byte_order, "c")
+        # (binary elements without list properties do not come here: they are read by
+        # _read_binary_scalar, never memory-mapped)
+        elt._read(data_stream, ply.text, ply.byte_order, False)
         return elt.data
     finally:
         if ply.text:
@@ -241,8 +241,52 @@ def _skip_element(elt: plyfile.PlyElement, stream: BinaryIO, ply: plyfile.PlyDat
         for k in range(elt.count):
             if not stream.readline():
                 raise plyfile.PlyElementParseError("early end-of-file", elt, k)
+    elif not _has_lists(elt):
+        size = elt.dtype(ply.byte_order).itemsize
+        _check_room(elt, stream, size)
+        stream.seek(elt.count * size, os.SEEK_CUR)
     else:
         _read_element_plyfile(elt, stream, ply)
+
+
+def _has_lists(elt: plyfile.PlyElement) -> bool:
+    return any(isinstance(p, plyfile.PlyListProperty) for p in elt.properties)
+
+
+#: rows of a binary element read at a time (a few MB): read, not memory-mapped
+_READ_ROWS = 1 << 17
+
+
+def _check_room(elt: plyfile.PlyElement, stream: BinaryIO, row_bytes: int) -> None:
+    """Raise plyfile's "early end-of-file" when the file is too short for the element's
+    rows, before anything is allocated for them (a header may promise any count)."""
+    here = stream.tell()
+    room = os.fstat(stream.fileno()).st_size - here
+    if elt.count * row_bytes > room:
+        raise plyfile.PlyElementParseError("early end-of-file", elt, max(room, 0) // max(row_bytes, 1))
+
+
+def _read_binary_scalar(elt: plyfile.PlyElement, stream: BinaryIO, byte_order: str) -> np.ndarray:
+    """A binary element without list properties, read block by block into native rows.
+
+    Read rather than memory-mapped: a file cut short meanwhile (copied, or truncated by
+    another process) then ends a read early, where a mapped page past the new end of the
+    file would kill the process (SIGBUS)."""
+    file_dtype = elt.dtype(byte_order)
+    _check_room(elt, stream, file_dtype.itemsize)
+    vertex = np.empty(elt.count, dtype=_native_scalar_dtype(elt))
+    block = np.empty(min(elt.count, _READ_ROWS), dtype=file_dtype)
+    done = 0
+    while done < elt.count:
+        rows = block[: min(len(block), elt.count - done)]
+        want = rows.nbytes
+        got = stream.readinto(memoryview(rows.view(np.uint8)))
+        if got is None or got < want:
+            raise plyfile.PlyElementParseError("early end-of-file", elt, done + (got or 0) // file_dtype.itemsize)
+        for name in vertex.dtype.names:
+            vertex[name][done : done + len(rows)] = rows[name]
+        done += len(rows)
+    return vertex
 
 
 def _read_ascii_fast(elt: plyfile.PlyElement, stream: BinaryIO) -> np.ndarray | None:
@@ -313,15 +357,18 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
                 # Rare: elements before the vertex element have to be got past.
                 _skip_element(other, stream, ply)
             start = stream.tell()
-            data = _read_ascii_fast(elt, stream) if ply.text else None
-            if data is None:
-                stream.seek(start)
-                data = _read_element_plyfile(elt, stream, ply)
-            # Copy out of the memory map, drop list properties, use native byte order.
-            vertex = np.empty(len(data), dtype=_native_scalar_dtype(elt))
-            for name in vertex.dtype.names:
-                vertex[name] = data[name]
-            del data
+            if not ply.text and not _has_lists(elt):
+                vertex = _read_binary_scalar(elt, stream, ply.byte_order)
+            else:
+                data = _read_ascii_fast(elt, stream) if ply.text else None
+                if data is None:
+                    stream.seek(start)
+                    data = _read_element_plyfile(elt, stream, ply)
+                # Drop list properties, use native byte order.
+                vertex = np.empty(len(data), dtype=_native_scalar_dtype(elt))
+                for name in vertex.dtype.names:
+                    vertex[name] = data[name]
+                del data
             out_of_range = sanitize_vertex(vertex)
         except (plyfile.PlyParseError, UnicodeDecodeError, ValueError, OverflowError) as e:
             if ply.text and _cut_in_last_line(e, stream, start):
