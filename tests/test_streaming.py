@@ -98,16 +98,29 @@ def test_spacing_estimate_does_not_depend_on_the_row_order(tmp_path):
         assert streamed == estimate_spacing(points[order].astype(np.float32).astype(np.float64), sample=3000)
 
 
-def test_output_grows_while_slices_are_written(torus_file, tmp_path):
+@pytest.mark.parametrize("with_normals", [True, False], ids=["normals", "no-normals"])
+def test_output_grows_while_slices_are_written(torus_file, tmp_path, with_normals):
     out = tmp_path / "out.ply"
+    src = torus_file
+    if with_normals:
+        points, normals = torus_cloud(160, 24)
+        points[:, 0] *= 2.0
+        src = write_ply_file(tmp_path.parent / f"{tmp_path.name}-torus.ply", vertex_array(points, normals))
     sizes = []
 
     def after_slice(i):
         temps = [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
-        assert len(temps) == 1 and not out.exists()
-        sizes.append(temps[0].stat().st_size)
+        if with_normals:
+            assert len(temps) == 1 and not out.exists()
+            sizes.append(temps[0].stat().st_size)
+        else:
+            # the added normals are known at the end: the faces wait in the workspace
+            assert temps == [] and not out.exists()
+            spool = [p / "faces_out.bin" for p in tmp_path.iterdir() if p.name.startswith(".hybrid_mesher-slices-")]
+            assert len(spool) == 1
+            sizes.append(spool[0].stat().st_size)
 
-    mesh_file_streaming(torus_file, out, Settings(), n_slices=3, after_slice=after_slice)
+    mesh_file_streaming(src, out, Settings(), n_slices=3, after_slice=after_slice)
     assert len(sizes) == 3
     assert all(b > a for a, b in zip(sizes, sizes[1:]))
     assert out.stat().st_size >= sizes[-1]
