@@ -1312,7 +1312,7 @@ def mesh_scans(
     for source in sources:
         check_output_path(source, out_path)
         if is_conf(source) and os.path.isfile(source):
-            for pose in read_conf(source):
+            for pose in read_conf(source, warn=False):  # (read_scans warns)
                 check_output_path(pose.path, out_path)
     stats = MeshScansStats(input=" ".join(sources), output=out_path, inputs=sources)
     timer = RunTimer()

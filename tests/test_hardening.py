@@ -324,3 +324,39 @@ def test_output_of_a_cloud_without_normals_has_them_added(tmp_path, out_dir, str
     assert (np.einsum("ij,ij->i", n, np.delete(true_normals, 7, axis=0)) > 0.95).all()
     faces = np.vstack(ply["face"].data["vertex_indices"]).astype(np.int64)
     assert mesh_report(faces, len(v)).is_clean
+
+
+# --------------------------------------------------------------------------- scan sets (.conf)
+
+
+@pytest.fixture
+def scan_conf(tmp_path):
+    """``scan_conf(pose_line) -> .conf path`` listing one small scan with that pose."""
+    points, _ = sphere_cloud(200)
+    write_ply_file(tmp_path / "small.ply", vertex_array(points))
+
+    def make(pose: str) -> Path:
+        conf = tmp_path / "set.conf"
+        conf.write_text(f"bmesh small.ply {pose}\n")
+        return conf
+
+    return make
+
+
+def test_quaternion_with_huge_components_is_normalised(scan_conf, out_dir):
+    conf = scan_conf("0 0 0 1e200 1e200 0 0")
+    out = out_dir / "m.ply"
+    result = CliRunner().invoke(main, [str(conf), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "Traceback" not in result.output
+    # one warning for the one line, whatever reads the file
+    warnings = [ln for ln in result.stderr.splitlines() if "quaternion of length" in ln]
+    assert warnings == [f"warning: {conf}: line 1: quaternion of length 1.41421e+200 normalised"]
+    v, faces = read_mesh(out)
+    assert mesh_report(faces, len(v)).is_clean and len(faces) > 0
+
+
+def test_translation_beyond_the_coordinate_limit_names_the_conf_line(scan_conf, out_dir):
+    conf = scan_conf("1e300 0 0 0 0 0 1")
+    result = CliRunner().invoke(main, [str(conf), "-o", str(out_dir / "m.ply")])
+    assert_refused(result, 1, f"{conf}: line 1: translation beyond +-1e+30 (no scan is that far away)", out_dir)

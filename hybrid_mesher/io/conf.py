@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError, read_error
+from .ply_reader import COORDINATE_LIMIT
 
 __all__ = ["ScanPose", "is_conf", "read_conf", "quaternion_matrix"]
 
@@ -117,13 +118,15 @@ def _number(conf: str, line_no: int, token: str) -> float:
     return value
 
 
-def read_conf(path: str | os.PathLike) -> list[ScanPose]:
+def read_conf(path: str | os.PathLike, warn: bool = True) -> list[ScanPose]:
     """Read the scans and poses of a Stanford ``.conf`` alignment file.
 
     Parameters
     ----------
     path : str or path-like
         The ``.conf`` file.
+    warn : bool
+        Log the warnings about the file (False for a second reading of it).
 
     Returns
     -------
@@ -163,12 +166,19 @@ def read_conf(path: str | os.PathLike) -> list[ScanPose]:
                 f"{conf}: line {line_no}: expected 'bmesh FILE tx ty tz qx qy qz qw', got {len(tokens)} fields"
             )
         values = np.array([_number(conf, line_no, t) for t in tokens[2:]])
+        if np.abs(values[:3]).max() > COORDINATE_LIMIT:
+            raise InputError(
+                f"{conf}: line {line_no}: translation beyond +-{COORDINATE_LIMIT:.0e} (no scan is that far away)"
+            )
         quaternion = values[3:]
-        norm = float(np.linalg.norm(quaternion))
-        if norm == 0.0:
+        # scaled to its largest component first: the squares of huge components overflow
+        scale = float(np.abs(quaternion).max())
+        if scale == 0.0:
             raise InputError(f"{conf}: line {line_no}: the rotation quaternion is zero")
-        if abs(norm - 1.0) > 1e-3:
-            logger.warning("%s: line %d: quaternion of length %.6g normalised", conf, line_no, norm)
+        quaternion = quaternion / scale
+        norm = float(np.linalg.norm(quaternion))
+        if warn and abs(norm * scale - 1.0) > 1e-3:
+            logger.warning("%s: line %d: quaternion of length %.6g normalised", conf, line_no, norm * scale)
         scan_path = tokens[1] if os.path.isabs(tokens[1]) else os.path.join(folder, tokens[1])
         poses.append(ScanPose(scan_path, values[:3].copy(), quaternion / norm, f"{conf}:{line_no}"))
     if not poses:
