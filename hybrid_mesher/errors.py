@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import stat
+
 __all__ = [
     "HybridMesherError",
     "InputError",
@@ -9,6 +12,7 @@ __all__ = [
     "ReconstructionError",
     "OutputError",
     "read_error",
+    "check_regular_input",
 ]
 
 
@@ -46,3 +50,15 @@ def read_error(name: str, e: OSError) -> InputError:
     else:
         problem = f"cannot read: {e.strerror or e}"
     return InputError(f"{name}: {' '.join(problem.split())}")
+
+
+def check_regular_input(name: str) -> None:
+    """Refuse an input that exists but is not a regular file or a directory (a FIFO,
+    whose opening would wait for a writer, a device such as ``/dev/zero``, a socket):
+    :class:`InputError` ``NAME: not a regular file``. Other problems are left to opening it."""
+    try:
+        mode = os.stat(name).st_mode
+    except (OSError, ValueError):
+        return
+    if not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
+        raise InputError(f"{name}: not a regular file")

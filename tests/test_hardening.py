@@ -360,3 +360,45 @@ def test_translation_beyond_the_coordinate_limit_names_the_conf_line(scan_conf, 
     conf = scan_conf("1e300 0 0 0 0 0 1")
     result = CliRunner().invoke(main, [str(conf), "-o", str(out_dir / "m.ply")])
     assert_refused(result, 1, f"{conf}: line 1: translation beyond +-1e+30 (no scan is that far away)", out_dir)
+
+
+# --------------------------------------------------------------------------- inputs that are not files
+
+
+class _Hang(Exception):
+    pass
+
+
+@pytest.fixture
+def no_hang():
+    """Fail (instead of waiting forever) when a run blocks for 20 s."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "setitimer"):
+        pytest.skip("needs SIGALRM in the main thread")
+
+    def alarm(signum, frame):
+        raise _Hang("the run blocked")
+
+    previous = signal.signal(signal.SIGALRM, alarm)
+    signal.setitimer(signal.ITIMER_REAL, 20)
+    yield
+    signal.setitimer(signal.ITIMER_REAL, 0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+@PATHS
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero", "fifo-conf"])
+def test_input_that_is_not_a_regular_file_is_refused(tmp_path, out_dir, streamed, kind, no_hang):
+    if kind == "fifo-conf" and streamed:
+        pytest.skip("scan sets are meshed in core")
+    if kind == "dev-zero":
+        if not os.path.exists("/dev/zero"):
+            pytest.skip("no /dev/zero")
+        src = "/dev/zero"
+    else:
+        src = tmp_path / ("scans.conf" if kind == "fifo-conf" else "pipe.ply")
+        os.mkfifo(src)
+    result = run(src, out_dir / "m.ply", streamed)
+    assert_refused(result, 1, f"{src}: not a regular file", out_dir)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import plyfile
 
-from ..errors import InputError, read_error
+from ..errors import InputError, check_regular_input, read_error
 from .ply_reader import COORDINATE_LIMIT, sanitize_vertex
 
 __all__ = ["PlyVertexSource", "xyz", "normals", "DEFAULT_CHUNK_POINTS"]
@@ -71,6 +71,7 @@ class PlyVertexSource:
         self.path = Path(path)
         self.name = os.fspath(path)  # as given, for messages
         self._warned_out_of_range = False
+        check_regular_input(self.name)
         try:
             with open(self.path, "rb") as f:
                 file_size = os.fstat(f.fileno()).st_size

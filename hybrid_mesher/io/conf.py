@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError, read_error
+from ..errors import InputError, check_regular_input, read_error
 from .ply_reader import COORDINATE_LIMIT
 
 __all__ = ["ScanPose", "is_conf", "read_conf", "quaternion_matrix"]
@@ -142,6 +142,7 @@ def read_conf(path: str | os.PathLike, warn: bool = True) -> list[ScanPose]:
         keyword, or no ``bmesh`` line at all.
     """
     conf = os.fspath(path)
+    check_regular_input(conf)
     try:
         with open(conf, encoding="utf-8") as f:
             lines = f.read().splitlines()

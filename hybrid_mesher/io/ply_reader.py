@@ -13,7 +13,7 @@ import numpy as np
 import plyfile
 from numpy.lib.recfunctions import structured_to_unstructured
 
-from ..errors import InputError, read_error
+from ..errors import InputError, check_regular_input, read_error
 
 __all__ = [
     "PointCloud",
@@ -150,6 +150,7 @@ def _fail(path: str, problem: str) -> InputError:
 
 
 def _open(path: str) -> BinaryIO:
+    check_regular_input(path)
     try:
         if os.path.isdir(path):
             raise _fail(path, "is a directory")
