@@ -10,7 +10,7 @@ from typing import Callable
 import numpy as np
 
 from .config import Settings
-from .errors import InputError
+from .errors import ConfigError, InputError
 
 __all__ = ["PassStats", "ReconstructionStats", "ReconstructionResult", "reconstruct", "estimate_spacing"]
 
@@ -123,6 +123,34 @@ def estimate_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> 
     if len(nn) == 0:
         raise InputError("all points are identical")
     return float(np.median(nn))
+
+
+#: a first ball wider than this many diagonals of the cloud's bounding box is refused:
+#: all the cloud is in one cell of the pivot's grid, and every pivot visits every point
+MAX_DIAMETER_DIAGONALS = 4.0
+
+
+def check_diameter(diameter: float | None, diagonal: float) -> None:
+    """Refuse a given ball diameter far beyond the cloud's size (``diagonal``: of its
+    bounding box), before the long and useless run it would make.
+
+    Raises
+    ------
+    ConfigError
+    """
+    if diameter is not None and diagonal > 0 and diameter > MAX_DIAMETER_DIAGONALS * diagonal:
+        raise ConfigError(
+            f"--diameter {diameter:g} is more than {MAX_DIAMETER_DIAGONALS:g} times the size of the cloud "
+            f"(bounding box diagonal {diagonal:.6g})"
+        )
+
+
+def no_triangle_message(diameters: list[float]) -> str:
+    """The problem of a run that made no triangle (it fails: an empty mesh is no output)."""
+    if not diameters:
+        return "no triangle could be made"
+    span = f"{diameters[0]:.6g}" if len(diameters) == 1 else f"{diameters[0]:.6g} to {diameters[-1]:.6g}"
+    return f"no triangle could be made with ball diameters {span} (see --diameter)"
 
 
 def _own_float64(a: np.ndarray, rows: np.ndarray | None = None, copy: bool = True) -> np.ndarray:
@@ -264,6 +292,7 @@ def reconstruct(
     s = np.linalg.svd(local - local.mean(axis=0), compute_uv=False)
     if s[1] <= 1e-12 * s[0]:
         raise InputError("all points are collinear")
+    check_diameter(settings.diameter, float(np.linalg.norm(extent)))
 
     t0 = time.perf_counter()
     given = None

@@ -318,6 +318,11 @@ def mesh_file(
                 raise type(e)(msg if msg.startswith(f"{in_path}:") else f"{in_path}: {msg}") from None
             del points, normals
 
+        if len(result.faces) == 0:
+            from .core import no_triangle_message
+
+            passes = getattr(getattr(result, "stats", None), "passes", [])
+            raise ReconstructionError(f"{in_path}: {no_triangle_message([float(p.diameter) for p in passes])}")
         with timer.phase("write"):
             faces = np.asarray(result.faces)
             new_points = getattr(result, "points", None)

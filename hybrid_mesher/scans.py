@@ -1339,6 +1339,11 @@ def mesh_scans(
                 msg = str(e)
                 name = sources[0]
                 raise type(e)(msg if msg.startswith(f"{name}:") else f"{name}: {msg}") from None
+        if len(result.faces) == 0:
+            from .core import no_triangle_message
+
+            passes = getattr(getattr(result, "stats", None), "passes", [])
+            raise ReconstructionError(f"{sources[0]}: {no_triangle_message([float(p.diameter) for p in passes])}")
 
         with timer.phase("write"):
             out_vertex, stats.normals_added = _output_vertices(scan_set.vertex, result.normals)

@@ -973,6 +973,7 @@ def mesh_file_streaming(
         stats.points_dropped = bounds.n_nonfinite
         if bounds.n_finite < 3:
             raise InputError(f"{source.name}: too few usable points: {bounds.n_finite} (at least 3 are needed)")
+        core.check_diameter(settings.diameter, float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo))))
         if settings.diameter is None:
             with timer.phase("read"):
                 spacing = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
@@ -1028,6 +1029,8 @@ def mesh_file_streaming(
                                  progress, after_slice)
                 finally:
                     spool.close()
+                if spool.faces_written == 0:
+                    raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
                 with timer.phase("write"):
                     stats.triangles = _write_with_normals(
                         source, bounds, out_path, work, plan.n_slices, spool, ascii, comments, chunk_points
@@ -1057,6 +1060,8 @@ def _mesh_into_writer(source: PlyVertexSource, bounds, out_path: Path, base: _Sl
                 writer.write_vertices(chunk)
         nonfinite = np.concatenate(skipped).astype(np.int64) if skipped else np.zeros(0, np.int64)
         _mesh_slices(source.name, base, files, runner, writer, nonfinite, stats, timer, progress, after_slice)
+        if writer.faces_written == 0:  # (inside: the output is discarded)
+            raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
     return writer.faces_written
 
 
@@ -1250,7 +1255,9 @@ def _mesh_slices(
                 if after_slice:
                     after_slice(next_out - 1)
     stats.points_used = int(used.sum())
-    if failures and not used.any():
+    if failures and not used.any() and len(files) == 1:
+        # one slice: its problem is the cloud's (with more, a slice's own problem, e.g.
+        # collinear points in it, says nothing of the cloud: no triangle is reported)
         raise InputError(f"{name}: {failures[max(failures)]}")
 
 

@@ -24,7 +24,8 @@ PATHS = pytest.mark.parametrize("streamed", [False, True], ids=["in-core", "stre
 
 
 def run(src, out, streamed: bool, *extra):
-    args = [str(src), "-o", str(out), *map(str, extra)] + (["--slices", "4"] if streamed else [])
+    # one worker: the slices are meshed in this process (the output does not depend on it)
+    args = [str(src), "-o", str(out), *map(str, extra)] + (["--slices", "4", "--workers", "1"] if streamed else [])
     return CliRunner().invoke(main, args)
 
 
@@ -402,3 +403,36 @@ def test_input_that_is_not_a_regular_file_is_refused(tmp_path, out_dir, streamed
         os.mkfifo(src)
     result = run(src, out_dir / "m.ply", streamed)
     assert_refused(result, 1, f"{src}: not a regular file", out_dir)
+
+
+# --------------------------------------------------------------------------- runs that make no triangle
+
+
+@PATHS
+@pytest.mark.parametrize("case", ["tiny-ball", "line-and-outlier"])
+def test_a_run_that_makes_no_triangle_fails_the_same_way_on_both_paths(tmp_path, out_dir, streamed, case):
+    if case == "tiny-ball":
+        points, _ = sphere_cloud(2000)
+        extra = ["--diameter", "1e-9"]
+        span = "1e-09 to 2.25e-09"
+    else:  # a line is no surface; the outlier makes the cloud not collinear
+        points = np.column_stack([np.arange(1000.0) * 0.01, np.zeros(1000), np.zeros(1000)])
+        points = np.vstack([points, [[5.0, 3.0, 0.0]]])
+        extra = ["--diameter", "0.02"]
+        span = "0.02 to 0.045"
+    src = write_ply_file(tmp_path / "c.ply", vertex_array(points))
+    result = run(src, out_dir / "m.ply", streamed, *extra)
+    assert_refused(result, 1, f"{src}: no triangle could be made with ball diameters {span} (see --diameter)",
+                   out_dir)
+
+
+@PATHS
+def test_a_ball_far_wider_than_the_cloud_is_refused_at_once(tmp_path, out_dir, streamed):
+    points, _ = sphere_cloud(2000)
+    src = write_ply_file(tmp_path / "c.ply", vertex_array(points))
+    result = run(src, out_dir / "m.ply", streamed, "--diameter", "1e9")
+    assert result.exit_code == 2, result.output
+    diagonal = float(np.linalg.norm(points.astype(np.float32).max(axis=0) - points.astype(np.float32).min(axis=0)))
+    assert result.stderr.splitlines()[-1] == (
+        f"Error: --diameter 1e+09 is more than 4 times the size of the cloud (bounding box diagonal {diagonal:.6g})")
+    assert os.listdir(out_dir) == []
