@@ -24,6 +24,7 @@ from .config import NORMAL_MODES, Settings
 from .errors import ConfigError, HybridMesherError
 from .files import check_output_path, mesh_file
 from .io.conf import is_conf
+from .io.ply_writer import output_target
 from .slices import parse_size
 from .stats import ProgressLine, RunStats, write_json
 from .streaming import mesh_file_streaming, needs_streaming
@@ -310,7 +311,13 @@ def main(
                     handler.before_emit = None
             exceeded = limit is not None and stats.peak_memory_mb * _MIB > limit
             if stats_json is not None:
-                write_json(stats_json, _stats_record(stats, ", ".join(input_paths), output_path, streamed, limit))
+                try:
+                    write_json(stats_json, _stats_record(stats, ", ".join(input_paths), output_path, streamed, limit))
+                except HybridMesherError:
+                    # a failed run leaves no output: the mesh goes with the report it lacks
+                    with contextlib.suppress(OSError, HybridMesherError):
+                        os.unlink(output_target(output_path))
+                    raise
     except ConfigError as e:
         raise click.UsageError(_one_line(e), ctx) from None
     except HybridMesherError as e:

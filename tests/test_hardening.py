@@ -436,3 +436,21 @@ def test_a_ball_far_wider_than_the_cloud_is_refused_at_once(tmp_path, out_dir, s
     assert result.stderr.splitlines()[-1] == (
         f"Error: --diameter 1e+09 is more than 4 times the size of the cloud (bounding box diagonal {diagonal:.6g})")
     assert os.listdir(out_dir) == []
+
+
+# --------------------------------------------------------------------------- the run report
+
+
+@PATHS
+def test_stats_json_that_cannot_be_written_takes_the_mesh_with_it(small_cloud, out_dir, streamed, monkeypatch):
+    import hybrid_mesher.cli as cli
+    from hybrid_mesher.errors import OutputError
+
+    js = out_dir / "run.json"
+
+    def full_disk(path, data):
+        raise OutputError(f"{path}: cannot write: no space left on device")
+
+    monkeypatch.setattr(cli, "write_json", full_disk)
+    result = run(small_cloud, out_dir / "m.ply", streamed, "--stats-json", js)
+    assert_refused(result, 1, f"{js}: cannot write: no space left on device", out_dir)
