@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from .errors import ConfigError
 
@@ -97,6 +97,22 @@ class Settings:
             raise ConfigError(f"region_points must be 0 or more, got {self.region_points}")
         if self.max_hole < 0:
             raise ConfigError(f"--max-hole must be 0 or more, got {self.max_hole}")
+
+    def with_chosen_diameter(self, diameter: float) -> Settings:
+        """These settings with the first ball ``diameter`` chosen from the point spacing.
+
+        Raises
+        ------
+        ConfigError
+            ``max_diameter`` is smaller (as for a given ``diameter``: the message says
+            the diameter was chosen).
+        """
+        if self.max_diameter is not None and self.max_diameter < diameter:
+            raise ConfigError(
+                f"--max-diameter ({self.max_diameter:g}) is smaller than the ball diameter {diameter:g} chosen "
+                "from the point spacing (give --diameter too, or a larger --max-diameter)"
+            )
+        return replace(self, diameter=float(diameter))
 
     def diameters(self, initial: float) -> list[float]:
         """Ball diameters of the successive passes, from ``initial`` up to the maximum.

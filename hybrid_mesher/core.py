@@ -309,6 +309,7 @@ def reconstruct(
     if settings.diameter is None:
         spacing = estimate_spacing(local)
         d0 = 2.0 * spacing
+        settings.with_chosen_diameter(d0)  # (checks it against --max-diameter)
         logger.info("ball diameter %.6g chosen from the point spacing %.6g", d0, spacing)
     else:
         d0 = settings.diameter

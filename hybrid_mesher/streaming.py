@@ -977,7 +977,7 @@ def mesh_file_streaming(
         if settings.diameter is None:
             with timer.phase("read"):
                 spacing = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
-            settings = replace(settings, diameter=2.0 * spacing)
+            settings = settings.with_chosen_diameter(2.0 * spacing)
             logger.info("ball diameter %.6g chosen from the point spacing %.6g", settings.diameter, spacing)
         diameters = settings.diameters(settings.diameter)
         stats.diameter = settings.diameter

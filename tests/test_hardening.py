@@ -454,3 +454,17 @@ def test_stats_json_that_cannot_be_written_takes_the_mesh_with_it(small_cloud, o
     monkeypatch.setattr(cli, "write_json", full_disk)
     result = run(small_cloud, out_dir / "m.ply", streamed, "--stats-json", js)
     assert_refused(result, 1, f"{js}: cannot write: no space left on device", out_dir)
+
+
+# --------------------------------------------------------------------------- options
+
+
+@PATHS
+def test_max_diameter_below_the_chosen_diameter_is_refused_the_same_way(small_cloud, out_dir, streamed):
+    result = run(small_cloud, out_dir / "m.ply", streamed, "--max-diameter", "1e-6")
+    assert result.exit_code == 2, result.output
+    last = result.stderr.splitlines()[-1]
+    assert last.startswith("Error: --max-diameter (1e-06) is smaller than the ball diameter ")
+    assert last.endswith(" chosen from the point spacing (give --diameter too, or a larger --max-diameter)")
+    assert "--diameter (" not in last
+    assert os.listdir(out_dir) == []
