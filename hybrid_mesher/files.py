@@ -115,20 +115,25 @@ def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathL
 
 
 def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, bool]:
-    """The input's vertex properties, plus float32 ``nx, ny, nz`` when it had none."""
+    """The input's vertex properties, plus float32 ``nx, ny, nz`` when it had none (and
+    the computed normals in its own ``nx``/``ny``/``nz`` when it had only some)."""
     names = vertex.dtype.names
     if normals is None or all(n in names for n in NORMAL_PROPERTIES):
         return vertex, False
-    # Some but not all of nx, ny, nz: the missing ones get the computed values.
+    # None or only some of nx, ny, nz: all three get the computed values (an input nx, ny
+    # beside a computed nz would be no direction), the missing ones as float32
     extra = [n for n in NORMAL_PROPERTIES if n not in names]
     dtype = np.dtype([(n, vertex.dtype.fields[n][0]) for n in names] + [(n, "<f4") for n in extra])
     out = np.empty(len(vertex), dtype=dtype)
     for name in names:
-        out[name] = vertex[name]
+        if name not in NORMAL_PROPERTIES:
+            out[name] = vertex[name]
     for k, name in enumerate(NORMAL_PROPERTIES):
-        if name in extra:
-            # points the reconstruction skipped (exact duplicates) have no normal: write 0
-            out[name] = np.nan_to_num(normals[: len(vertex), k], nan=0.0)
+        # points the reconstruction skipped (exact duplicates) have no normal: write 0
+        column = np.nan_to_num(normals[: len(vertex), k], nan=0.0)
+        if out.dtype[name].kind != "f":
+            column = np.rint(column)  # an integer property: -1, 0 or 1 at best
+        out[name] = column
     return out, True
 
 
@@ -302,6 +307,17 @@ def mesh_file(
         del finite
         stats.points_used = len(points)
         has_normals = normals is not None
+        if has_normals and settings.normals != "estimate":
+            with np.errstate(over="ignore", invalid="ignore"):
+                length = np.sqrt(np.einsum("ij,ij->i", normals, normals, dtype=np.float64))
+            bad = int(np.count_nonzero(~(np.isfinite(length) & (length > 1e-12))))
+            del length
+            if bad:
+                problem = f"{bad} input normals are zero or not finite"
+                if settings.normals == "input":
+                    raise InputError(f"{in_path}: --normals input was given but {problem}")
+                logger.warning("%s: %s; estimating all normals", in_path, problem)
+                normals = None  # the output keeps them as read; the mesh uses estimated ones
         vertex_dtype = vertex.dtype
         copy = True
         if source is not None:

@@ -425,6 +425,8 @@ class Bounds:
         Points skipped for a NaN or infinite coordinate.
     histograms : tuple of 3 AxisHistogram
         Coarse distribution of each coordinate over the finite points.
+    bad_normals : int
+        Finite points whose input normal is zero or not finite (0 without normals).
     """
 
     lo: np.ndarray
@@ -433,6 +435,7 @@ class Bounds:
     n_finite: int
     n_nonfinite: int
     histograms: tuple[AxisHistogram, AxisHistogram, AxisHistogram]
+    bad_normals: int = 0
 
 
 def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINTS,
@@ -460,6 +463,7 @@ def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINT
     hi = np.full(3, -np.inf)
     n_finite = 0
     hists = [_GrowingHistogram(n_bins) for _ in range(3)]
+    bad_normals = 0
     for _, chunk in source.iter_chunks(chunk_points):
         ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
         rows = None if ok.all() else np.flatnonzero(ok)
@@ -467,6 +471,11 @@ def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINT
         if k == 0:
             continue
         n_finite += k
+        if source.has_normals:
+            # as the reconstruction judges them: a unit vector cannot be made of these
+            with np.errstate(over="ignore", invalid="ignore"):
+                length = np.sqrt(sum(chunk[c].astype(np.float64) ** 2 for c in ("nx", "ny", "nz")))
+            bad_normals += int(np.count_nonzero(ok & ~(np.isfinite(length) & (length > 1e-12))))
         for j, name in enumerate("xyz"):  # one axis at a time keeps temporaries small
             c = chunk[name].astype(np.float64)
             if rows is not None:
@@ -479,7 +488,7 @@ def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINT
         raise InputError(f"{source.name}: no vertex with finite x, y, z ({source.n_vertices} vertices)")
     if n_nonfinite:
         logger.warning("%s: skipping %d vertices with non-finite coordinates", source.name, n_nonfinite)
-    return Bounds(lo, hi, source.n_vertices, n_finite, n_nonfinite, tuple(h.freeze() for h in hists))
+    return Bounds(lo, hi, source.n_vertices, n_finite, n_nonfinite, tuple(h.freeze() for h in hists), bad_normals)
 
 
 def _quantile_edges(hist: AxisHistogram, n: int, s: int) -> np.ndarray:

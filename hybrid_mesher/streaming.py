@@ -969,6 +969,13 @@ def mesh_file_streaming(
             bounds = scan_bounds(source, chunk_points)
         if settings.normals == "input" and not source.has_normals:
             raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
+        use_normals = source.has_normals and settings.normals != "estimate"
+        if use_normals and bounds.bad_normals:
+            problem = f"{bounds.bad_normals} input normals are zero or not finite"
+            if settings.normals == "input":
+                raise InputError(f"{source.name}: --normals input was given but {problem}")
+            logger.warning("%s: %s; estimating all normals", source.name, problem)
+            use_normals = False  # as in core: all of them estimated
         stats.points = bounds.n_points
         stats.points_dropped = bounds.n_nonfinite
         if bounds.n_finite < 3:
@@ -996,7 +1003,7 @@ def mesh_file_streaming(
                 n_slices, MIN_CORE_OVERLAPS * overlap, MIN_CORE_OVERLAPS, length, "xyz"[plan.axis],
             )
         normals_mode = (
-            "file" if source.has_normals and settings.normals != "estimate"
+            "file" if use_normals
             else "spool" if plan.n_slices > 1 and settings.viewpoint is None else "estimate"
         )
         # no more processes than slices can run at once: every slice in the normals pass,
