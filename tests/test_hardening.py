@@ -520,3 +520,32 @@ def test_partial_input_normals_are_replaced_whole(tmp_path, out_dir, streamed):
     n = np.column_stack([v["nx"], v["ny"], v["nz"]]).astype(np.float64)
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
     assert (np.einsum("ij,ij->i", n, true_normals) > 0.95).all()
+
+
+# --------------------------------------------------------------------------- headers
+
+
+@PATHS
+@pytest.mark.parametrize("shape", ["one-long-comment", "many-lines"])
+def test_a_header_beyond_the_size_limit_is_refused_at_once(tmp_path, out_dir, streamed, shape):
+    from hybrid_mesher.io.ply_reader import HEADER_LIMIT
+
+    filler = b"comment " + b"x" * (2 * HEADER_LIMIT) + b"\n" if shape == "one-long-comment" else \
+        b"comment padding\n" * (2 * HEADER_LIMIT // 16)
+    points, _ = sphere_cloud(50)
+    body = write_ply_file(tmp_path / "plain.ply", vertex_array(points)).read_bytes()
+    src = tmp_path / "big_header.ply"
+    src.write_bytes(body.replace(b"ply\n", b"ply\n" + filler, 1).replace(b"format binary_little_endian 1.0\n", b"", 1)
+                    .replace(b"ply\n", b"ply\nformat binary_little_endian 1.0\n", 1))
+    result = run(src, out_dir / "m.ply", streamed)
+    assert_refused(result, 1, f"{src}: malformed header: no end_header in the first 256 KiB (header size limit)",
+                   out_dir)
+
+
+def test_a_header_just_below_the_limit_is_read(tmp_path, out_dir):
+    points, _ = sphere_cloud(400)
+    body = write_ply_file(tmp_path / "plain.ply", vertex_array(points)).read_bytes()
+    src = tmp_path / "long_header.ply"
+    src.write_bytes(body.replace(b"end_header\n", b"comment padding\n" * 8000 + b"end_header\n", 1))
+    result = run(src, out_dir / "m.ply", False)
+    assert result.exit_code == 0, result.output

@@ -21,7 +21,7 @@ import numpy as np
 import plyfile
 
 from ..errors import InputError, check_regular_input, read_error
-from .ply_reader import COORDINATE_LIMIT, sanitize_vertex
+from .ply_reader import COORDINATE_LIMIT, check_header_size, sanitize_vertex
 
 __all__ = ["PlyVertexSource", "xyz", "normals", "DEFAULT_CHUNK_POINTS"]
 
@@ -80,7 +80,7 @@ class PlyVertexSource:
                 head = f.read(4)
                 if head[:3] != b"ply" or head[3:4] not in (b"\n", b"\r"):
                     raise InputError(f"{self.name}: not a PLY file")
-                f.seek(0)
+                check_header_size(self.name, f)
                 # plyfile has no public header-only entry point; PlyData._parse_header is
                 # what PlyData.read calls first, and it leaves the stream at the first
                 # data byte, whereas PlyData.read would go on to read every element.

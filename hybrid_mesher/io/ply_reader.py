@@ -23,6 +23,8 @@ __all__ = [
     "COORDINATE_PROPERTIES",
     "NORMAL_PROPERTIES",
     "COORDINATE_LIMIT",
+    "HEADER_LIMIT",
+    "check_header_size",
 ]
 
 logger = logging.getLogger(__name__)
@@ -161,12 +163,28 @@ def _open(path: str) -> BinaryIO:
         raise read_error(path, e) from None
 
 
+#: bytes a header may take: real ones take a few hundred; the header parser's time
+#: grows faster than its size, and a file of megabytes of "header" is no PLY file
+HEADER_LIMIT = 256 * 1024
+
+
+def check_header_size(name: str, stream: BinaryIO) -> None:
+    """Refuse a header longer than :data:`HEADER_LIMIT` (no ``end_header`` line in it)
+    before parsing it; ``stream`` is left at the start of the file."""
+    stream.seek(0)
+    head = stream.read(HEADER_LIMIT + len(b"end_header\n"))
+    stream.seek(0)
+    if len(head) > HEADER_LIMIT and b"end_header" not in head:
+        raise InputError(f"{name}: malformed header: no end_header in the first {HEADER_LIMIT // 1024} KiB "
+                         "(header size limit)")
+
+
 def _parse_header(path: str, stream: BinaryIO) -> plyfile.PlyData:
     """Header only, leaving ``stream`` at the first data byte."""
     head = stream.read(4)
     if head[:3] != b"ply" or head[3:4] not in (b"\n", b"\r"):
         raise _fail(path, "not a PLY file")
-    stream.seek(0)
+    check_header_size(path, stream)
     try:
         # plyfile has no public header-only entry point; _parse_header is what
         # PlyData.read calls first, and reading only the header lets us skip
