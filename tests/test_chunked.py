@@ -121,12 +121,20 @@ def test_vertex_after_list_element(tmp_path):
     # ASCII: one line per row, so the preceding rows can be skipped
     src = PlyVertexSource(write_ply(tmp_path / "a.ply", v, "ascii", before_list=True))
     assert_rows_equal(read_chunked(src, 6), v)
-    # binary: the offset is unknown without reading the list element
+    # binary: the list element's rows are all of one size (triangles), found by reading it once
     path = write_ply(tmp_path / "b.ply", v, "binary_little_endian", before_list=True)
+    assert_rows_equal(read_chunked(PlyVertexSource(path), 6), v)
+    # lists of varying length: the offset is unknown without reading the element row by row
+    faces = np.empty(2, dtype=[("vertex_indices", object)])
+    faces["vertex_indices"][0] = np.arange(3, dtype=np.int32)
+    faces["vertex_indices"][1] = np.arange(4, dtype=np.int32)
+    path = tmp_path / "c.ply"
+    plyfile.PlyData([plyfile.PlyElement.describe(faces, "face", val_types={"vertex_indices": "i4"}),
+                     plyfile.PlyElement.describe(v, "vertex")]).write(str(path))
     with pytest.raises(InputError) as e:
         PlyVertexSource(path)
     assert str(e.value) == (
-        f"{path}: element 'vertex' follows element 'face' with list property 'vertex_indices'; "
+        f"{path}: element 'vertex' follows element 'face' with list property 'vertex_indices' of varying length; "
         "its position in a binary file is unknown without reading that element"
     )
 
@@ -173,9 +181,9 @@ def _ascii(tmp_path: Path, body: str, n: int = 3, header: str | None = None) -> 
          "no vertex element"),
         ("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n", "1 2\n",
          "vertex element has no 'z' property"),
-        ("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
-         "property list uchar int ids\nend_header\n", "1 2 3 0\n",
-         "vertex property 'ids' is a list; streaming needs fixed-size vertex rows"),
+        ("ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+         "property float z\nproperty list uchar int ids\nend_header\n", "\0" * 13,
+         "truncated data: element 'vertex': row 1: early end-of-file (13 bytes missing)"),
         ("ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
          "property float z\nend_header\n", "\0" * 30,
          "truncated data: element 'vertex': row 2: early end-of-file (18 bytes missing)"),
@@ -197,7 +205,8 @@ def test_malformed_headers(tmp_path, header, body, message):
         ("1 2 3\n4 5\n7 8 9\n", 10, "malformed data: element 'vertex': row 1: property 'z': early end-of-line"),
         ("1 2 3\n4 5 6 7\n7 8 9\n", 2, "malformed data: element 'vertex': row 1: expected end-of-line"),
         ("1 2 3\n4 5 6\n7 abc 9\n", 2, "malformed data: element 'vertex': row 2: property 'y': malformed input 'abc'"),
-        ("1 2 3\n\n7 8 9\n", 10, "malformed data: element 'vertex': row 1: property 'x': early end-of-line"),
+        # a blank line holds no row: two rows where three were promised
+        ("1 2 3\n\n7 8 9\n", 10, "truncated data: element 'vertex': row 2: early end-of-file"),
     ],
 )
 def test_malformed_ascii_rows(tmp_path, body, chunk_points, message):

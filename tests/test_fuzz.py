@@ -219,3 +219,98 @@ def test_mutated_ply_files_never_crash_the_command(tmp_path):
     # the fuzzer reaches both outcomes and both encodings, or it tests nothing
     assert outcomes[0] >= 0.1 * CASES and outcomes[1] >= 0.3 * CASES
     assert min(formats.values()) >= 0.3 * CASES
+
+
+#: cases of the awkward-but-valid fuzz below (each a few runs of the command)
+AWKWARD_CASES = 300
+AWKWARD_SEED = 20261217
+
+
+def awkward_file(path: Path, rng: random.Random) -> tuple[str, bool]:
+    """A valid cloud with far outliers, repeated points, blank lines or a list property
+    (one or several of them), written to ``path``; returns its description and whether
+    it is ASCII."""
+    n = rng.randint(20, 400)
+    points, normals = sphere_cloud(n, radius=rng.choice([1.0, 0.01, 1e3]), center=(rng.uniform(-5, 5), 0.0, 0.0))
+    kinds = rng.sample(["outlier", "repeat", "blank", "list"], rng.randint(1, 3))
+    if "outlier" in kinds:
+        far = np.array([[s * 10.0 ** rng.randint(3, 7)] * 3 for s in rng.sample([-1.0, 1.0], rng.randint(1, 2))])
+        at = np.array(sorted(rng.sample(range(n + 1), len(far))))
+        points = np.insert(points, at, far, axis=0)
+        normals = np.insert(normals, at, [0.0, 0.0, 1.0], axis=0)
+    if "repeat" in kinds:
+        if rng.random() < 0.5:
+            copies = rng.randint(2, 12)
+            points, normals = np.tile(points, (copies, 1)), np.tile(normals, (copies, 1))
+        else:
+            again = np.array([rng.randrange(len(points)) for _ in range(rng.randint(1, len(points)))])
+            points, normals = np.vstack([points, points[again]]), np.vstack([normals, normals[again]])
+    with_normals = rng.random() < 0.5
+    vertex = vertex_array(points, normals if with_normals else None, coord_dtype=rng.choice(["f4", "f8"]))
+    text = "blank" in kinds or rng.random() < 0.4
+    if "list" in kinds:
+        fields = vertex.dtype.descr + [("labels", object)]
+        v = np.empty(len(vertex), dtype=fields)
+        for name in vertex.dtype.names:
+            v[name] = vertex[name]
+        width = rng.choice([0, 1, 3])  # (lists of varying length are refused when streamed)
+        for k in range(len(v)):
+            v["labels"][k] = np.arange(width, dtype=np.int32)
+        vertex = v
+    element = plyfile.PlyElement.describe(vertex, "vertex", len_types={"labels": "u1"}, val_types={"labels": "i4"})
+    plyfile.PlyData([element], text=text, byte_order=rng.choice(["<", ">"])).write(str(path))
+    if "blank" in kinds:
+        data = path.read_bytes()
+        head = data.index(b"end_header\n") + len(b"end_header\n")
+        rows = data[head:].split(b"\n")
+        for _ in range(rng.randint(1, 5)):
+            rows.insert(rng.randrange(len(rows)), rng.choice([b"", b" ", b"\t"]))
+        path.write_bytes(data[:head] + b"\n".join(rows))
+    return "+".join(sorted(kinds)), text
+
+
+@pytest.mark.skipif(not hasattr(signal, "setitimer"), reason="needs signal.setitimer for the hang guard")
+def test_awkward_but_valid_files_mesh_on_both_paths(tmp_path):
+    """Outliers far away, repeated points, blank lines in ASCII rows and list properties in
+    the vertex element: the same guarantees as above, on both paths; a cloud meshed in core
+    is meshed when streamed too, with the same number of triangles when it is one slice."""
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("the hang guard needs the main thread")
+    rng = random.Random(AWKWARD_SEED)
+    runner = CliRunner()
+    in_path, out_dir = tmp_path / "case.ply", tmp_path / "out"
+    out_dir.mkdir()
+    out = out_dir / "mesh.ply"
+    failures, kinds, outcomes = [], collections.Counter(), collections.Counter()
+    previous = signal.signal(signal.SIGALRM, _alarm)
+    try:
+        for case in range(AWKWARD_CASES):
+            kind, text = awkward_file(in_path, rng)
+            for k in kind.split("+"):
+                kinds[k] += 1
+            triangles = {}
+            for path_name, extra in (("in-core", []), ("streamed", ["--slices", "2", "--workers", "1"])):
+                for p in out_dir.iterdir():
+                    p.unlink()
+                args = [str(in_path), "-o", str(out), *extra]
+                signal.setitimer(signal.ITIMER_REAL, CASE_TIMEOUT)
+                try:
+                    result = runner.invoke(main, args)
+                finally:
+                    signal.setitimer(signal.ITIMER_REAL, 0)
+                outcomes[(path_name, result.exit_code)] += 1
+                problem = check_case(result, out_dir, out)
+                if problem is None and result.exit_code == 0:
+                    triangles[path_name] = plyfile.PlyData.read(str(out))["face"].count
+                if problem is None and path_name == "streamed" and "in-core" in triangles and result.exit_code:
+                    problem = f"meshed in core ({triangles['in-core']} triangles), refused when streamed"
+                if problem is not None:
+                    keep = tmp_path / f"failure{len(failures)}.ply"
+                    keep.write_bytes(in_path.read_bytes())
+                    failures.append(f"case {case} ({kind}, {'ascii' if text else 'binary'}, {path_name}): "
+                                    f"{problem} [input kept as {keep}]")
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+    print(f"\n{AWKWARD_CASES} awkward files; outcomes {dict(sorted(outcomes.items()))}; kinds {dict(kinds)}")
+    assert not failures, "\n".join(failures[:20])
+    assert outcomes[("in-core", 0)] >= 0.8 * AWKWARD_CASES and outcomes[("streamed", 0)] >= 0.8 * AWKWARD_CASES

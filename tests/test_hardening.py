@@ -549,3 +549,58 @@ def test_a_header_just_below_the_limit_is_read(tmp_path, out_dir):
     src.write_bytes(body.replace(b"end_header\n", b"comment padding\n" * 8000 + b"end_header\n", 1))
     result = run(src, out_dir / "m.ply", False)
     assert result.exit_code == 0, result.output
+
+
+# --------------------------------------------------------------------------- files both readers take
+
+
+def _with_list_property(vertex: np.ndarray, width: int) -> np.ndarray:
+    v = np.empty(len(vertex), dtype=vertex.dtype.descr + [("labels", object)])
+    for name in vertex.dtype.names:
+        v[name] = vertex[name]
+    for k in range(len(v)):
+        v["labels"][k] = np.arange(width, dtype=np.int32)
+    return v
+
+
+@PATHS
+@pytest.mark.parametrize("case", ["blank-lines", "vertex-list-ascii", "vertex-list-binary", "faces-first-binary"])
+def test_files_meshed_in_core_are_meshed_when_streamed(tmp_path, out_dir, streamed, case):
+    points, _ = capsule()
+    vertex = vertex_array(points)
+    src = tmp_path / f"{case}.ply"
+    if case == "blank-lines":
+        data = write_ply_file(src, vertex, text=True).read_bytes()
+        head = data.index(b"end_header\n") + len(b"end_header\n")
+        rows = data[head:].split(b"\n")
+        rows.insert(0, b"")
+        rows.insert(1000, b"   ")
+        src.write_bytes(data[:head] + b"\n".join(rows))
+    elif case.startswith("vertex-list"):
+        element = plyfile.PlyElement.describe(_with_list_property(vertex, 3), "vertex",
+                                              len_types={"labels": "u1"}, val_types={"labels": "i4"})
+        plyfile.PlyData([element], text=case.endswith("ascii")).write(str(src))
+    else:
+        faces = np.empty(5, dtype=[("vertex_indices", "i4", (3,))])
+        faces["vertex_indices"] = np.arange(15).reshape(5, 3)
+        plyfile.PlyData([plyfile.PlyElement.describe(faces, "face"),
+                         plyfile.PlyElement.describe(vertex, "vertex")]).write(str(src))
+    result = run(src, out_dir / "m.ply", streamed)
+    assert result.exit_code == 0, result.output
+    v, faces = read_mesh(out_dir / "m.ply")
+    assert len(v) == len(points) and np.allclose(v["x"], points[:, 0].astype(np.float32))
+    report = mesh_report(faces, len(v))
+    assert report.is_clean and report.edges_boundary == 0, report
+
+
+@pytest.mark.parametrize("streamed", [False, True], ids=["in-core", "streamed"])
+def test_two_rows_on_one_ascii_line_are_reported_as_such(tmp_path, out_dir, streamed):
+    points, _ = capsule()
+    data = write_ply_file(tmp_path / "c.ply", vertex_array(points), text=True).read_bytes()
+    head = data.index(b"end_header\n") + len(b"end_header\n")
+    rows = data[head:].split(b"\n")
+    rows[100:102] = [rows[100] + b" " + rows[101]]
+    src = tmp_path / "two_rows.ply"
+    src.write_bytes(data[:head] + b"\n".join(rows))
+    result = run(src, out_dir / "m.ply", streamed)
+    assert_refused(result, 1, f"{src}: malformed data: element 'vertex': row 100: expected end-of-line", out_dir)

@@ -115,14 +115,14 @@ class PlyVertexSource:
                 raise InputError(f"{self.name}: vertex element has no {axis!r} property")
             if isinstance(props[axis], plyfile.PlyListProperty):
                 raise InputError(f"{self.name}: vertex property {axis!r} is a list, expected a scalar")
-        for p in vertex.properties:
-            if isinstance(p, plyfile.PlyListProperty):
-                raise InputError(
-                    f"{self.name}: vertex property {p.name!r} is a list; streaming needs fixed-size vertex rows"
-                )
+        #: list properties of the vertex element: read (as lists of the first row's
+        #: length, the same in every row) but not part of ``vertex_dtype``
+        self.list_properties = [p.name for p in vertex.properties if isinstance(p, plyfile.PlyListProperty)]
         prop_names = [p.name for p in vertex.properties]
         try:
-            self.vertex_dtype = np.dtype([(p.name, p.dtype(byte_order)) for p in vertex.properties])
+            self.vertex_dtype = np.dtype(
+                [(p.name, p.dtype(byte_order)) for p in vertex.properties if not isinstance(p, plyfile.PlyListProperty)]
+            )
         except ValueError as e:
             raise InputError(f"{self.name}: malformed header: {e}") from None
         self.n_vertices = int(vertex.count)
@@ -142,19 +142,28 @@ class PlyVertexSource:
                 continue
             lists = [p.name for p in e.properties if isinstance(p, plyfile.PlyListProperty)]
             if lists:
-                raise InputError(
-                    f"{self.name}: element 'vertex' follows element {e.name!r} with list "
-                    f"property {lists[0]!r}; its position in a binary file is unknown without "
-                    "reading that element"
-                )
+                # rows of one size (faces of one kind, as nearly always): their size is
+                # that of the first row, checked over the whole element
+                row = self._fixed_rows(e, offset, byte_order)
+                if row is None:
+                    raise InputError(
+                        f"{self.name}: element 'vertex' follows element {e.name!r} with list "
+                        f"property {lists[0]!r} of varying length; its position in a binary file is "
+                        "unknown without reading that element"
+                    )
+                offset += int(e.count) * row.itemsize
+                continue
             offset += int(e.count) * np.dtype([(p.name, p.dtype(byte_order)) for p in e.properties]).itemsize
         self._data_offset = offset
+        # the rows as stored: list properties of the first row's length
+        self._lengths = self._first_lengths(vertex, byte_order) if self.list_properties else {}
+        self._row_dtype = self._stored_dtype(vertex, byte_order, self._lengths)
 
         if not self._text:
-            need = self.n_vertices * self.vertex_dtype.itemsize
+            need = self.n_vertices * self._row_dtype.itemsize
             have = max(file_size - offset, 0)
             if have < need:
-                rows = have // self.vertex_dtype.itemsize
+                rows = have // self._row_dtype.itemsize
                 raise InputError(
                     f"{self.name}: truncated data: element 'vertex': row {rows}: early end-of-file "
                     f"({need - have} bytes missing)"
@@ -163,6 +172,113 @@ class PlyVertexSource:
             "%s: %s, %d vertices, row %d bytes, data at byte %d",
             self.path, self.format, self.n_vertices, self.vertex_dtype.itemsize, self._data_offset,
         )
+
+    def _stored_dtype(self, element, byte_order: str, lengths: dict[str, int]) -> np.dtype:
+        """One stored row of ``element`` with its lists of ``lengths`` (binary: packed,
+        the list counts included; ASCII: one field per token)."""
+        fields: list[tuple] = []
+        try:
+            for p in element.properties:
+                if not isinstance(p, plyfile.PlyListProperty):
+                    fields.append((p.name, p.dtype(byte_order)))
+                    continue
+                len_t, val_t = p.list_dtype(byte_order)
+                fields.append((f"{p.name}\nlen", len_t))
+                if self._text:
+                    fields += [(f"{p.name}\n{i}", val_t) for i in range(lengths[p.name])]
+                elif lengths[p.name]:
+                    fields.append((p.name, val_t, (lengths[p.name],)))
+            return np.dtype(fields)
+        except ValueError as e:
+            raise InputError(f"{self.name}: malformed header: {e}") from None
+
+    def _first_lengths(self, element, byte_order: str) -> dict[str, int]:
+        """The list lengths of the first row of ``element`` (stored at ``_data_offset``)."""
+        lengths = {name: 0 for name in self.list_properties}
+        if element.count == 0:
+            return lengths
+        with open(self.path, "rb") as f:
+            f.seek(self._data_offset)
+            if self._text:
+                text = io.TextIOWrapper(f, encoding="ascii", errors="replace", newline=None)
+                rows = (line for line in text if not line.isspace())
+                first = next(itertools.islice(rows, self._skip_lines, None), "")
+                tokens = first.split()
+                at = 0
+                for p in element.properties:
+                    if isinstance(p, plyfile.PlyListProperty):
+                        try:
+                            lengths[p.name] = max(0, int(tokens[at]))
+                        except (IndexError, ValueError):
+                            return lengths  # a malformed first row: parsing it says why
+                        at += 1 + lengths[p.name]
+                    else:
+                        at += 1
+                return lengths
+            lengths = self._binary_lengths(f, element, byte_order)
+        if lengths is None:
+            raise InputError(f"{self.name}: truncated data: element 'vertex': row 0: early end-of-file")
+        return lengths
+
+    def _binary_lengths(self, f, element, byte_order: str) -> dict[str, int] | None:
+        """List lengths of the binary row at ``f``'s position; None if the file ends in it."""
+        lengths = {}
+        for p in element.properties:
+            if isinstance(p, plyfile.PlyListProperty):
+                len_t, val_t = (np.dtype(t) for t in p.list_dtype(byte_order))
+                raw = f.read(len_t.itemsize)
+                if len(raw) < len_t.itemsize:
+                    return None
+                lengths[p.name] = int(np.frombuffer(raw, len_t)[0])
+                if lengths[p.name] < 0:
+                    raise InputError(f"{self.name}: malformed data: element {element.name!r}: row 0: "
+                                     f"property {p.name!r}: negative list length")
+                f.seek(lengths[p.name] * val_t.itemsize, os.SEEK_CUR)
+            else:
+                f.seek(np.dtype(p.dtype(byte_order)).itemsize, os.SEEK_CUR)
+        return lengths
+
+    def _fixed_rows(self, element, offset: int, byte_order: str) -> np.dtype | None:
+        """The stored row of a binary ``element`` with list properties at ``offset`` when
+        every row has the first row's list lengths (read through once), else None."""
+        if element.count == 0:
+            return np.dtype([])
+        with open(self.path, "rb") as f:
+            f.seek(offset)
+            lengths = self._binary_lengths(f, element, byte_order)
+            if lengths is None:
+                return None
+            row = self._stored_dtype(element, byte_order, lengths)
+            f.seek(offset)
+            done = 0
+            while done < element.count:
+                k = min(DEFAULT_CHUNK_POINTS, element.count - done)
+                rows = np.fromfile(f, dtype=row, count=k)
+                if len(rows) < k:
+                    return None
+                for name, n in lengths.items():
+                    if (rows[f"{name}\nlen"] != n).any():
+                        return None
+                done += k
+        return row
+
+    def _scalars(self, rows: np.ndarray, start: int) -> np.ndarray:
+        """The scalar properties of stored rows (rows whose lists change length refused)."""
+        if not self.list_properties:
+            return rows
+        for name, n in self._lengths.items():
+            bad = np.flatnonzero(rows[f"{name}\nlen"] != n)
+            if len(bad):
+                r = int(bad[0])
+                got = int(rows[f"{name}\nlen"][r])
+                raise InputError(
+                    f"{self.name}: vertex list property {name!r} changes length at row {start + r} (from {n} to "
+                    f"{got}); streaming needs vertex rows of one size"
+                )
+        chunk = np.empty(len(rows), dtype=self.vertex_dtype)
+        for name in self.vertex_dtype.names:
+            chunk[name] = rows[name]
+        return chunk
 
     def __repr__(self) -> str:
         return f"PlyVertexSource({str(self.path)!r}, format={self.format!r}, n_vertices={self.n_vertices})"
@@ -223,12 +339,12 @@ class PlyVertexSource:
             start = 0
             while start < self.n_vertices:
                 k = min(chunk_points, self.n_vertices - start)
-                chunk = np.fromfile(f, dtype=self.vertex_dtype, count=k)
+                chunk = np.fromfile(f, dtype=self._row_dtype, count=k)
                 if len(chunk) < k:  # the file shrank after the header check
                     raise InputError(
                         f"{self.name}: truncated data: element 'vertex': row {start + len(chunk)}: early end-of-file"
                     )
-                yield start, chunk
+                yield start, self._scalars(chunk, start)
                 start += k
 
     def _iter_ascii(self, chunk_points: int) -> Iterator[tuple[int, np.ndarray]]:
@@ -236,7 +352,9 @@ class PlyVertexSource:
             raw.seek(self._data_offset)
             # errors="replace" turns stray bytes into U+FFFD, which then fails number
             # parsing with a row number instead of a decode error without one.
-            lines = io.TextIOWrapper(raw, encoding="ascii", errors="replace", newline=None)
+            text = io.TextIOWrapper(raw, encoding="ascii", errors="replace", newline=None)
+            # blank lines hold no row (as for the in-core reader)
+            lines = (line for line in text if not line.isspace())
             for _ in itertools.islice(lines, self._skip_lines):
                 pass
             start = 0
@@ -244,6 +362,9 @@ class PlyVertexSource:
                 k = min(chunk_points, self.n_vertices - start)
                 block = list(itertools.islice(lines, k))
                 if len(block) < k:
+                    # a bad row before the end (two rows on one line) is the problem, if any
+                    if block:
+                        self._parse_ascii_block(block, start)
                     raise InputError(
                         f"{self.name}: truncated data: element 'vertex': row {start + len(block)}: early end-of-file"
                     )
@@ -252,13 +373,13 @@ class PlyVertexSource:
 
     def _parse_ascii_block(self, block: list[str], start: int) -> np.ndarray:
         try:
-            chunk = np.loadtxt(block, dtype=self.vertex_dtype, comments=None, ndmin=1)
+            chunk = np.loadtxt(block, dtype=self._row_dtype, comments=None, ndmin=1)
         except ValueError:
             chunk = None
         # loadtxt skips blank lines, so a short result means a row was empty
         if chunk is None or len(chunk) != len(block):
             raise InputError(self._diagnose_ascii(block, start))
-        return chunk
+        return self._scalars(chunk, start)
 
     def _diagnose_ascii(self, block: list[str], start: int) -> str:
         """Message for the first bad row of a block that failed to parse (error path only)."""
