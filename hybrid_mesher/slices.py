@@ -823,7 +823,7 @@ def _bucket(source: PlyVertexSource, plan: SlicePlan, paths: list[Path], chunk_p
                     rec["normal"][:, j] = chunk[name][src]
             rec["core"] = owner[pts] == i
             with open(paths[i], "ab") as f:
-                rec.tofile(f)
+                f.write(rec.view(np.uint8))  # (not tofile: a full disk is then ENOSPC, not a byte count)
             n_records[i] += b - a
             n_core[i] += int(np.count_nonzero(rec["core"]))
     files = [SliceFile(i, paths[i], int(n_records[i]), int(n_core[i]), source.has_normals) for i in range(s)]

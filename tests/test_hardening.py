@@ -604,3 +604,54 @@ def test_two_rows_on_one_ascii_line_are_reported_as_such(tmp_path, out_dir, stre
     src.write_bytes(data[:head] + b"\n".join(rows))
     result = run(src, out_dir / "m.ply", streamed)
     assert_refused(result, 1, f"{src}: malformed data: element 'vertex': row 100: expected end-of-line", out_dir)
+
+
+# --------------------------------------------------------------------------- full disks
+
+
+def test_full_disk_while_bucketing_names_the_output(tmp_path, out_dir, monkeypatch):
+    import errno
+
+    import hybrid_mesher.slices as slices
+
+    points, _ = capsule()
+    src = write_ply_file(tmp_path / "c.ply", vertex_array(points))
+    real_open = open
+
+    def full_open(path, mode="r", *a, **k):
+        f = real_open(path, mode, *a, **k)
+        if "slice_" in os.fspath(path) and "a" in mode:
+            class Full:
+                def __enter__(self):
+                    return self
+
+                def __exit__(self, *exc):
+                    f.close()
+                    return False
+
+                def write(self, data):
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return Full()
+        return f
+
+    monkeypatch.setattr(slices, "open", full_open, raising=False)
+    out = out_dir / "m.ply"
+    result = run(src, out, True)
+    assert_refused(result, 1, f"{out}: cannot write: no space left on device", out_dir)
+
+
+def test_streamed_run_checks_the_free_space_first(tmp_path, out_dir, monkeypatch):
+    import collections
+    import shutil
+
+    points, _ = capsule()
+    src = write_ply_file(tmp_path / "c.ply", vertex_array(points))
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 4096, 4096))
+    out = out_dir / "m.ply"
+    result = run(src, out, True)
+    assert result.exit_code == 1, result.output
+    last = result.stderr.splitlines()[-1]
+    assert last.startswith(f"Error: {out}: cannot write: not enough free space next to it (0.0 MiB free, about ")
+    assert last.endswith(" MiB needed for the slice workspace and the mesh)")
+    assert os.listdir(out_dir) == []
