@@ -886,21 +886,28 @@ def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int
             f"--memory-limit of {limit} bytes is too small: the program itself needs about "
             f"{BASELINE_BYTES // 2**20} MiB"
         )
-    error: ConfigError | None = None
+    error: str | None = None
     for w in range(workers, 0, -1):
         room = limit - BASELINE_BYTES - (w * WORKER_BASELINE_BYTES if w > 1 else 0)
         if room <= 0:
             continue
+        share = max(1, room // w)
         try:
-            plan = plan_slices_from_histogram(bounds, memory_limit_bytes=max(1, room // w), **common)
+            plan = plan_slices_from_histogram(bounds, memory_limit_bytes=share, **common)
         except ConfigError as e:
-            error = error or e
+            # the planner speaks of the room it was given: name the limit the user gave,
+            # and that room (the last try, one process, had the most)
+            error = str(e).replace(
+                f"--memory-limit of {share} bytes",
+                f"--memory-limit of {limit} bytes ({share} left for a slice after the program's own "
+                f"{BASELINE_BYTES // 2**20} MiB)", 1,
+            )
             continue
         if w < workers:
             logger.info("%d worker processes: the memory limit has no room for %d", w, workers)
         return plan, w
     assert error is not None
-    raise error
+    raise ConfigError(error)
 
 
 def mesh_file_streaming(

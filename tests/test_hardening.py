@@ -655,3 +655,18 @@ def test_streamed_run_checks_the_free_space_first(tmp_path, out_dir, monkeypatch
     assert last.startswith(f"Error: {out}: cannot write: not enough free space next to it (0.0 MiB free, about ")
     assert last.endswith(" MiB needed for the slice workspace and the mesh)")
     assert os.listdir(out_dir) == []
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def test_a_memory_limit_too_small_is_named_as_given(tmp_path, out_dir):
+    points, _ = capsule()
+    src = write_ply_file(tmp_path / "c.ply", vertex_array(points))
+    result = CliRunner().invoke(main, [str(src), "-o", str(out_dir / "m.ply"), "--memory-limit", "221MiB",
+                                       "--workers", "1"])
+    assert result.exit_code == 2, result.output
+    last = result.stderr.splitlines()[-1]
+    assert last.startswith(f"Error: --memory-limit of {221 * 2**20} bytes ({2**20} left for a slice after the "
+                           "program's own 220 MiB) is too small: "), last
+    assert os.listdir(out_dir) == []
