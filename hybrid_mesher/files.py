@@ -14,7 +14,7 @@ from . import __version__
 from .config import Settings
 from .errors import InputError, OutputError, ReconstructionError
 from .io.ply_reader import NORMAL_PROPERTIES, point_arrays, read_cloud
-from .io.ply_writer import PlyMeshWriter
+from .io.ply_writer import PlyMeshWriter, output_target
 from .stats import PeakMemoryMonitor, RunStats, RunTimer
 
 __all__ = ["MeshFileStats", "mesh_file", "check_output_path"]
@@ -99,15 +99,15 @@ def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathL
     Raises
     ------
     OutputError
-        ``output_path`` is the input file, is a directory, or its folder is missing
-        or not writable.
+        ``output_path`` is empty, the input file, a directory, an existing file that
+        is not a regular one (a device, a FIFO), or its folder (that of its target,
+        for a symbolic link) is missing or not writable.
     """
     out = os.fspath(output_path)
-    if _same_file(os.fspath(input_path), out):
+    if out != "" and _same_file(os.fspath(input_path), out):
         raise OutputError(f"{out}: output path is the input file")
-    if os.path.isdir(out):
-        raise OutputError(f"{out}: is a directory")
-    folder = os.path.dirname(os.path.abspath(out))
+    target = output_target(out)
+    folder = os.path.dirname(os.path.abspath(target))
     if not os.path.isdir(folder):
         raise OutputError(f"{out}: output folder does not exist")
     if not os.access(folder, os.W_OK):
@@ -115,20 +115,25 @@ def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathL
 
 
 def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, bool]:
-    """The input's vertex properties, plus float32 ``nx, ny, nz`` when it had none."""
+    """The input's vertex properties, plus float32 ``nx, ny, nz`` when it had none (and
+    the computed normals in its own ``nx``/``ny``/``nz`` when it had only some)."""
     names = vertex.dtype.names
     if normals is None or all(n in names for n in NORMAL_PROPERTIES):
         return vertex, False
-    # Some but not all of nx, ny, nz: the missing ones get the computed values.
+    # None or only some of nx, ny, nz: all three get the computed values (an input nx, ny
+    # beside a computed nz would be no direction), the missing ones as float32
     extra = [n for n in NORMAL_PROPERTIES if n not in names]
     dtype = np.dtype([(n, vertex.dtype.fields[n][0]) for n in names] + [(n, "<f4") for n in extra])
     out = np.empty(len(vertex), dtype=dtype)
     for name in names:
-        out[name] = vertex[name]
+        if name not in NORMAL_PROPERTIES:
+            out[name] = vertex[name]
     for k, name in enumerate(NORMAL_PROPERTIES):
-        if name in extra:
-            # points the reconstruction skipped (exact duplicates) have no normal: write 0
-            out[name] = np.nan_to_num(normals[: len(vertex), k], nan=0.0)
+        # points the reconstruction skipped (exact duplicates) have no normal: write 0
+        column = np.nan_to_num(normals[: len(vertex), k], nan=0.0)
+        if out.dtype[name].kind != "f":
+            column = np.rint(column)  # an integer property: -1, 0 or 1 at best
+        out[name] = column
     return out, True
 
 
@@ -302,6 +307,17 @@ def mesh_file(
         del finite
         stats.points_used = len(points)
         has_normals = normals is not None
+        if has_normals and settings.normals != "estimate":
+            with np.errstate(over="ignore", invalid="ignore"):
+                length = np.sqrt(np.einsum("ij,ij->i", normals, normals, dtype=np.float64))
+            bad = int(np.count_nonzero(~(np.isfinite(length) & (length > 1e-12))))
+            del length
+            if bad:
+                problem = f"{bad} input normals are zero or not finite"
+                if settings.normals == "input":
+                    raise InputError(f"{in_path}: --normals input was given but {problem}")
+                logger.warning("%s: %s; estimating all normals", in_path, problem)
+                normals = None  # the output keeps them as read; the mesh uses estimated ones
         vertex_dtype = vertex.dtype
         copy = True
         if source is not None:
@@ -318,6 +334,11 @@ def mesh_file(
                 raise type(e)(msg if msg.startswith(f"{in_path}:") else f"{in_path}: {msg}") from None
             del points, normals
 
+        if len(result.faces) == 0:
+            from .core import no_triangle_message
+
+            passes = getattr(getattr(result, "stats", None), "passes", [])
+            raise ReconstructionError(f"{in_path}: {no_triangle_message([float(p.diameter) for p in passes])}")
         with timer.phase("write"):
             faces = np.asarray(result.faces)
             new_points = getattr(result, "points", None)

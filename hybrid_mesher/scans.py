@@ -1312,7 +1312,7 @@ def mesh_scans(
     for source in sources:
         check_output_path(source, out_path)
         if is_conf(source) and os.path.isfile(source):
-            for pose in read_conf(source):
+            for pose in read_conf(source, warn=False):  # (read_scans warns)
                 check_output_path(pose.path, out_path)
     stats = MeshScansStats(input=" ".join(sources), output=out_path, inputs=sources)
     timer = RunTimer()
@@ -1339,6 +1339,11 @@ def mesh_scans(
                 msg = str(e)
                 name = sources[0]
                 raise type(e)(msg if msg.startswith(f"{name}:") else f"{name}: {msg}") from None
+        if len(result.faces) == 0:
+            from .core import no_triangle_message
+
+            passes = getattr(getattr(result, "stats", None), "passes", [])
+            raise ReconstructionError(f"{sources[0]}: {no_triangle_message([float(p.diameter) for p in passes])}")
 
         with timer.phase("write"):
             out_vertex, stats.normals_added = _output_vertices(scan_set.vertex, result.normals)

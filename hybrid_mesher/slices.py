@@ -425,6 +425,8 @@ class Bounds:
         Points skipped for a NaN or infinite coordinate.
     histograms : tuple of 3 AxisHistogram
         Coarse distribution of each coordinate over the finite points.
+    bad_normals : int
+        Finite points whose input normal is zero or not finite (0 without normals).
     """
 
     lo: np.ndarray
@@ -433,6 +435,7 @@ class Bounds:
     n_finite: int
     n_nonfinite: int
     histograms: tuple[AxisHistogram, AxisHistogram, AxisHistogram]
+    bad_normals: int = 0
 
 
 def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINTS,
@@ -460,6 +463,7 @@ def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINT
     hi = np.full(3, -np.inf)
     n_finite = 0
     hists = [_GrowingHistogram(n_bins) for _ in range(3)]
+    bad_normals = 0
     for _, chunk in source.iter_chunks(chunk_points):
         ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
         rows = None if ok.all() else np.flatnonzero(ok)
@@ -467,6 +471,11 @@ def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINT
         if k == 0:
             continue
         n_finite += k
+        if source.has_normals:
+            # as the reconstruction judges them: a unit vector cannot be made of these
+            with np.errstate(over="ignore", invalid="ignore"):
+                length = np.sqrt(sum(chunk[c].astype(np.float64) ** 2 for c in ("nx", "ny", "nz")))
+            bad_normals += int(np.count_nonzero(ok & ~(np.isfinite(length) & (length > 1e-12))))
         for j, name in enumerate("xyz"):  # one axis at a time keeps temporaries small
             c = chunk[name].astype(np.float64)
             if rows is not None:
@@ -479,7 +488,7 @@ def scan_bounds(source: PlyVertexSource, chunk_points: int = DEFAULT_CHUNK_POINT
         raise InputError(f"{source.name}: no vertex with finite x, y, z ({source.n_vertices} vertices)")
     if n_nonfinite:
         logger.warning("%s: skipping %d vertices with non-finite coordinates", source.name, n_nonfinite)
-    return Bounds(lo, hi, source.n_vertices, n_finite, n_nonfinite, tuple(h.freeze() for h in hists))
+    return Bounds(lo, hi, source.n_vertices, n_finite, n_nonfinite, tuple(h.freeze() for h in hists), bad_normals)
 
 
 def _quantile_edges(hist: AxisHistogram, n: int, s: int) -> np.ndarray:
@@ -693,6 +702,9 @@ class SliceData(NamedTuple):
 def slice_workspace(parent: str | os.PathLike[str] | None = None) -> Iterator[Path]:
     """A temporary folder for slice files, removed on exit, error or KeyboardInterrupt.
 
+    Folders of earlier runs that ended without removing theirs (killed) are removed
+    first: a live run holds a lock on its folder's ``lock`` file.
+
     Parameters
     ----------
     parent : path, optional
@@ -703,8 +715,19 @@ def slice_workspace(parent: str | os.PathLike[str] | None = None) -> Iterator[Pa
     ------
     pathlib.Path
     """
-    with tempfile.TemporaryDirectory(prefix=".hybrid_mesher-slices-", dir=parent) as d:
-        yield Path(d)
+    from .io.ply_writer import hold_lock, remove_abandoned
+
+    prefix = ".hybrid_mesher-slices-"
+    # workspaces of runs that were killed (SIGKILL, power loss) are removed by the next one
+    remove_abandoned(parent if parent is not None else tempfile.gettempdir(), prefix)
+    with tempfile.TemporaryDirectory(prefix=prefix, dir=parent) as d:
+        # locked while this run lives, so that a later run tells it from an abandoned one
+        fd = os.open(os.path.join(d, "lock"), os.O_WRONLY | os.O_CREAT, 0o600)
+        try:
+            hold_lock(fd)
+            yield Path(d)
+        finally:
+            os.close(fd)
 
 
 def bucket_points(
@@ -800,7 +823,7 @@ def _bucket(source: PlyVertexSource, plan: SlicePlan, paths: list[Path], chunk_p
                     rec["normal"][:, j] = chunk[name][src]
             rec["core"] = owner[pts] == i
             with open(paths[i], "ab") as f:
-                rec.tofile(f)
+                f.write(rec.view(np.uint8))  # (not tofile: a full disk is then ENOSPC, not a byte count)
             n_records[i] += b - a
             n_core[i] += int(np.count_nonzero(rec["core"]))
     files = [SliceFile(i, paths[i], int(n_records[i]), int(n_core[i]), source.has_normals) for i in range(s)]
@@ -818,7 +841,8 @@ def load_slice(slice_file: SliceFile) -> SliceData:
     Returns
     -------
     SliceData
-        ``(global_index, points, normals, in_core)``.
+        ``(global_index, points, normals, in_core)``; of repeated points (exact
+        duplicates, which are meshed once) only the first in input order.
 
     Raises
     ------
@@ -834,4 +858,12 @@ def load_slice(slice_file: SliceFile) -> SliceData:
     pts = np.ascontiguousarray(rec["xyz"], dtype=np.float64)
     nrm = np.ascontiguousarray(rec["normal"], dtype=np.float32) if slice_file.has_normals else None
     core = rec["core"].astype(bool)
+    # as in core, repeated points are dropped before the normals and the pivot see them
+    # (every copy of a point falls in the same slices, and records are in input order)
+    from .core import first_occurrences
+
+    first = first_occurrences(pts, np.arange(len(pts)))
+    if len(first) < len(pts):
+        gidx, pts, core = gidx[first], pts[first], core[first]
+        nrm = None if nrm is None else nrm[first]
     return SliceData(gidx, pts, nrm, core)

@@ -54,12 +54,12 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from . import core, spacing
+from . import __version__, core, spacing
 from .config import Settings
 from .errors import ConfigError, HybridMesherError, InputError, OutputError, ReconstructionError
 from .files import check_output_path
 from .io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource, xyz
-from .io.ply_writer import PlyMeshWriter
+from .io.ply_writer import PlyMeshWriter, output_target
 from .slices import (
     SliceFile,
     SlicePlan,
@@ -195,18 +195,36 @@ def estimate_spacing_streaming(
         rough = rough_spacing(centres, n_finite)
     except InputError as exc:  # as in core, where duplicates are dropped first
         raise InputError(f"{source.name}: {exc}") from None
-    reach = NEAREST_REACH * rough
-    profile_reach = PROFILE_REACH * rough
     profiled = centres[profile_rows(len(centres))]
     centre_tree = cKDTree(centres)
     profile_tree = cKDTree(profiled)
-    near, near_profile = [], []
-    for _, pts in finite_chunks():
-        dist, _ = centre_tree.query(pts, k=1, distance_upper_bound=reach, workers=-1)
-        near.append(pts[dist <= reach])
-        dist, _ = profile_tree.query(pts, k=1, distance_upper_bound=profile_reach, workers=-1)
-        near_profile.append(pts[dist <= profile_reach])
-    local = np.concatenate(near)
+
+    def near(rough: float) -> tuple[np.ndarray, np.ndarray]:
+        """Points within the reaches of a sampled and of a profiled point."""
+        found, found_profile = [], []
+        for _, pts in finite_chunks():
+            dist, _ = centre_tree.query(pts, k=1, distance_upper_bound=NEAREST_REACH * rough, workers=-1)
+            found.append(pts[dist <= NEAREST_REACH * rough])
+            dist, _ = profile_tree.query(pts, k=1, distance_upper_bound=PROFILE_REACH * rough, workers=-1)
+            found_profile.append(pts[dist <= PROFILE_REACH * rough])
+        return np.concatenate(found), np.concatenate(found_profile)
+
+    local, local_profile = near(rough)
+    first = core.first_occurrences(local, np.arange(len(local)))
+    if len(first) < len(local):
+        # repeated points (exact duplicates are meshed once): the nearest distinct point,
+        # and the density of distinct points; each centre's copies are all within reach
+        copies = cKDTree(local).query_ball_point(centres, r=0.0, return_length=True, workers=-1)
+        share = float(np.mean(1.0 / np.maximum(copies, 1)))  # distinct points per finite row
+        if share < 0.5:
+            # the rough spacing took the copies for density: measure again, farther
+            rough = rough / np.sqrt(share)
+            local, local_profile = near(rough)
+            first = core.first_occurrences(local, np.arange(len(local)))
+        local = local[first]
+        local_profile = local_profile[core.first_occurrences(local_profile, np.arange(len(local_profile)))]
+    reach = NEAREST_REACH * rough
+    profile_reach = PROFILE_REACH * rough
     kk = min(8, len(local))
     d, _ = cKDTree(local).query(centres, k=kk, distance_upper_bound=reach, workers=-1)
     # a neighbour beyond the reach counts as far (it is above the median anyway)
@@ -214,7 +232,7 @@ def estimate_spacing_streaming(
     if not np.isfinite(spacing):
         spacing = rough
     del local, d
-    local = np.concatenate(near_profile)
+    local = local_profile
     q = min(PROFILE_QUERY, len(local))
     dq, iq = cKDTree(local).query(profiled, k=q, distance_upper_bound=profile_reach, workers=-1)
     radius = profile_from_neighbours(profiled, local, iq.reshape(len(profiled), -1), dq.reshape(len(profiled), -1))
@@ -332,6 +350,8 @@ class _SliceTask:
     threads: int = -1
     #: (pieces,) float64 sign of each piece of this slice (``normals_mode == "spool"``)
     flips: np.ndarray | None = None
+    #: the input has no normals: the core points' normals go to the workspace for the output
+    add_normals: bool = False
 
 
 def _path(work: Path, kind: str, i: int, j: int | None = None) -> Path:
@@ -505,6 +525,11 @@ def _mesh_task(task: _SliceTask) -> dict[str, Any]:
             new_faces, summary["holes"] = _owned_faces(sm, pts, plan.axis, *_ownership_window(plan, i))
     summary["faces"] = len(new_faces)
     _save(_path(task.work, "faces", i), rows[new_faces])
+    if task.add_normals and nrm is not None:
+        # the normals this slice meshed its own points with; repeated points have none (0)
+        core = data.in_core
+        _save(_path(task.work, "vrows", i), rows[core])
+        _save(_path(task.work, "vnormals", i), np.nan_to_num(nrm[core], nan=0.0).astype(np.float32))
     if not odd:
         c = pts[:, plan.axis]
         fc = pts[new_faces][:, :, plan.axis]
@@ -699,9 +724,24 @@ def _resolve_orientation(
 # --------------------------------------------------------------------------- processes
 
 
-def _ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C is the parent's to handle (it stops the workers)."""
+#: seconds between a worker's checks that its parent is alive
+_PARENT_POLL_S = 0.5
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Watchdog thread of a worker: end the process as soon as its parent is gone."""
+    while os.getppid() == parent:
+        time.sleep(_PARENT_POLL_S)
+    os._exit(1)  # nobody is left to take the result; the work files are the parent's
+
+
+def _init_worker(parent: int) -> None:
+    """Worker initializer: Ctrl-C is the parent's to handle (it stops the workers), and a
+    parent killed outright (SIGKILL), which stops nothing, takes the workers with it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if os.getppid() != parent:  # gone already
+        os._exit(1)
+    threading.Thread(target=_exit_with_parent, args=(parent,), name="hybrid-mesher-parent-watch", daemon=True).start()
 
 
 def _warm_up() -> None:
@@ -784,7 +824,8 @@ class _Runner:
         if self.workers > 1:
             with _sigint_ignored():
                 self._pool = ProcessPoolExecutor(
-                    self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_sigint
+                    self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                    initargs=(os.getpid(),),
                 )
                 # start every worker now: they load their libraries while this process buckets
                 for _ in range(self.workers):
@@ -863,21 +904,28 @@ def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int
             f"--memory-limit of {limit} bytes is too small: the program itself needs about "
             f"{BASELINE_BYTES // 2**20} MiB"
         )
-    error: ConfigError | None = None
+    error: str | None = None
     for w in range(workers, 0, -1):
         room = limit - BASELINE_BYTES - (w * WORKER_BASELINE_BYTES if w > 1 else 0)
         if room <= 0:
             continue
+        share = max(1, room // w)
         try:
-            plan = plan_slices_from_histogram(bounds, memory_limit_bytes=max(1, room // w), **common)
+            plan = plan_slices_from_histogram(bounds, memory_limit_bytes=share, **common)
         except ConfigError as e:
-            error = error or e
+            # the planner speaks of the room it was given: name the limit the user gave,
+            # and that room (the last try, one process, had the most)
+            error = str(e).replace(
+                f"--memory-limit of {share} bytes",
+                f"--memory-limit of {limit} bytes ({share} left for a slice after the program's own "
+                f"{BASELINE_BYTES // 2**20} MiB)", 1,
+            )
             continue
         if w < workers:
             logger.info("%d worker processes: the memory limit has no room for %d", w, workers)
         return plan, w
     assert error is not None
-    raise error
+    raise ConfigError(error)
 
 
 def mesh_file_streaming(
@@ -946,14 +994,22 @@ def mesh_file_streaming(
             bounds = scan_bounds(source, chunk_points)
         if settings.normals == "input" and not source.has_normals:
             raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
+        use_normals = source.has_normals and settings.normals != "estimate"
+        if use_normals and bounds.bad_normals:
+            problem = f"{bounds.bad_normals} input normals are zero or not finite"
+            if settings.normals == "input":
+                raise InputError(f"{source.name}: --normals input was given but {problem}")
+            logger.warning("%s: %s; estimating all normals", source.name, problem)
+            use_normals = False  # as in core: all of them estimated
         stats.points = bounds.n_points
         stats.points_dropped = bounds.n_nonfinite
         if bounds.n_finite < 3:
             raise InputError(f"{source.name}: too few usable points: {bounds.n_finite} (at least 3 are needed)")
+        core.check_diameter(settings.diameter, float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo))))
         if settings.diameter is None:
             with timer.phase("read"):
                 measured = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
-            settings = replace(settings, diameter=measured.diameter)
+            settings = settings.with_chosen_diameter(measured.diameter)
             log_chosen_diameter(measured)
         diameters = settings.diameters(settings.diameter)
         stats.diameter = settings.diameter
@@ -972,7 +1028,7 @@ def mesh_file_streaming(
                 n_slices, MIN_CORE_OVERLAPS * overlap, MIN_CORE_OVERLAPS, length, "xyz"[plan.axis],
             )
         normals_mode = (
-            "file" if source.has_normals and settings.normals != "estimate"
+            "file" if use_normals
             else "spool" if plan.n_slices > 1 and settings.viewpoint is None else "estimate"
         )
         # no more processes than slices can run at once: every slice in the normals pass,
@@ -983,32 +1039,183 @@ def mesh_file_streaming(
             "%d slices along %s, overlap %.6g, %d worker process%s", plan.n_slices, "xyz"[plan.axis], overlap,
             stats.workers, "es" if stats.workers > 1 else "",
         )
-        with slice_workspace(out_path.parent if str(out_path.parent) else None) as work, _Runner(stats.workers, source.name) as runner:
-            with timer.phase("read"):
-                files = bucket_points(source, plan, work, chunk_points)
-            writer = PlyMeshWriter(out_path, source.vertex_dtype, bounds.n_finite, ascii=ascii)
-            with writer:
-                # the vertex copy also collects the rows that are not written, for face remapping
-                skipped = []
-                with timer.phase("write"):
-                    for start, chunk in source.iter_chunks(chunk_points):
-                        if bounds.n_nonfinite:
-                            ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
-                            skipped.append(start + np.flatnonzero(~ok))
-                            chunk = chunk[ok]
-                        writer.write_vertices(chunk)
-                nonfinite = np.concatenate(skipped).astype(np.int64) if skipped else np.zeros(0, np.int64)
-                base = _SliceTask(0, plan, files[0], work, settings, normals_mode, runner.threads)
-                _mesh_slices(
-                    source.name, base, files, runner, writer, nonfinite, stats, timer, progress, after_slice
-                )
-            stats.triangles = writer.faces_written
+        # next to the file written (the target of a symbolic link), on the same disk
+        target = Path(output_target(out_path))
+        _check_free_space(output_path, target.parent, source, bounds)
+        try:
+            with slice_workspace(target.parent if str(target.parent) else None) as work, _Runner(stats.workers, source.name) as runner:
+                with timer.phase("read"):
+                    files = bucket_points(source, plan, work, chunk_points)
+                base = _SliceTask(0, plan, files[0], work, settings, normals_mode, runner.threads,
+                                  add_normals=not source.has_normals)
+                comments = [f"generated by hybrid_mesher {__version__}"]
+                if source.has_normals:
+                    stats.triangles = _mesh_into_writer(
+                        source, bounds, out_path, base, files, runner, stats, timer, progress, after_slice, ascii,
+                        comments, chunk_points,
+                    )
+                else:
+                    # the vertices carry normals only known once the slices are meshed: the
+                    # faces wait in the workspace, and the vertices are written first at the end
+                    spool = _FaceSpool(work / "faces_out.bin")
+                    try:
+                        _mesh_slices(source.name, base, files, runner, spool, np.zeros(0, np.int64), stats, timer,
+                                     progress, after_slice)
+                    finally:
+                        spool.close()
+                    if spool.faces_written == 0:
+                        raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
+                    with timer.phase("write"):
+                        stats.triangles = _write_with_normals(
+                            source, bounds, out_path, work, plan.n_slices, spool, ascii, comments, chunk_points
+                        )
+        except OutputError as e:
+            # a slice workspace file that cannot be written: the output cannot be
+            raise _workspace_error(e, output_path) from None
     stats.record(timer, monitor)
     logger.info(
         "%s: %d points, %d triangles, %d slices, peak %.0f MB", output_path, stats.points, stats.triangles,
         stats.slices, stats.peak_memory_mb,
     )
     return stats
+
+
+#: bytes of workspace and output per finite point besides the vertex row and slice record
+#: (faces twice: the slices' and the output's)
+_FREE_SPACE_PER_POINT = 2 * 2 * 3 * 8
+
+
+def _check_free_space(output_path, folder: Path, source: PlyVertexSource, bounds) -> None:
+    """Refuse, before any work, a run whose slice workspace and output cannot fit on the
+    output's disk (where its free space can be known).
+
+    Raises
+    ------
+    OutputError
+    """
+    import shutil
+
+    from .slices import record_dtype
+
+    try:
+        free = shutil.disk_usage(folder if str(folder) else ".").free
+    except OSError:
+        return
+    per_point = record_dtype(source.has_normals).itemsize + source.vertex_dtype.itemsize + 12 + _FREE_SPACE_PER_POINT
+    need = bounds.n_finite * per_point
+    if free < need:
+        raise OutputError(
+            f"{output_path}: cannot write: not enough free space next to it ({free / 2**20:.1f} MiB free, "
+            f"about {need / 2**20:.1f} MiB needed for the slice workspace and the mesh)"
+        )
+
+
+def _workspace_error(e: OutputError, output_path) -> OutputError:
+    """A slice workspace file that cannot be written means the output cannot be: say so
+    of the output (the workspace is an implementation detail); other errors as they are."""
+    message = str(e)
+    if ": cannot write slice" not in message:
+        return e
+    problem = message.rsplit(": ", 1)[-1].strip()
+    problem = problem[:1].lower() + problem[1:]
+    return OutputError(f"{output_path}: cannot write: {problem}")
+
+
+def _mesh_into_writer(source: PlyVertexSource, bounds, out_path: Path, base: _SliceTask, files, runner, stats,
+                      timer: RunTimer, progress, after_slice, ascii: bool, comments: list[str],
+                      chunk_points: int) -> int:
+    """Write the input's vertices, then mesh the slices appending their faces. Returns the faces written."""
+    writer = PlyMeshWriter(out_path, source.vertex_dtype, bounds.n_finite, ascii=ascii, comments=comments)
+    with writer:
+        # the vertex copy also collects the rows that are not written, for face remapping
+        skipped = []
+        with timer.phase("write"):
+            for start, chunk in source.iter_chunks(chunk_points):
+                if bounds.n_nonfinite:
+                    ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
+                    skipped.append(start + np.flatnonzero(~ok))
+                    chunk = chunk[ok]
+                writer.write_vertices(chunk)
+        nonfinite = np.concatenate(skipped).astype(np.int64) if skipped else np.zeros(0, np.int64)
+        _mesh_slices(source.name, base, files, runner, writer, nonfinite, stats, timer, progress, after_slice)
+        if writer.faces_written == 0:  # (inside: the output is discarded)
+            raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
+    return writer.faces_written
+
+
+class _FaceSpool:
+    """Faces (input rows, int64) kept in a workspace file until the vertices in front of
+    them can be written; takes the writer's place for :func:`_append`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.faces_written = 0
+        try:
+            self._file = open(path, "wb")
+        except OSError as e:
+            raise OutputError(f"{path}: cannot write slice workspace file: {e.strerror or e}") from None
+
+    def write_faces(self, faces: np.ndarray) -> None:
+        try:
+            self._file.write(np.ascontiguousarray(faces, dtype="<i8").view(np.uint8))
+        except OSError as e:
+            raise OutputError(f"{self.path}: cannot write slice workspace file: {e.strerror or e}") from None
+        self.faces_written += len(faces)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._file.close()
+
+    def chunks(self) -> Iterator[np.ndarray]:
+        """The faces back, ``(k, 3) int64`` at a time."""
+        row = 3 * 8
+        try:
+            with open(self.path, "rb") as f:
+                while True:
+                    data = f.read(_FACE_CHUNK * row)
+                    if not data:
+                        return
+                    if len(data) % row:
+                        raise OSError("short read")
+                    yield np.frombuffer(data, dtype="<i8").reshape(-1, 3)
+        except OSError as e:
+            raise OutputError(f"{self.path}: cannot read slice workspace file: {e.strerror or e}") from None
+
+
+def _write_with_normals(source: PlyVertexSource, bounds, out_path: Path, work: Path, n_slices: int,
+                        spool: _FaceSpool, ascii: bool, comments: list[str], chunk_points: int) -> int:
+    """Write the input's finite vertices with float32 ``nx, ny, nz`` added (those each
+    slice meshed its core points with, as in core), then the spooled faces. Returns the
+    faces written."""
+    from .files import _output_vertices
+
+    rows, normals = [], []
+    for i in range(n_slices):
+        if _path(work, "vrows", i).exists():
+            rows.append(np.load(_path(work, "vrows", i), mmap_mode="r", allow_pickle=False))
+            normals.append(np.load(_path(work, "vnormals", i), mmap_mode="r", allow_pickle=False))
+    empty = _output_vertices(np.zeros(0, source.vertex_dtype), np.zeros((0, 3), np.float32))[0]
+    with PlyMeshWriter(out_path, empty.dtype, bounds.n_finite, ascii=ascii, comments=comments) as writer:
+        skipped = []
+        for start, chunk in source.iter_chunks(chunk_points):
+            end = start + len(chunk)
+            nrm = np.zeros((len(chunk), 3), np.float32)
+            for r, v in zip(rows, normals):
+                lo, hi = np.searchsorted(r, [start, end])
+                if hi > lo:
+                    nrm[np.asarray(r[lo:hi]) - start] = v[lo:hi]
+            if bounds.n_nonfinite:
+                ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
+                skipped.append(start + np.flatnonzero(~ok))
+                chunk, nrm = chunk[ok], nrm[ok]
+            writer.write_vertices(_output_vertices(chunk, nrm)[0])
+        del rows, normals
+        nonfinite = np.concatenate(skipped).astype(np.int64) if skipped else np.zeros(0, np.int64)
+        for faces in spool.chunks():
+            writer.write_faces(_remap_output(faces, nonfinite))
+    return writer.faces_written
 
 
 def _mesh_slices(
@@ -1126,7 +1333,9 @@ def _mesh_slices(
                 if after_slice:
                     after_slice(next_out - 1)
     stats.points_used = int(used.sum())
-    if failures and not used.any():
+    if failures and not used.any() and len(files) == 1:
+        # one slice: its problem is the cloud's (with more, a slice's own problem, e.g.
+        # collinear points in it, says nothing of the cloud: no triangle is reported)
         raise InputError(f"{name}: {failures[max(failures)]}")
 
 
