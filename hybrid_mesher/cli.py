@@ -23,7 +23,8 @@ from . import __version__
 from .config import NORMAL_MODES, Settings
 from .errors import ConfigError, HybridMesherError
 from .files import check_output_path, mesh_file
-from .io.conf import is_conf
+from .io.filters import RETURN_MODES, PointFilter
+from .io.inputs import is_scan_set_file
 from .slices import parse_size
 from .stats import ProgressLine, RunStats, write_json
 from .streaming import mesh_file_streaming, needs_streaming
@@ -156,8 +157,8 @@ def _one_line(message: str) -> str:
 @click.command(
     name="hybrid-mesh",
     context_settings={"help_option_names": ["-h", "--help"]},
-    help="Mesh the PLY point cloud INPUT into the PLY triangle mesh OUTPUT. Several INPUT clouds (in one frame) "
-    "or a Stanford .conf alignment file are meshed together as a scan set.",
+    help="Mesh the point cloud INPUT (PLY, or LAS/LAZ) into the PLY triangle mesh OUTPUT. Several INPUT clouds "
+    "(in one frame), a Stanford .conf alignment file or an E57 file are meshed together as a scan set.",
     epilog="Exit codes: 0 mesh written; 1 bad input or failed run; 2 usage error; 3 mesh written but the "
     "peak memory exceeded --memory-limit; 130 interrupted (SIGINT); 143 terminated (SIGTERM).",
 )
@@ -232,6 +233,23 @@ def _one_line(message: str) -> str:
     default=None,
     help="Also write the run report as JSON to this file (written when the mesh is).",
 )
+@click.option(
+    "--classes",
+    "classes",
+    type=str,
+    default=None,
+    metavar="LIST",
+    help="Keep only points of these ASPRS classes: numbers and/or names, comma-separated (2,9 or ground,water); "
+    "reads the 'classification' of LAS/LAZ points (or PLY vertices).",
+)
+@click.option(
+    "--returns",
+    "returns",
+    type=click.Choice(RETURN_MODES),
+    default="all",
+    show_default=True,
+    help="Keep only first or last returns (LAS/LAZ return_number, number_of_returns).",
+)
 @click.option("--no-rotate", is_flag=True, help="Do not pivot the ball on the other side of an edge (3D rotation).")
 @click.option("--ascii", "ascii_out", is_flag=True, help="Write ASCII PLY instead of binary little-endian.")
 @click.option("-v", "--verbose", count=True, help="More log output (repeat for more).")
@@ -253,6 +271,8 @@ def main(
     memory_limit: str | None,
     stats_json: str | None,
     workers: int,
+    classes: str | None,
+    returns: str,
     verbose: int,
     quiet: int,
 ) -> None:
@@ -261,10 +281,13 @@ def main(
     verbosity = verbose - quiet
     handler = _configure_logging(verbosity)
     input_path = input_paths[0]  # names the run in messages
-    scan_set = len(input_paths) > 1 or is_conf(input_path)
+    scan_set = len(input_paths) > 1 or is_scan_set_file(input_path)
     if scan_set and n_slices is not None:
         raise click.UsageError("--slices needs a single input cloud; scan sets are meshed in core", ctx)
     try:
+        point_filter = PointFilter.from_options(classes, returns)
+        if scan_set and point_filter is not None:
+            raise ConfigError("--classes and --returns need a single input cloud, not a scan set")
         settings = Settings(
             diameter=diameter,
             max_diameter=max_diameter,
@@ -298,11 +321,12 @@ def main(
                     streamed = True
                     stats = mesh_file_streaming(
                         input_path, output_path, settings, n_slices=n_slices, memory_limit=limit, ascii=ascii_out,
-                        progress=progress, workers=workers,
+                        progress=progress, workers=workers, point_filter=point_filter,
                     )
                 else:
                     stats = mesh_file(
-                        input_path, output_path, settings, ascii=ascii_out, progress=progress, workers=workers
+                        input_path, output_path, settings, ascii=ascii_out, progress=progress, workers=workers,
+                        point_filter=point_filter,
                     )
             finally:
                 if line is not None:

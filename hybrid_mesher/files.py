@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -13,7 +13,9 @@ import numpy as np
 from . import __version__
 from .config import Settings
 from .errors import InputError, OutputError, ReconstructionError
-from .io.ply_reader import NORMAL_PROPERTIES, point_arrays, read_cloud
+from .io.filters import PointFilter
+from .io.inputs import read_input
+from .io.ply_reader import NORMAL_PROPERTIES, point_arrays
 from .io.ply_writer import PlyMeshWriter
 from .stats import PeakMemoryMonitor, RunStats, RunTimer
 
@@ -29,8 +31,9 @@ ProgressCallback = Callable[[str, int, int], None]
 class MeshFileStats(RunStats):
     """What one :func:`mesh_file` run did: a :class:`~hybrid_mesher.stats.RunStats` plus file details.
 
-    ``points`` counts the input's vertices, ``points_dropped`` those with a
-    non-finite coordinate (neither meshed nor written) and ``points_used`` those in at
+    ``points`` counts the input's vertices, ``points_filtered`` those a
+    :class:`~hybrid_mesher.io.filters.PointFilter` left out, ``points_dropped`` those
+    with a non-finite coordinate (neither meshed nor written) and ``points_used`` those in at
     least one triangle (as in the streamed run). ``io_time_s`` holds ``"read"`` and
     ``"write"`` seconds.
 
@@ -222,8 +225,9 @@ def mesh_file(
     ascii: bool = False,
     progress: ProgressCallback | None = None,
     workers: int = 1,
+    point_filter: PointFilter | None = None,
 ) -> MeshFileStats:
-    """Mesh a PLY point cloud into a PLY triangle mesh, in core.
+    """Mesh a point cloud (PLY, LAS or LAZ) into a PLY triangle mesh, in core.
 
     The output's vertex element carries the input's vertex properties in input
     order (float32 ``nx, ny, nz`` are added when the input has no normals); points
@@ -233,7 +237,8 @@ def mesh_file(
     Parameters
     ----------
     input_path : str or path-like
-        PLY point cloud (faces, if any, are ignored).
+        PLY point cloud (faces, if any, are ignored), or LAS/LAZ (see
+        :mod:`hybrid_mesher.io.las`).
     output_path : str or path-like
         PLY mesh to write; must differ from ``input_path``.
     settings : Settings, optional
@@ -244,6 +249,9 @@ def mesh_file(
         Passed on to the reconstruction.
     workers : int
         Threads of the reconstruction (the output does not depend on it).
+    point_filter : PointFilter, optional
+        Mesh and write only the points it keeps (``--classes``, ``--returns``); the
+        others are counted in ``points_filtered``.
 
     Returns
     -------
@@ -276,7 +284,14 @@ def mesh_file(
     timer = RunTimer()
     with PeakMemoryMonitor() as monitor:
         with timer.phase("read"):
-            cloud = read_cloud(in_path)
+            cloud = read_input(in_path)
+            n_read = len(cloud)
+            filtered = point_filter is not None and point_filter.active
+            if filtered:
+                kept = point_filter.apply(cloud.vertex, in_path)
+                cloud = replace(cloud, vertex=kept, points=None, normals=None)
+                cloud.points, cloud.normals = point_arrays(kept)
+                del kept
         # only now: an unreadable input is reported without waiting on it, and the
         # short read itself gains little (both need the interpreter lock)
         _start_warm_up()
@@ -286,9 +301,11 @@ def mesh_file(
         points, normals, vertex = cloud.points, cloud.normals, cloud.vertex
         # a binary file's vertex rows are read again, chunk by chunk, when the output is
         # written: the reconstruction then works on the only copy of the cloud in memory
-        source = _vertex_source(in_path) if cloud.format != "ascii" else None
+        # (filtered rows are not the file's rows, and LAS/LAZ are not read twice)
+        source = _vertex_source(in_path) if cloud.format.startswith("binary") and not filtered else None
         del cloud
-        stats.points = len(points)
+        stats.points = n_read
+        stats.points_filtered = n_read - len(points)
         finite = np.isfinite(points).all(axis=1)
         stats.points_dropped = int(len(finite) - np.count_nonzero(finite))
         if stats.points_dropped:

@@ -59,7 +59,9 @@ from .core import ReconstructionStats, estimate_spacing, reconstruct
 from .errors import ConfigError, InputError, ReconstructionError
 from .files import MeshFileStats, _output_vertices, check_output_path
 from .io.conf import ScanPose, is_conf, read_conf
-from .io.ply_reader import COORDINATE_PROPERTIES, NORMAL_PROPERTIES, read_cloud
+from .io.e57 import is_e57, read_e57
+from .io.inputs import read_input
+from .io.ply_reader import COORDINATE_PROPERTIES, NORMAL_PROPERTIES
 from .io.ply_writer import PlyMeshWriter
 from .normals import estimate_normals, orient_normals_towards, pca_normals
 from .geometry import triangle_edges
@@ -254,13 +256,15 @@ def read_scans(
     Parameters
     ----------
     inputs : path or sequence of paths
-        PLY point clouds (already in the common frame) and Stanford ``.conf`` files (each
-        expands into the scans it lists, in its order, each moved by its pose
-        ``P @ R + t``). Inputs are taken in the order given.
+        PLY or LAS/LAZ point clouds (already in the common frame), Stanford ``.conf``
+        files (each expands into the scans it lists, in its order, each moved by its
+        pose ``P @ R + t``) and E57 files (each expands into its scans, each moved by
+        its pose, see :mod:`hybrid_mesher.io.e57`). Inputs are taken in the order given.
     scanner : {"auto", "+z", "origin", "none"}
         Where each scan's scanner is (see :data:`SCANNER_MODES`); ``"auto"`` puts the
         scanners of ``.conf`` scans far out on their frame's ``+z`` axis (the Stanford
-        convention) and leaves those of plain PLY files unknown.
+        convention), those of E57 scans at their frame's origin (where the E57 standard
+        puts the scanner) and leaves those of plain point cloud files unknown.
 
     Returns
     -------
@@ -280,16 +284,26 @@ def read_scans(
         raise ConfigError(f"scanner must be one of {', '.join(SCANNER_MODES)}, got {scanner!r}")
     sources = _as_inputs(inputs)
     entries: list[tuple[str, ScanPose | None]] = []
+    clouds = []
+    e57_scans: set[int] = set()  # entries whose scanner is at their frame's origin (E57)
     for source in sources:
         if is_conf(source):
             entries.extend((pose.path, pose) for pose in read_conf(source))
+            clouds.extend([None] * (len(entries) - len(clouds)))
+        elif is_e57(source):
+            for scan in read_e57(source):
+                e57_scans.add(len(entries))
+                entries.append((scan.label, scan.pose))
+                clouds.append(scan.cloud)
         else:
             entries.append((source, None))
+            clouds.append(None)
 
-    clouds = []
-    for path, pose in entries:
+    for k, (path, pose) in enumerate(entries):
+        if clouds[k] is not None:
+            continue
         try:
-            clouds.append(read_cloud(path))
+            clouds[k] = read_input(path)
         except InputError as e:
             if pose is None:
                 raise
@@ -300,7 +314,7 @@ def read_scans(
     has_normals = all(n in dtype.names for n in NORMAL_PROPERTIES)
 
     parts, scans, start = [], [], 0
-    for (path, pose), cloud in zip(entries, clouds):
+    for k, ((path, pose), cloud) in enumerate(zip(entries, clouds)):
         finite = np.isfinite(cloud.points).all(axis=1)
         dropped = int(len(finite) - np.count_nonzero(finite))
         if dropped:
@@ -318,7 +332,8 @@ def read_scans(
                 for k, name in enumerate(NORMAL_PROPERTIES):
                     v[name] = nrm[:, k]
         parts.append(v)
-        scans.append(Scan(path, start, start + len(v), pose, _scanner(scanner, pose), dropped))
+        mode = "origin" if scanner == "auto" and k in e57_scans else scanner  # E57: the scanner is at t
+        scans.append(Scan(path, start, start + len(v), pose, _scanner(mode, pose), dropped))
         start += len(v)
     del clouds
     vertex = np.concatenate(parts) if len(parts) > 1 else parts[0]

@@ -223,6 +223,9 @@ class RunStats:
         Vertices that took part in meshing.
     points_dropped : int
         Vertices left out (non-finite coordinates, duplicates).
+    points_filtered : int
+        Vertices left out by ``--classes`` / ``--returns`` (counted in ``points``,
+        neither meshed nor written).
     triangles : int
         Faces written.
     slices : int
@@ -245,6 +248,7 @@ class RunStats:
     points: int = 0
     points_used: int = 0
     points_dropped: int = 0
+    points_filtered: int = 0
     triangles: int = 0
     slices: int = 1
     diameters: list[float] = field(default_factory=list)
@@ -308,8 +312,9 @@ class RunStats:
             peak += f" (limit {memory_limit_bytes / _MIB:.1f} MiB{over})"
         io = self.io_time_s
         diam = ", ".join(f"{d:.4g}" for d in self.diameters) or "-"
+        filtered = f"{self.points_filtered:,} filtered out, " if self.points_filtered else ""
         rows = list(extra) + [
-            ("points", f"{self.points:,} read, {self.points_used:,} used, {self.points_dropped:,} dropped"),
+            ("points", f"{self.points:,} read, {filtered}{self.points_used:,} used, {self.points_dropped:,} dropped"),
             ("triangles", f"{self.triangles:,} ({self.faces_per_point:.2f} per point)"),
             ("slices", f"{self.slices}"),
             ("diameters", diam),

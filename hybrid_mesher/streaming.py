@@ -59,6 +59,8 @@ from .config import Settings
 from .errors import ConfigError, HybridMesherError, InputError, OutputError, ReconstructionError
 from .files import check_output_path
 from .io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource, xyz
+from .io.filters import PointFilter
+from .io.inputs import open_source
 from .io.ply_writer import PlyMeshWriter
 from .slices import (
     SliceFile,
@@ -276,12 +278,12 @@ def needs_streaming(input_path: str | Path, memory_limit: int | None = None) -> 
     Parameters
     ----------
     input_path : path
-        A PLY file (only its header is read).
+        A PLY or LAS/LAZ file (only its header is read).
     memory_limit : int, optional
         Bytes; default :func:`~hybrid_mesher.slices.default_memory_limit`.
     """
     try:
-        n = PlyVertexSource(input_path).n_vertices
+        n = open_source(input_path).n_vertices
     except InputError:
         return False  # the in-core reader reports the problem
     limit = memory_limit if memory_limit is not None else default_memory_limit()
@@ -876,8 +878,9 @@ def mesh_file_streaming(
     chunk_points: int = DEFAULT_CHUNK_POINTS,
     progress: ProgressCallback | None = None,
     after_slice: Callable[[int], None] | None = None,
+    point_filter: PointFilter | None = None,
 ) -> StreamStats:
-    """Mesh a PLY point cloud into a PLY mesh without holding the whole cloud in memory.
+    """Mesh a point cloud (PLY, LAS or LAZ) into a PLY mesh without holding the whole cloud in memory.
 
     Parameters
     ----------
@@ -902,6 +905,8 @@ def mesh_file_streaming(
     progress : callable(stage, done, total), optional
     after_slice : callable(slice index), optional
         Called after each slice's faces are appended (for tests and progress bars).
+    point_filter : PointFilter, optional
+        Mesh and write only the points it keeps, as :func:`~hybrid_mesher.files.mesh_file` does.
 
     Returns
     -------
@@ -926,11 +931,12 @@ def mesh_file_streaming(
     check_output_path(input_path, output_path)
     with PeakMemoryMonitor() as monitor:
         with timer.phase("read"):
-            source = PlyVertexSource(input_path)
+            source = open_source(input_path, point_filter)
             bounds = scan_bounds(source, chunk_points)
         if settings.normals == "input" and not source.has_normals:
             raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
         stats.points = bounds.n_points
+        stats.points_filtered = getattr(source, "n_filtered", 0)
         stats.points_dropped = bounds.n_nonfinite
         if bounds.n_finite < 3:
             raise InputError(f"{source.name}: too few usable points: {bounds.n_finite} (at least 3 are needed)")
@@ -987,6 +993,7 @@ def mesh_file_streaming(
                     source.name, base, files, runner, writer, nonfinite, stats, timer, progress, after_slice
                 )
             stats.triangles = writer.faces_written
+    stats.points += stats.points_filtered  # (the rows above were numbered after filtering)
     stats.record(timer, monitor)
     logger.info(
         "%s: %d points, %d triangles, %d slices, peak %.0f MB", output_path, stats.points, stats.triangles,

@@ -99,7 +99,7 @@ def test_run_stats_json_and_report():
     assert stats.version == hybrid_mesher.__version__
     assert stats.faces_per_point == 2.0
     d = json.loads(stats.to_json())
-    assert list(d) == ["points", "points_used", "points_dropped", "triangles", "slices", "diameters",
+    assert list(d) == ["points", "points_used", "points_dropped", "points_filtered", "triangles", "slices", "diameters",
                        "holes_filled", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
                        "faces_per_point"]
     assert d["io_time_s"] == {"read": 1.25, "write": 0.5}
