@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# Mesh every .ply file of a folder with hybrid-mesh and print a summary table.
+# Mesh every point cloud of a folder (.ply, .las, .laz) with hybrid-mesh and print a summary table.
 #
 #   examples/batch_mesh.sh IN_DIR OUT_DIR [hybrid-mesh options...]
 #
-# IN_DIR/NAME.ply becomes OUT_DIR/NAME.ply, and its run report OUT_DIR/NAME.stats.json
-# (hybrid-mesh --stats-json). Options after OUT_DIR go to every run (e.g. --max-hole 0,
-# --memory-limit 2GB). A file that fails does not stop the batch: its error line goes
+# IN_DIR/NAME.ply (or NAME.las, NAME.laz) becomes OUT_DIR/NAME.ply, and its run report
+# OUT_DIR/NAME.stats.json (hybrid-mesh --stats-json). Options after OUT_DIR go to every
+# run (e.g. --max-hole 0, --memory-limit 2GB, or --classes ground for a folder of LAZ
+# tiles: a ground surface per tile). A file that fails does not stop the batch: its error line goes
 # to stderr and its row says why. The summary (file, points, triangles, seconds, peak
 # memory, status) goes to stdout.
 #
@@ -36,11 +37,15 @@ read -r -a mesh_cmd <<< "${HYBRID_MESH:-hybrid-mesh}"
 python=${PYTHON:-python3}
 
 shopt -s nullglob
-inputs=("$in_dir"/*.ply)
+shopt -s nocaseglob
+inputs=("$in_dir"/*.ply "$in_dir"/*.las "$in_dir"/*.laz)
+shopt -u nocaseglob
 if [[ ${#inputs[@]} -eq 0 ]]; then
-    echo "error: $in_dir: no .ply files" >&2
+    echo "error: $in_dir: no .ply, .las or .laz files" >&2
     exit 1
 fi
+# one sorted list whatever the suffix (tiles named by position then come in order)
+mapfile -d '' -t inputs < <(printf '%s\0' "${inputs[@]}" | LC_ALL=C sort -z)
 
 errlog=$(mktemp "${TMPDIR:-/tmp}/batch_mesh.XXXXXX") || exit 1
 trap 'rm -f -- "$errlog"' EXIT
@@ -57,9 +62,10 @@ n_failed=0
 stopped=0
 for input in "${inputs[@]}"; do
     name=$(basename -- "$input")
-    report="$out_dir/${name%.ply}.stats.json"
+    stem=${name%.*}
+    report="$out_dir/$stem.stats.json"
     rm -f -- "$report"  # a report left from an earlier batch must not pass for this run's
-    "${mesh_cmd[@]}" "$input" -o "$out_dir/$name" --stats-json "$report" "$@" 2>"$errlog"
+    "${mesh_cmd[@]}" "$input" -o "$out_dir/$stem.ply" --stats-json "$report" "$@" 2>"$errlog"
     code=$?
     case $code in
         0) status=ok ;;

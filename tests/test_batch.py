@@ -114,7 +114,7 @@ def test_batch_on_a_folder_without_clouds(tmp_path):
     (tmp_path / "in").mkdir()
     proc = batch(tmp_path / "in", tmp_path / "out")
     assert proc.returncode == 1
-    assert proc.stderr == f"error: {tmp_path}/in: no .ply files\n"
+    assert proc.stderr == f"error: {tmp_path}/in: no .ply, .las or .laz files\n"
 
 
 def test_batch_on_the_shared_bunny_scans(tmp_path, shared_data):
@@ -132,3 +132,27 @@ def test_batch_on_the_shared_bunny_scans(tmp_path, shared_data):
                                                   ("bun_zipper_res4.ply", "453", "ok")]
     assert all(int(r[2]) > 1.5 * int(r[1]) for r in rows)
     assert np.all([float(r[4]) > 0 for r in rows])
+
+
+def test_batch_meshes_laz_tiles_with_the_options(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    x, y = np.meshgrid(np.arange(20.0), np.arange(20.0), indexing="ij")
+    for k, name in enumerate(["b.laz", "a.LAS"]):
+        las = laspy.LasData(laspy.LasHeader(point_format=1, version="1.2"))
+        las.header.offsets, las.header.scales = np.array([600_000.0, 4_100_000.0, 0.0]), np.array([0.001] * 3)
+        las.x, las.y = x.ravel() + 600_000 + 20 * k, y.ravel() + 4_100_000
+        las.z = 0.1 * np.sin(x.ravel())
+        las.classification = np.where(x.ravel() < 10, 2, 6).astype(np.uint8)
+        las.write(str(tiles / name))
+    out = tmp_path / "dtm"
+    proc = batch(tiles, out, "--classes", "ground")
+    assert proc.returncode == 0, proc.stderr
+    _, rows, last = summary(proc.stdout)
+    assert [r[0] for r in rows] == ["a.LAS", "b.laz"] and last == "2 files: 2 meshed, 0 failed"
+    for stem in ("a", "b"):
+        d = json.loads((out / f"{stem}.stats.json").read_text())
+        assert (d["points"], d["points_filtered"]) == (400, 200)
+        v = plyfile.PlyData.read(str(out / f"{stem}.ply"))["vertex"].data
+        assert len(v) == 200 and (v["classification"] == 2).all()

@@ -219,3 +219,97 @@ def test_mutated_ply_files_never_crash_the_command(tmp_path):
     # the fuzzer reaches both outcomes and both encodings, or it tests nothing
     assert outcomes[0] >= 0.1 * CASES and outcomes[1] >= 0.3 * CASES
     assert min(formats.values()) >= 0.3 * CASES
+
+
+# --------------------------------------------------------------------------- LAS / LAZ
+
+LAS_CASES = 400
+#: header fields worth aiming at: (offset, size) of version, header size, offset to points,
+#: VLR count, point format, record length, legacy point count, scales, offsets, 1.4 count
+LAS_FIELDS = [(24, 2), (94, 2), (96, 4), (100, 4), (104, 1), (105, 2), (107, 4), (131, 24), (155, 24), (247, 8)]
+
+
+def las_seed_files(folder: Path) -> dict[str, bytes]:
+    """Small valid LAS and LAZ files (point formats 1, 3 and 6), by name."""
+    laspy = pytest.importorskip("laspy")
+    seeds = {}
+    for name, fmt, version, suffix in [("las_pf1", 1, "1.2", ".las"), ("laz_pf3", 3, "1.2", ".laz"),
+                                       ("laz_pf6", 6, "1.4", ".laz"), ("las_pf6", 6, "1.4", ".las")]:
+        points, _ = sphere_cloud(60)
+        header = laspy.LasHeader(point_format=fmt, version=version)
+        header.scales, header.offsets = np.array([1e-4] * 3), np.array([1000.0, 2000.0, 0.0])
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = (points * 10 + [1000.0, 2000.0, 0.0]).T
+        las.intensity = np.arange(60, dtype=np.uint16)
+        las.classification = np.where(points[:, 2] > 0, 2, 1).astype(np.uint8)
+        path = folder / f"{name}{suffix}"
+        las.write(str(path))
+        seeds[name] = path.read_bytes()
+    return seeds
+
+
+def mutate_las(data: bytes, rng: random.Random) -> tuple[bytes, str]:
+    """One random mutation of a LAS/LAZ file and its name."""
+    data = bytearray(data)
+    kind = rng.choice(["flip", "truncate", "garbage", "field", "field", "points"])
+    start = int.from_bytes(data[96:100], "little") if len(data) >= 100 else 0
+    if kind == "flip" and data:
+        for _ in range(rng.randint(1, 8)):
+            i = rng.randrange(len(data))
+            data[i] ^= 1 << rng.randrange(8)
+    elif kind == "truncate" and data:
+        data = data[: rng.randrange(len(data))]
+    elif kind == "garbage":
+        i = rng.randrange(len(data) + 1)
+        data[i:i] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 48)))
+    elif kind == "field":
+        offset, size = rng.choice(LAS_FIELDS)
+        if offset + size <= len(data):
+            value = rng.choice([0, 1, 2, 11, 42, 255, 2**31, 2**63, -1, rng.randrange(1 << (8 * size))])
+            data[offset:offset + size] = (value % (1 << (8 * size))).to_bytes(size, "little")
+    elif start < len(data):  # "points": bytes of the point data
+        for _ in range(rng.randint(1, 16)):
+            data[rng.randrange(start, len(data))] = rng.randrange(256)
+    return bytes(data), kind
+
+
+@pytest.mark.skipif(not hasattr(signal, "setitimer"), reason="needs signal.setitimer for the hang guard")
+def test_mutated_las_files_never_crash_the_command(tmp_path):
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("the hang guard needs the main thread")
+    seeds = las_seed_files(tmp_path)
+    names = sorted(seeds)
+    rng = random.Random(SEED + 1)
+    runner = CliRunner()
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    out = out_dir / "mesh.ply"
+    failures, outcomes = [], collections.Counter()
+    previous = signal.signal(signal.SIGALRM, _alarm)
+    try:
+        for case in range(LAS_CASES):
+            name = rng.choice(names)
+            data, kind = mutate_las(seeds[name], rng)
+            in_path = tmp_path / ("case.laz" if name.startswith("laz") else "case.las")
+            in_path.write_bytes(data)
+            for p in out_dir.iterdir():
+                p.unlink()
+            args = [str(in_path), "-o", str(out)] + (["--slices", "2"] if case % 3 == 0 else [])
+            args += ["--classes", "2"] if case % 5 == 0 else []
+            signal.setitimer(signal.ITIMER_REAL, CASE_TIMEOUT)
+            try:
+                result = runner.invoke(main, args)
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+            outcomes[result.exit_code] += 1
+            problem = check_case(result, out_dir, out)
+            if problem is not None:
+                keep = tmp_path / f"failure{len(failures)}{in_path.suffix}"
+                keep.write_bytes(data)
+                failures.append(f"case {case} ({name}, {kind}, {' '.join(args[3:]) or 'in-core'}): {problem} "
+                                f"[input kept as {keep}]")
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+    print(f"\n{LAS_CASES} mutated LAS/LAZ files; exit codes {dict(sorted(outcomes.items()))}")
+    assert not failures, "\n".join(failures[:20])
+    assert outcomes[0] >= 0.1 * LAS_CASES and outcomes[1] >= 0.3 * LAS_CASES

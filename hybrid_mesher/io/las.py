@@ -82,6 +82,11 @@ STANDARD_TYPES: dict[str, str] = {
 _COORDS = ("X", "Y", "Z")
 _PLY_KINDS = {"i1", "u1", "i2", "u2", "i4", "u4", "f4", "f8"}
 _SIGNATURE = b"LASF"
+#: bytes of the LAS 1.0-1.2 header, which every version starts with
+_HEADER_MIN = 227
+#: points per byte of LAZ data beyond which a header's point count is taken as corrupt (LAZ
+#: holds a point in 2-10 bytes; even constant points need more than 1/1000 byte each)
+_MAX_COMPRESSION = 1000
 
 
 def is_las(path: str | os.PathLike) -> bool:
@@ -170,12 +175,15 @@ class _Opened:
             if size == 0:
                 raise InputError(f"{path}: file is empty")
             with open(path, "rb") as f:
-                head = f.read(4)
+                head = f.read(_HEADER_MIN)
         except OSError as e:
             raise read_error(path, e) from None
-        if head != _SIGNATURE:
+        if head[:4] != _SIGNATURE:
             raise InputError(f"{path}: not a LAS file (no LASF signature)")
         self.size = size
+        if len(head) == _HEADER_MIN and head[104] & 0xC0:  # the point format's LAZ bits
+            # before laspy.open, which makes lazrs read the chunk table
+            self._check_chunk_table(int.from_bytes(head[96:100], "little"))
         try:
             reader = laspy.open(path)
         except laspy.errors.PointFormatNotSupported as e:
@@ -220,6 +228,41 @@ class _Opened:
                 )
         elif self.n_points and start >= self.size:
             raise InputError(f"{path}: truncated data: the file ends before the point data")
+        if self.compressed and self.n_points > _MAX_COMPRESSION * (self.size - start):
+            # a corrupt count would otherwise have the whole declared size allocated first
+            raise InputError(
+                f"{path}: malformed LAS header: {self.n_points:,} points cannot be held in "
+                f"{self.size - start:,} bytes of compressed data"
+            )
+
+    def _check_chunk_table(self, start: int) -> None:
+        """The chunk count of a LAZ chunk table must fit the file.
+
+        lazrs allocates the table before reading it, and a corrupt count makes that
+        allocation abort the whole process: it is checked here first. The table's
+        position is the 8 bytes at the start of the point data (-1: the file's last 8
+        bytes hold it), and the table starts with a version and the count, 4 bytes each.
+        """
+        try:
+            with open(self.name, "rb") as f:
+                f.seek(start)
+                where = int.from_bytes(f.read(8), "little", signed=True)
+                if where == -1 and self.size >= 8:
+                    f.seek(self.size - 8)
+                    where = int.from_bytes(f.read(8), "little", signed=True)
+                if not start + 8 <= where <= self.size - 8:
+                    return  # no table where it is said to be: lazrs reports that itself
+                f.seek(where)
+                table = f.read(8)
+        except OSError as e:
+            raise read_error(self.name, e) from None
+        chunks = int.from_bytes(table[4:8], "little")
+        # every chunk holds at least one byte of compressed data
+        if chunks > where - start:
+            raise InputError(
+                f"{self.name}: corrupt LAZ data: the chunk table lists {chunks:,} chunks in "
+                f"{where - start:,} bytes of points"
+            )
 
     def close(self) -> None:
         self.reader.close()
