@@ -82,8 +82,9 @@ STANDARD_TYPES: dict[str, str] = {
 _COORDS = ("X", "Y", "Z")
 _PLY_KINDS = {"i1", "u1", "i2", "u2", "i4", "u4", "f4", "f8"}
 _SIGNATURE = b"LASF"
-#: bytes of the LAS 1.0-1.2 header, which every version starts with
+#: bytes of the LAS 1.0-1.2 header, which every version starts with, and of the 1.4 header
 _HEADER_MIN = 227
+_HEADER_14 = 375
 #: points per byte of LAZ data beyond which a header's point count is taken as corrupt (LAZ
 #: holds a point in 2-10 bytes; even constant points need more than 1/1000 byte each)
 _MAX_COMPRESSION = 1000
@@ -175,13 +176,14 @@ class _Opened:
             if size == 0:
                 raise InputError(f"{path}: file is empty")
             with open(path, "rb") as f:
-                head = f.read(_HEADER_MIN)
+                head = f.read(_HEADER_14)
         except OSError as e:
             raise read_error(path, e) from None
         if head[:4] != _SIGNATURE:
             raise InputError(f"{path}: not a LAS file (no LASF signature)")
         self.size = size
-        if len(head) == _HEADER_MIN and head[104] & 0xC0:  # the point format's LAZ bits
+        self._check_record_counts(head)
+        if len(head) >= _HEADER_MIN and head[104] & 0xC0:  # the point format's LAZ bits
             # before laspy.open, which makes lazrs read the chunk table
             self._check_chunk_table(int.from_bytes(head[96:100], "little"))
         try:
@@ -234,6 +236,21 @@ class _Opened:
                 f"{path}: malformed LAS header: {self.n_points:,} points cannot be held in "
                 f"{self.size - start:,} bytes of compressed data"
             )
+
+    def _check_record_counts(self, head: bytes) -> None:
+        """The header's (extended) variable length record counts must fit the file:
+        laspy reads that many records before anything else, and a corrupt count of
+        four billion would keep it reading for hours."""
+        if len(head) < _HEADER_MIN:
+            return  # laspy reports the short header
+        counts = [("variable length records", int.from_bytes(head[100:104], "little"), 54)]
+        if head[25] >= 4 and len(head) >= _HEADER_14:  # LAS 1.4: extended records
+            counts.append(("extended variable length records", int.from_bytes(head[243:247], "little"), 60))
+        for what, n, size in counts:
+            if n * size > self.size:
+                raise InputError(
+                    f"{self.name}: malformed LAS header: {n:,} {what} cannot fit in {self.size:,} bytes"
+                )
 
     def _check_chunk_table(self, start: int) -> None:
         """The chunk count of a LAZ chunk table must fit the file.
