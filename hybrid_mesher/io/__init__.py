@@ -1,4 +1,4 @@
-"""PLY input and output: point clouds in, triangle meshes out."""
+"""Point clouds in (PLY; LAS/LAZ and E57 with the optional extras), PLY triangle meshes out."""
 
 from __future__ import annotations
 

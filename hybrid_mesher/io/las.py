@@ -306,8 +306,6 @@ class _Opened:
                 start += len(record)
         except InputError:
             raise
-        except GeneratorExit:
-            raise
         except Exception as e:  # lazrs and laspy raise plain exceptions on corrupt data
             raise self.fail(e) from None
         if start != self.n_points:
