@@ -353,3 +353,19 @@ def test_terrascan_tile_ground_only(shared_data):
     source = LasVertexSource(tiles[0])
     head = next(iter(source.iter_chunks(1000)))[1]
     assert head.tobytes() == v[:1000].tobytes()
+
+
+def test_shipped_real_tile(tmp_path):
+    tile = Path(__file__).resolve().parent.parent / "examples" / "data" / "autzen_crop.laz"
+    cloud = read_las(tile)
+    assert len(cloud) == 6083 and np.count_nonzero(cloud.vertex["classification"] == 2) == 1276
+    assert cloud.points[:, 0].min() > 636_500  # projected coordinates, as stored
+    for extra in ([], ["--slices", "2", "--workers", "1"]):
+        out = tmp_path / f"g{len(extra)}.ply"
+        r = run([tile, "-o", out, "--classes", "ground"] + extra)
+        assert r.exit_code == 0, r.output
+        v = read_ply(out)["vertex"].data
+        assert len(v) == 1276 and (v["classification"] == 2).all()
+        report = mesh_report(faces_of(out), len(v))
+        assert report.edges_nonmanifold == 0 and report.edges_orientation_conflict == 0
+        assert report.faces > len(v)
