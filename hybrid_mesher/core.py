@@ -187,6 +187,17 @@ def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: S
     return estimated, "estimated"
 
 
+#: with the default ``max_hole``, holes wider than this many radii of the largest ball stay
+#: open (point-free openings of the object: a scan's base or border), see
+#: :func:`~hybrid_mesher.holes.fill_holes`; the limit grows with a larger ``max_hole``
+HOLE_WIDTH_BALLS = 1.0
+
+
+def hole_width_limit(settings: Settings, largest_diameter: float) -> float:
+    """Widest hole filled: ``HOLE_WIDTH_BALLS`` radii of the largest ball for the default
+    ``max_hole``, in proportion for another (a user asking for longer loops asks for wider
+    holes too)."""
+    return HOLE_WIDTH_BALLS * 0.5 * largest_diameter * settings.max_hole / Settings.max_hole
 #: unreached points are inserted into the surface when at most this many initial ball
 #: diameters away from it along their normal (about half the spacing of a lattice)
 INSERT_DISTANCE = 0.25
@@ -365,7 +376,7 @@ def reconstruct(
         # (which keeps nearly every loop on the compiled path)
         filled = fill_holes(
             local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=unreached,
-            insert_later=settings.insert_unreached,
+            insert_later=settings.insert_unreached, max_width=hole_width_limit(settings, diameters[-1]),
         )
         faces_local = np.asarray(filled.faces)
         stats.holes_found = filled.holes_found

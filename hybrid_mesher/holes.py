@@ -1053,8 +1053,25 @@ def _loops_holding(b: _Boundary, keys: np.ndarray) -> np.ndarray:
     return has
 
 
+def _loop_widths(points: np.ndarray, b: _Boundary) -> np.ndarray:
+    """(n_cycles,) float64: twice the area over the perimeter of each boundary cycle (its
+    radius for a round hole, its width for a long crack)."""
+    seq, starts = b.cycle_edges, b.cycle_starts
+    sizes = np.diff(starts)
+    out = np.zeros(len(sizes))
+    nz = sizes > 0
+    if not nz.any():
+        return out
+    pf, pt = points[b.b_from[seq]], points[b.b_to[seq]]
+    area = 0.5 * np.linalg.norm(np.add.reduceat(np.cross(pf, pt), starts[:-1][nz], axis=0), axis=1)
+    perimeter = np.add.reduceat(np.linalg.norm(pt - pf, axis=1), starts[:-1][nz])
+    out[nz] = 2.0 * area / np.maximum(perimeter, 1e-300)
+    return out
+
+
 def _fill_round(
-    points, normals, faces, unreached, max_hole_edges, required_edges=None, excluded_edges=None, insert_later=False
+    points, normals, faces, unreached, max_hole_edges, required_edges=None, excluded_edges=None, insert_later=False,
+    max_width=None,
 ):
     """One filling round over the closed loops of ``faces``.
 
@@ -1068,6 +1085,8 @@ def _fill_round(
     sizes = np.diff(starts)
     closed = b.cycle_closed
     eligible = closed & (sizes >= 3) & (sizes <= max_hole_edges)
+    if max_width is not None and eligible.any():
+        eligible &= _loop_widths(points, b) <= max_width
     if required_edges is not None and eligible.any():
         eligible &= _loops_holding(b, required_edges)
     if excluded_edges is not None and len(excluded_edges) and eligible.any():
@@ -1176,7 +1195,7 @@ RING_GROWTH = 3
 RING_ROUNDS = 2
 
 
-def _ring_round(points, normals, faces, removable, unreached, max_hole_edges):
+def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, max_width=None):
     """Close small loops that no patch fits as they are (a diagonal the patch needs is already
     an edge elsewhere, a loop pinched or folded by noise) by opening them up: the faces around
     the loop's vertices are removed, and the larger loop left is filled with the loop's former
@@ -1198,6 +1217,8 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges):
     b = _boundary(points, faces)
     sizes = np.diff(b.cycle_starts)
     small = b.cycle_closed & (sizes >= 3) & (sizes <= max_hole_edges)
+    if max_width is not None and small.any():
+        small &= _loop_widths(points, b) <= max_width
     if not small.any():
         return empty, empty, []
     loop_of_edge = np.repeat(np.arange(len(sizes)), sizes)
@@ -1228,7 +1249,7 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges):
     ring_loop = np.tile(owner[ring_ids], 3)
     required = np.unique(reversed_keys)
     # boundary edges of loops too large to fill: a merged loop holding one is left alone
-    large = b.cycle_closed & (sizes > max_hole_edges)
+    large = b.cycle_closed & (sizes >= 3) & ~small
     excluded = np.unique((b.b_from * nk + b.b_to)[b.cycle_edges[large[loop_of_edge]]])
     keep = np.ones(len(faces), bool)
     keep[ring_ids] = False
@@ -1306,6 +1327,7 @@ def fill_holes(
     unreached: np.ndarray | None = None,
     removable: np.ndarray | None = None,
     insert_later: bool = False,
+    max_width: float | None = None,
 ) -> HoleFillResult:
     """Close the small holes of a triangle mesh with Delaunay patches.
 
@@ -1335,6 +1357,10 @@ def fill_holes(
     insert_later : bool
         The caller inserts the unreached points into the mesh afterwards: small loops near
         them need not take them (their patches stay on the compiled path).
+    max_width : float or None
+        Loops wider than this (twice their area over their perimeter: the radius of a round
+        hole, the width of a crack) stay open: a point-free opening wider than the largest
+        ball is part of the object (a scan's base, an edge), not a gap the balls missed.
 
     Returns
     -------
@@ -1358,7 +1384,7 @@ def fill_holes(
             raise InputError(f"removable must have shape ({len(faces)},), got {removable.shape}")
     n = len(points)
     b, patches, joined, failed, points_added, eligible = _fill_round(
-        points, normals, faces, unreached, max_hole_edges, insert_later=insert_later
+        points, normals, faces, unreached, max_hole_edges, insert_later=insert_later, max_width=max_width
     )
     closed = b.cycle_closed
     sizes = np.diff(b.cycle_starts)
@@ -1439,7 +1465,7 @@ def fill_holes(
         used = np.zeros(n, bool)
         used[current.ravel()] = True
         unreached3 = ~used if unreached is None else (unreached | ~used)
-        gone, gone_label, new3 = _ring_round(points, normals, current, can_go, unreached3, max_hole_edges)
+        gone, gone_label, new3 = _ring_round(points, normals, current, can_go, unreached3, max_hole_edges, max_width)
         if not len(gone):
             break
         if len(gone):

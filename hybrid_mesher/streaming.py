@@ -277,6 +277,7 @@ def mesh_slice(
     filled = fill_holes(
         points, result.normals, faces, max_hole_edges=settings.max_hole, unreached=~used,
         removable=np.arange(len(faces)) >= n_init,
+        max_width=core.hole_width_limit(settings, settings.diameters(settings.diameter)[-1]),
     )
     kept = len(faces) - len(filled.faces_removed)
     patches = np.asarray(filled.faces[kept:], np.int64)

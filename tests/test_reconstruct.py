@@ -222,9 +222,17 @@ def _assert_outward(points, faces):
     assert ((np.cross(b - a, c - a) * (a + b + c)).sum(axis=1) > 0).all()
 
 
-@pytest.mark.parametrize("cap_radius", [1.0, 1.5], ids=["2-diameters", "3-diameters"])
-def test_small_holes_in_a_sphere_close_onto_it(cap_radius):
-    points, normals, d0 = _sphere_with_caps_removed(cap_radius, [10, 1500, 3000, 4500])
+def test_an_opening_wider_than_the_largest_ball_stays_open():
+    """A point-free cap 3 diameters across (wider than the largest ball, 2.25 diameters) is
+    an opening of the object, as a scan's base is: it stays open, with everything else closed."""
+    points, normals, d0 = _sphere_with_caps_removed(1.5, [1500])
+    report = mesh_report(reconstruct(points, normals).faces, len(points))
+    assert report.is_clean, report
+    assert report.boundary_loops == 1, report
+
+
+def test_small_holes_in_a_sphere_close_onto_it():
+    points, normals, d0 = _sphere_with_caps_removed(1.0, [10, 1500, 3000, 4500])  # 2 diameters across
     pivot_only = mesh_report(reconstruct(points, normals, settings=Settings(max_hole=0)).faces, len(points))
     assert pivot_only.edges_boundary > 0  # the balls alone leave some of the holes open
     result = reconstruct(points, normals)
