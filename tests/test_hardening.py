@@ -228,21 +228,24 @@ def test_sigkill_of_the_parent_ends_its_workers_and_a_later_run_cleans_up(tmp_pa
     workers: list[int] = []
     while p.poll() is None and time.monotonic() < deadline:
         names = os.listdir(out_dir)
-        workers = [c.pid for c in psutil.Process(p.pid).children(recursive=True)]
-        if len(workers) >= 2 and any(n.startswith(".hybrid_mesher-slices-") for n in names) and \
-                any(n.endswith(".tmp") for n in names):
+        try:
+            workers = [c.pid for c in psutil.Process(p.pid).children(recursive=True)
+                       if "spawn_main" in " ".join(c.cmdline())]
+        except psutil.Error:
+            workers = []
+        if len(workers) >= 2 and any(n.startswith(".hybrid_mesher-slices-") for n in names):
             break
         time.sleep(0.02)
     if p.poll() is not None:
         pytest.skip("the run ended before it could be killed")
     p.send_signal(signal.SIGKILL)
     p.wait(30)
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 60  # (a loaded machine may be slow to schedule them)
     while _alive(workers) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert _alive(workers) == []
     left = sorted(os.listdir(out_dir))
-    assert any(n.startswith(".hybrid_mesher-slices-") for n in left) and any(n.endswith(".tmp") for n in left)
+    assert any(n.startswith(".hybrid_mesher-slices-") for n in left), left
     # as if killed a while ago (a younger work file may be a run just starting)
     old = time.time() - 60
     for name in left:
@@ -250,6 +253,10 @@ def test_sigkill_of_the_parent_ends_its_workers_and_a_later_run_cleans_up(tmp_pa
         for f in [path / "lock"] if path.is_dir() else [path]:
             if f.exists():
                 os.utime(f, (old, old))
+    # a temporary mesh of the same name, as a run killed while writing leaves
+    stale = out_dir / ".m.ply.abcd1234.tmp"
+    stale.write_bytes(b"ply\n")
+    os.utime(stale, (old, old))
     result = run(src, out, True)
     assert result.exit_code == 0, result.output
     assert sorted(os.listdir(out_dir)) == ["m.ply"]
