@@ -129,7 +129,7 @@ class PlyVertexSource:
         for e in header.elements:
             if e.count < 0:
                 raise InputError(f"{self.name}: malformed header: element {e.name!r} has negative count {e.count}")
-        self.has_normals = all(n in prop_names for n in _NORMAL_NAMES)
+        self.has_normals = all(n in self.vertex_dtype.names for n in _NORMAL_NAMES)  # (scalars only)
         self.property_names = prop_names
 
         # Where the vertex rows start: binary needs byte offsets of fixed-size rows of
@@ -208,9 +208,10 @@ class PlyVertexSource:
                 for p in element.properties:
                     if isinstance(p, plyfile.PlyListProperty):
                         try:
-                            lengths[p.name] = max(0, int(tokens[at]))
-                        except (IndexError, ValueError):
-                            return lengths  # a malformed first row: parsing it says why
+                            # (at most the row's tokens: a malformed first row, parsing it says why)
+                            lengths[p.name] = min(max(0, int(tokens[at])), len(tokens))
+                        except (IndexError, ValueError, OverflowError):
+                            return lengths
                         at += 1 + lengths[p.name]
                     else:
                         at += 1
@@ -226,6 +227,9 @@ class PlyVertexSource:
         for p in element.properties:
             if isinstance(p, plyfile.PlyListProperty):
                 len_t, val_t = (np.dtype(t) for t in p.list_dtype(byte_order))
+                if len_t.kind not in "iu":
+                    raise InputError(f"{self.name}: malformed header: list property {p.name!r} has a "
+                                     f"non-integer length type")
                 raw = f.read(len_t.itemsize)
                 if len(raw) < len_t.itemsize:
                     return None
@@ -384,6 +388,17 @@ class PlyVertexSource:
     def _diagnose_ascii(self, block: list[str], start: int) -> str:
         """Message for the first bad row of a block that failed to parse (error path only)."""
         props = self.property_names
+        if self.list_properties:
+            # rows with lists: find the first row that does not parse on its own
+            for r, line in enumerate(block):
+                if "\ufffd" in line:
+                    return f"{self.name}: malformed data: non-ASCII bytes in ASCII data"
+                try:
+                    ok = len(np.loadtxt([line], dtype=self._row_dtype, comments=None, ndmin=1)) == 1
+                except ValueError:
+                    ok = False
+                if not ok:
+                    return f"{self.name}: malformed data: element 'vertex': row {start + r}: malformed input"
         for r, line in enumerate(block):
             if "\ufffd" in line:  # a byte that is not ASCII (see _iter_ascii), as read_cloud says
                 return f"{self.name}: malformed data: non-ASCII bytes in ASCII data"
@@ -396,6 +411,8 @@ class PlyVertexSource:
             if len(fields) > len(props):
                 return f"{where}: expected end-of-line"
             for name, text in zip(props, fields):
+                if name not in self.vertex_dtype.names:
+                    continue  # (a list: its tokens do not line up with the properties)
                 try:
                     self.vertex_dtype[name].type(text)
                 except (ValueError, OverflowError):
