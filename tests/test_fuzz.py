@@ -258,7 +258,9 @@ def awkward_file(path: Path, rng: random.Random) -> tuple[str, bool]:
             v["labels"][k] = np.arange(width, dtype=np.int32)
         vertex = v
     element = plyfile.PlyElement.describe(vertex, "vertex", len_types={"labels": "u1"}, val_types={"labels": "i4"})
-    plyfile.PlyData([element], text=text, byte_order=rng.choice(["<", ">"])).write(str(path))
+    # (plyfile writes the rows of an element with a list property in native byte order)
+    order = "<" if "list" in kinds else rng.choice(["<", ">"])
+    plyfile.PlyData([element], text=text, byte_order=order).write(str(path))
     if "blank" in kinds:
         data = path.read_bytes()
         head = data.index(b"end_header\n") + len(b"end_header\n")
