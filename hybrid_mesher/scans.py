@@ -502,12 +502,17 @@ def select_best_views(
             reach = cover_radius * spacing[o]
             if trees[i] is not None and not _bbox_overlap(lo[i], hi[i], lo[o], hi[o], reach):
                 continue
-            d, j = tree.query(p[r], distance_upper_bound=reach, workers=-1)
+            # a point one scan covers better is left out whatever the others say: only the
+            # points still kept are looked up (scans seen many times over cost no more)
+            active = r[~drop[r]]
+            if len(active) == 0:
+                break
+            d, j = tree.query(p[active], distance_upper_bound=reach, workers=-1)
             near = np.isfinite(d)
             if not near.any():
                 continue
             q = rows[o][j[near]]
-            mine = r[near]
+            mine = active[near]
             better = (confidence[q] > confidence[mine]) | ((confidence[q] == confidence[mine]) & (o < i))
             agree = np.einsum("ij,ij->i", nrm[mine], nrm[q]) > min_cos
             drop[mine[better & agree]] = True

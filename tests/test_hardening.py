@@ -677,3 +677,28 @@ def test_a_memory_limit_too_small_is_named_as_given(tmp_path, out_dir):
     assert last.startswith(f"Error: --memory-limit of {221 * 2**20} bytes ({2**20} left for a slice after the "
                            "program's own 220 MiB) is too small: "), last
     assert os.listdir(out_dir) == []
+
+
+# --------------------------------------------------------------------------- many scans
+
+
+def test_one_layer_of_many_overlapping_scans_costs_lookups_linear_in_the_scans(monkeypatch):
+    import hybrid_mesher.scans as scans
+
+    lookups = []
+
+    class CountingTree(scans.cKDTree):
+        def query(self, x, *a, **k):
+            lookups.append(len(x))
+            return super().query(x, *a, **k)
+
+    monkeypatch.setattr(scans, "cKDTree", CountingTree)
+    points, normals = sphere_cloud(200)
+    k = 40  # one scan listed k times
+    p, n = np.tile(points, (k, 1)), np.tile(normals, (k, 1))
+    index = np.repeat(np.arange(k), len(points))
+    keep = scans.select_best_views(p, n, index, np.full((k, 4), np.nan))
+    # ties go to the scan listed first: it alone is kept
+    assert np.array_equal(keep, index == 0)
+    # each scan's points are looked up until they are left out, not once per other scan
+    assert len(lookups) <= 3 * k, len(lookups)
