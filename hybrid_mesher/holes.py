@@ -118,7 +118,7 @@ class _Boundary:
     cycle_closed: np.ndarray  # (n_cycles,) bool False for chains the walk could not close
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
     """Boundary edge leaving the end vertex of ``cur`` in the same face fan (-1 if none)."""
     h = he_next[b_he[cur]]
@@ -133,7 +133,7 @@ def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
     return -1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_area):
     """Unused boundary edge leaving the end of ``cur`` with the smallest clockwise turn from
     the reversed incoming edge, in the tangent plane of the incoming edge's face (-1 if none)."""
@@ -415,7 +415,7 @@ def boundary_cycles(points: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _segments_touch(ax, ay, bx, by, cx, cy, dx, dy, tol):
     """Do the closed segments a-b and c-d share a point? (orientations below ``tol`` count as 0)"""
     if max(ax, bx) < min(cx, dx) or max(cx, dx) < min(ax, bx):
@@ -494,7 +494,7 @@ def _points_in_polygon(q, p):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _triangle_weight(p, i, m, j, k, nref, rim_normals, min_quality, rim_min_cos, shape_weight):
     """Cost of the patch triangle (j, m, i) of loop polygon ``p``; inf when it is unacceptable."""
     ax, ay, az = p[j, 0], p[j, 1], p[j, 2]

@@ -93,7 +93,7 @@ class _Grid:
 _HASH_MULTIPLIER = np.uint64(11400714819323198485)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _hash_slot(key, mask):
     return np.int64(((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)) & np.uint64(mask))
 
@@ -109,7 +109,7 @@ def _fill_hash(table, cell_keys):
         table[h, 1] = c
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _hash_find(table, key):
     """Cell number of an occupied cell's key, or -1."""
     mask = table.shape[0] - 1
@@ -205,7 +205,7 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
 # --------------------------------------------------------------------------- kernel helpers
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _cell_of(x, y, z, origin, cell):
     return (
         np.int64(math.floor((x - origin[0]) / cell)),
@@ -214,7 +214,7 @@ def _cell_of(x, y, z, origin, cell):
     )
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _cell_number(i, j, k, dims, keys):
     """Number of the occupied cell (i, j, k), or -1 when it is empty or out of bounds."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
@@ -222,7 +222,7 @@ def _cell_number(i, j, k, dims, keys):
     return _hash_find(keys, i * dims[3] + j * dims[4] + k * dims[5])
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _cell_range(i, j, k, dims, keys, starts):
     """Range in ``order`` of the points in cell (i, j, k); empty when out of bounds."""
     c = _cell_number(i, j, k, dims, keys)
@@ -231,7 +231,7 @@ def _cell_range(i, j, k, dims, keys, starts):
     return starts[c], starts[c + 1]
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     """Range in ``order`` of block ``r`` of the 27 cells around cell (ci, cj, ck).
 
@@ -244,10 +244,10 @@ def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     return _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
-    ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, i, j, k)
+    ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(i), np.int64(j), np.int64(k))
     n2 = nx * nx + ny * ny + nz * nz
     a2 = ax * ax + ay * ay + az * az
     b2 = bx * bx + by * by + bz * bz
@@ -264,11 +264,11 @@ def _circumcenter(P, i, j, k):
     return True, P[i, 0] + cx, P[i, 1] + cy, P[i, 2] + cz, r2, nx, ny, nz
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _ball_center(P, i, j, k, radius, side):
     """Center of the ball of ``radius`` through points i, j, k on the ``side`` (+1/-1) of
     the oriented normal (pj-pi)x(pk-pi). Returns ok, center, unit normal."""
-    ok, cx, cy, cz, r2, nx, ny, nz = _circumcenter(P, i, j, k)
+    ok, cx, cy, cz, r2, nx, ny, nz = _circumcenter(P, np.int64(i), np.int64(j), np.int64(k))
     if not ok:
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     h2 = radius * radius - r2
@@ -282,7 +282,7 @@ def _ball_center(P, i, j, k, radius, side):
     return True, cx + h * nx, cy + h * ny, cz + h * nz, nx, ny, nz
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _find_edge(vhead, ev, enext, a, b):
     e = vhead[a]
     while e >= 0:
@@ -297,7 +297,7 @@ def _find_edge(vhead, ev, enext, a, b):
     return -1
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _on_front(vhead, ev, enext, enf, v):
     """True when vertex v has an incident edge used by only one face."""
     e = vhead[v]
@@ -308,7 +308,7 @@ def _on_front(vhead, ev, enext, enf, v):
     return False
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _new_edge(a, b, opp, ev, eopp, eopp2, enf, enext, vhead, counters, stamp):
     e = counters[4]
     if e >= 0:  # a released slot
@@ -331,7 +331,7 @@ def _new_edge(a, b, opp, ev, eopp, eopp2, enf, enext, vhead, counters, stamp):
     return e
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _push(queue, inq, counters, e):
     if inq[e]:
         return
@@ -341,7 +341,7 @@ def _push(queue, inq, counters, e):
     inq[e] = True
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _unlink(v, e, ev, enext, vhead):
     """Take edge e out of vertex v's list (v is closed: an empty list becomes -2)."""
     prev = -1
@@ -358,7 +358,7 @@ def _unlink(v, e, ev, enext, vhead):
         enext[prev, 1] = nxt
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _release_edge(e, ev, enf, enext, vhead, counters):
     """Free the slot of an interior edge between two closed vertices."""
     _unlink(ev[e, 0], e, ev, enext, vhead)
@@ -369,7 +369,7 @@ def _release_edge(e, ev, enf, enext, vhead, counters):
     counters[7] += 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _release_vertex(u, ev, enf, enext, vhead, counters, inq):
     """Vertex u has no front edge left, so no face will ever be added at it: free its edges
     whose other end is closed too (no test looks at edges between closed vertices).
@@ -378,12 +378,12 @@ def _release_vertex(u, ev, enf, enext, vhead, counters, inq):
     while e >= 0:
         s = 0 if ev[e, 0] == u else 1
         nxt = enext[e, s]
-        if not inq[e] and not _on_front(vhead, ev, enext, enf, ev[e, 1 - s]):
+        if not inq[e] and not _on_front(vhead, ev, enext, enf, np.int64(ev[e, 1 - s])):
             _release_edge(e, ev, enf, enext, vhead, counters)
         e = nxt
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, release):
     """Append triangle (a, b, c); glue to existing front edges, create the others; with
     ``release``, free the edges around vertices it closes."""
@@ -410,10 +410,10 @@ def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queu
                 _release_vertex(u, ev, enf, enext, vhead, counters, inq)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _inside_wedge(P, v, p, q, dx, dy, dz):
     """Does direction d from v point into triangle (v, p, q) (strictly, near its plane)?"""
-    ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, v, p, q)
+    ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(v), np.int64(p), np.int64(q))
     # a x d and d x b must both point along the face normal
     s1 = nx * (ay * dz - az * dy) + ny * (az * dx - ax * dz) + nz * (ax * dy - ay * dx)
     s2 = nx * (dy * bz - dz * by) + ny * (dz * bx - dx * bz) + nz * (dx * by - dy * bx)
@@ -426,7 +426,7 @@ def _inside_wedge(P, v, p, q, dx, dy, dz):
     return h * h < 0.5 * nl2 * d2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _sector_free(P, v, w, vhead, ev, eopp, eopp2, enf, enext):
     """True when the new edge v-w does not run into any face around v."""
     dx = P[w, 0] - P[v, 0]
@@ -450,7 +450,7 @@ def _sector_free(P, v, w, vhead, ev, eopp, eopp2, enf, enext):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
     """True when no edge at v runs into the new face's corner (v, p, q).
 
@@ -458,7 +458,7 @@ def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
     (both new edges pass beside the old face while its edges lie inside the new corner).
     Directions are compared in v's tangent plane: the corner's own plane tilts wherever v or
     a neighbour lies off the surface by noise, and would show neighbours inside it that are not."""
-    ax, ay, az, bx, by, bz, fx, fy, fz = triangle_edges(P, v, p, q)
+    ax, ay, az, bx, by, bz, fx, fy, fz = triangle_edges(P, np.int64(v), np.int64(p), np.int64(q))
     nx = N[v, 0]
     ny = N[v, 1]
     nz = N[v, 2]
@@ -499,7 +499,7 @@ def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     """Can triangle (a, b, k) be added without breaking edge-manifoldness or orientation,
     and without overlapping the faces around its vertices?
@@ -536,7 +536,7 @@ def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     return True
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _turn(y, x, eps):
     """How far the ball turns to reach direction (x, y), as a number in [0, 4) growing with
     the angle over [0, 2 pi) (a "diamond angle": a division instead of an arc tangent; only
@@ -552,7 +552,7 @@ def _turn(y, x, eps):
     return 3.0 + x / (x - y)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, side, min_agree, fold_cos, eps):
     """Pivot the ball around front edge e; return the first point it hits (or -1).
 
@@ -638,7 +638,7 @@ def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, row
     return best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
     """Close the front at edge e = a->b with a neighbouring front vertex.
 
@@ -663,9 +663,13 @@ def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
             # b->x leaves b (side 0); y->a enters a (side 1)
             if f != e and enf[f] == 1 and side == end:
                 k = ev[f, 1] if end == 0 else ev[f, 0]
-                ok, _, _, _, r2, nx, ny, nz = _circumcenter(P, b, a, k)
+                ok, _, _, _, r2, nx, ny, nz = _circumcenter(P, np.int64(b), np.int64(a), np.int64(k))
                 # a triangular hole (all three edges on the front) closes whatever its size
-                closes = (_find_edge(vhead, ev, enext, k, a) if end == 0 else _find_edge(vhead, ev, enext, b, k)) >= 0
+                closes = (
+                    _find_edge(vhead, ev, enext, np.int64(k), np.int64(a))
+                    if end == 0
+                    else _find_edge(vhead, ev, enext, np.int64(b), np.int64(k))
+                ) >= 0
                 if ok and (r2 <= radius * radius or closes) and (r2 < best_r2 or (r2 == best_r2 and k < best)):
                     nl = math.sqrt(nx * nx + ny * ny + nz * nz)
                     nx /= nl
@@ -676,7 +680,7 @@ def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
                     sz = N[a, 2] + N[b, 2] + N[k, 2]
                     # the face on the other glued edge must not fold either
                     g = eopp[f]
-                    ok2, _, _, _, _, gx, gy, gz = _circumcenter(P, ev[f, 0], ev[f, 1], g)
+                    ok2, _, _, _, _, gx, gy, gz = _circumcenter(P, np.int64(ev[f, 0]), np.int64(ev[f, 1]), np.int64(g))
                     if ok2:
                         gl = math.sqrt(gx * gx + gy * gy + gz * gz)
                         fold2 = (nx * gx + ny * gy + nz * gz) / gl
@@ -686,7 +690,7 @@ def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
                         nx * sx + ny * sy + nz * sz > 0.0
                         and nx * n0x + ny * n0y + nz * n0z >= fold_cos
                         and fold2 >= fold_cos
-                        and _face_allowed(P, N, b, a, k, vhead, ev, eopp, eopp2, enext, enf)
+                        and _face_allowed(P, N, np.int64(b), np.int64(a), np.int64(k), vhead, ev, eopp, eopp2, enext, enf)
                     ):
                         best = k
                         best_r2 = r2
@@ -694,7 +698,7 @@ def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
     return best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, starts, rows, order, margin):
     lim = (radius * (1.0 - margin)) ** 2
     ci, cj, ck = _cell_of(cx, cy, cz, origin, cell)
@@ -713,7 +717,7 @@ def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, sta
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _find_seed(
     P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, own_lo, own_hi
 ):
@@ -782,7 +786,7 @@ def _find_seed(
     return -1, -1, -1
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _room(ev, counters):
     """Edge slots left: never used, or released."""
     return ev.shape[0] - counters[1] + counters[7]
@@ -857,24 +861,26 @@ def _run_pass(
             inq[e] = False
             if enf[e] != 1:
                 if enf[e] == 2 and not (
-                    _on_front(vhead, ev, enext, enf, ev[e, 0]) or _on_front(vhead, ev, enext, enf, ev[e, 1])
+                    _on_front(vhead, ev, enext, enf, np.int64(ev[e, 0])) or _on_front(vhead, ev, enext, enf, np.int64(ev[e, 1]))
                 ):
                     _release_edge(e, ev, enf, enext, vhead, counters)  # (kept while queued)
                 continue
             a = ev[e, 0]
             b = ev[e, 1]
-            k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, 3, fold_cos, eps)
+            k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, np.int64(3), fold_cos, eps)
             if k >= 0 and (k < own_lo or k >= own_hi):
                 continue  # another region's point: the pass over all points decides
             if k < 0 and rotate:
-                k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, 2, fold_cos, eps)
+                k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, np.int64(2), fold_cos, eps)
                 if k >= 0 and (k < own_lo or k >= own_hi):
                     continue
-            if k < 0 or not _face_allowed(P, N, b, a, k, vhead, ev, eopp, eopp2, enext, enf):
+            if k < 0 or not _face_allowed(P, N, np.int64(b), np.int64(a), np.int64(k), vhead, ev, eopp, eopp2, enext, enf):
                 k = _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos)
                 if k < 0:
                     continue
-            _add_face(b, a, k, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, True)
+            _add_face(
+                np.int64(b), np.int64(a), np.int64(k), faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, np.bool_(True)
+            )
         # the front is exhausted: look for a seed among the unused points (grid order keeps
         # consecutive seeds close together)
         found = False
@@ -887,7 +893,10 @@ def _run_pass(
                 if s0 >= 0:
                     if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 3:
                         return counters[0] - start_faces, n_seeds, 1
-                    _add_face(s0, s1, s2, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, True)
+                    _add_face(
+                        np.int64(s0), np.int64(s1), np.int64(s2), faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp,
+                        np.bool_(True),
+                    )
                     n_seeds += 1
                     found = True
                     break
@@ -905,7 +914,10 @@ def _load_faces(init, start, faces, ev, eopp, eopp2, enf, enext, vhead, counters
         if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 3:
             return f
         # nothing is released while loading: given faces may close a vertex and reopen it
-        _add_face(init[f, 0], init[f, 1], init[f, 2], faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, False)
+        _add_face(
+            np.int64(init[f, 0]), np.int64(init[f, 1]), np.int64(init[f, 2]), faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp,
+            np.bool_(False),
+        )
     # initial faces are given; their edges get pivoted at the start of each pass instead
     counters[2] = 0
     counters[3] = 0
