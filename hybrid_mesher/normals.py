@@ -119,7 +119,7 @@ class _Neighbours:
         return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _smallest_eigenvector(a: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
     """Unit eigenvector of the smallest eigenvalue of a symmetric 3 x 3 matrix.
 
@@ -340,7 +340,7 @@ def _pca_core(nb: _Neighbours, workers: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _find(parent: np.ndarray, parity: np.ndarray, x: int) -> tuple[int, int]:
     """Root of ``x`` and the sign of ``x`` relative to it, compressing the path."""
     r = x
@@ -417,7 +417,7 @@ def _kruskal_signs(
         if i == j:
             continue
         ri, pi = _find(parent, parity, i)
-        rj, pj = _find(parent, parity, j)
+        rj, pj = _find(parent, parity, np.int64(j))
         if ri == rj:
             continue
         s = agree[i, c] * pi * pj

@@ -646,7 +646,7 @@ def _fill_edges(faces, nf, table, fill, n):
             _edge_add(table, fill, _edge_key(np.int64(faces[f, k]), np.int64(faces[f, (k + 1) % 3]), n))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _unit_normal(P, a, b, c):
     ex, ey, ez, fx, fy, fz, nx, ny, nz = triangle_edges(P, a, b, c)
     length = math.sqrt(nx * nx + ny * ny + nz * nz)
@@ -655,7 +655,7 @@ def _unit_normal(P, a, b, c):
     return nx / length, ny / length, nz / length
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _barycentric(P, a, b, c, q, rx, ry, rz):
     """Triangle (a, b, c) and point q seen along the unit direction r (q's normal).
 
@@ -675,7 +675,7 @@ def _barycentric(P, a, b, c, q, rx, ry, rz):
     return True, 1.0 - lb - lc, lb, lc, h
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _set_face(faces, nbr, f, a, b, c, across_ab, across_bc, across_ca):
     """Face ``f`` becomes (a, b, c), with the faces across its edges a-b, b-c and c-a."""
     faces[f, 0] = a
@@ -686,7 +686,7 @@ def _set_face(faces, nbr, f, a, b, c, across_ab, across_bc, across_ca):
     nbr[f, 2] = across_ca
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _local(faces, f, v):
     for j in range(3):
         if faces[f, j] == v:
@@ -705,7 +705,7 @@ def _relink(faces, nbr, g, u, w, new):
             return
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _tangent_angle(P, x, u, w, mx, my, mz):
     """Angle at x of triangle (x, u, w) projected on the plane with unit normal m."""
     ax, ay, az, bx, by, bz, _, _, _ = triangle_edges(P, x, u, w)
@@ -723,7 +723,7 @@ def _tangent_angle(P, x, u, w, mx, my, mz):
     return math.atan2(abs(cx * mx + cy * my + cz * mz), ax * bx + ay * by + az * bz)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _agrees(P, a, b, c, rx, ry, rz, min_cos):
     nx, ny, nz = _unit_normal(P, a, b, c)
     if nx == 0.0 and ny == 0.0 and nz == 0.0:
