@@ -765,7 +765,7 @@ def _find_seed(
         for y in range(x + 1, count):
             u = nb[x]
             w = nb[y]
-            ok, cx, cy, cz, nx, ny, nz = _ball_center(P, v, u, w, radius, 1.0)
+            ok, cx, cy, cz, nx, ny, nz = _ball_center(P, v, np.int32(u), np.int32(w), radius, 1.0)
             if not ok:
                 continue
             sx = N[v, 0] + N[u, 0] + N[w, 0]
@@ -773,7 +773,7 @@ def _find_seed(
             sz = N[v, 2] + N[u, 2] + N[w, 2]
             if nx * sx + ny * sy + nz * sz < 0.0:
                 u, w = w, u
-                ok, cx, cy, cz, nx, ny, nz = _ball_center(P, v, u, w, radius, 1.0)
+                ok, cx, cy, cz, nx, ny, nz = _ball_center(P, v, np.int32(u), np.int32(w), radius, 1.0)
             if (
                 nx * rx + ny * ry + nz * rz <= seed_agreement * n_ref
                 or nx * N[v, 0] + ny * N[v, 1] + nz * N[v, 2] <= 0.0
