@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import logging
 
-from .config import Settings
-from .errors import ConfigError, HybridMesherError, InputError, OutputError, ReconstructionError
-from .core import ReconstructionResult, reconstruct
+from .kernels import configure_cache
+
+# before any kernel module is imported: numba picks a kernel's cache folder when it is defined
+configure_cache()
+
+from .config import Settings  # noqa: E402
+from .errors import ConfigError, HybridMesherError, InputError, OutputError, ReconstructionError  # noqa: E402
+from .core import ReconstructionResult, reconstruct  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -19,11 +19,12 @@ from collections.abc import Iterator
 
 import click
 
-from . import __version__
+from . import __version__, kernels
 from .config import NORMAL_MODES, Settings
 from .errors import ConfigError, HybridMesherError
 from .files import check_output_path, mesh_file
 from .io.conf import is_conf
+from .kernels import CompileReport, compile_report
 from .slices import parse_size
 from .stats import ProgressLine, RunStats, write_json
 from .streaming import mesh_file_streaming, needs_streaming
@@ -161,12 +162,12 @@ def _one_line(message: str) -> str:
     epilog="Exit codes: 0 mesh written; 1 bad input or failed run; 2 usage error; 3 mesh written but the "
     "peak memory exceeded --memory-limit; 130 interrupted (SIGINT); 143 terminated (SIGTERM).",
 )
-@click.argument("input_paths", metavar="INPUT...", nargs=-1, required=True, type=click.Path(dir_okay=True, path_type=str))
+@click.argument("input_paths", metavar="INPUT...", nargs=-1, type=click.Path(dir_okay=True, path_type=str))
 @click.option(
     "-o",
     "--output",
     "output_path",
-    required=True,
+    default=None,
     type=click.Path(path_type=str),
     help="Output PLY mesh (written only when complete).",
 )
@@ -232,6 +233,13 @@ def _one_line(message: str) -> str:
     default=None,
     help="Also write the run report as JSON to this file (written when the mesh is).",
 )
+@click.option(
+    "--warm-up",
+    "warm_up",
+    is_flag=True,
+    help="Compile the numba kernels into their cache (or check that they load from it) and exit; "
+    "takes no INPUT or -o. See NUMBA_CACHE_DIR in the README.",
+)
 @click.option("--no-rotate", is_flag=True, help="Do not pivot the ball on the other side of an edge (3D rotation).")
 @click.option("--ascii", "ascii_out", is_flag=True, help="Write ASCII PLY instead of binary little-endian.")
 @click.option("-v", "--verbose", count=True, help="More log output (repeat for more).")
@@ -249,6 +257,7 @@ def main(
     max_hole: int,
     no_rotate: bool,
     ascii_out: bool,
+    warm_up: bool,
     n_slices: int | None,
     memory_limit: str | None,
     stats_json: str | None,
@@ -260,6 +269,14 @@ def main(
     130 interrupted, 143 terminated."""
     verbosity = verbose - quiet
     handler = _configure_logging(verbosity)
+    if warm_up:
+        if input_paths or output_path is not None:
+            raise click.UsageError("--warm-up takes no INPUT or -o", ctx)
+        _warm_up_kernels(quiet)
+        return
+    for name, given in (("input_paths", input_paths), ("output_path", output_path)):
+        if not given:
+            raise click.MissingParameter(ctx=ctx, param=next(p for p in ctx.command.params if p.name == name))
     input_path = input_paths[0]  # names the run in messages
     scan_set = len(input_paths) > 1 or is_conf(input_path)
     if scan_set and n_slices is not None:
@@ -282,9 +299,11 @@ def main(
     progress = _progress_logger(line)
     if line is not None:
         handler.before_emit = line.clear
+    # first run: one line while the kernels compile (nothing when they come from the cache)
+    report = CompileReport(sys.stderr, show=None if line is None else line.show) if quiet == 0 else None
     streamed = False
     try:
-        with _sigterm_as_interrupt(), warnings.catch_warnings():
+        with _sigterm_as_interrupt(), warnings.catch_warnings(), compile_report(report):
             warnings.showwarning = _log_warning
             try:
                 if stats_json is not None:
@@ -335,6 +354,30 @@ def main(
             f"{output_path}: peak memory {stats.peak_memory_mb:.1f} MiB exceeded the limit of "
             f"{limit / _MIB:.1f} MiB (--memory-limit {memory_limit})",
             EXIT_MEMORY,
+        )
+
+
+def _warm_up_kernels(quiet: int) -> None:
+    """``--warm-up``: load or compile every kernel, then say where they are cached."""
+    import time
+
+    line = ProgressLine(sys.stderr) if quiet == 0 and _stderr_is_terminal() else None
+    report = CompileReport(sys.stderr, show=None if line is None else line.show) if quiet == 0 else None
+    t0 = time.perf_counter()
+    try:
+        with _sigterm_as_interrupt(), compile_report(report):
+            n = kernels.warm_up()
+    except _Terminated:
+        raise _Failure("--warm-up: terminated (SIGTERM)", EXIT_SIGTERM) from None
+    except KeyboardInterrupt:
+        raise _Failure("--warm-up: interrupted (SIGINT)", EXIT_SIGINT) from None
+    where = kernels.kernels_cache_folder()
+    if quiet == 0:
+        compiled = report.count if report is not None else 0
+        click.echo(
+            f"{n} kernels ready ({compiled} compilations) in {time.perf_counter() - t0:.1f} s; "
+            + (f"cache: {where}" if where else "not cached: no writable folder (set NUMBA_CACHE_DIR)"),
+            err=True,
         )
 
 

@@ -435,6 +435,16 @@ class ProgressLine:
         except (OSError, ValueError):  # a closed or broken terminal must not fail the run
             pass
 
+    def show(self, text: str) -> None:
+        """Draw ``text`` on the line instead of a stage (empty: blank it); the next stage
+        redraws over it."""
+        if not text:
+            self.clear()
+            return
+        self._draw(text.ljust(self._width))
+        self._width = len(text)
+        self._last_draw = -float("inf")
+
     def clear(self) -> None:
         """Blank the line (before other output, and at the end); the next call draws it again."""
         if self._width:

@@ -1,0 +1,374 @@
+"""The compiled (numba) kernels as a whole: where they are cached, what is said while they compile.
+
+The kernels are compiled on their first use in a new installation (about half a minute
+of CPU) and cached; later runs load them in a fraction of a second. numba caches a
+function next to its source (``__pycache__`` in the package folder) when that folder is
+writable, else in the per-user cache (``~/.cache/numba``), or wherever
+``NUMBA_CACHE_DIR`` says. When none of these can be written, numba refuses to define the
+function at all; :func:`configure_cache` adds a last resort that compiles for the
+running process only (reading a cache already in the package folder, if any), with one
+warning.
+
+:func:`compile_report` counts the compilations through numba's event API
+(``numba.core.event``) and tells the user about them; :func:`quiet_thread` keeps a
+background warm-up out of the run's log; :func:`warm_up` fills the cache without meshing
+anything.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from typing import Callable, TextIO
+
+__all__ = ["configure_cache", "CompileReport", "compile_report", "kernels_cache_folder", "quiet_thread", "warm_up"]
+
+logger = logging.getLogger(__name__)
+
+_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
+#: the kernel modules, in the order a full warm-up loads them
+KERNEL_MODULES = ("pivot", "normals", "holes", "scans")
+
+_configured = False
+_no_cache_warned = False
+_read_only_locator: type | None = None  # set when the last-resort locator is installed
+_lock = threading.Lock()
+
+
+def _writable(folder: str) -> bool:
+    """Can numba cache into ``folder``? The same test as numba's: create it, write a file."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        tempfile.TemporaryFile(dir=folder).close()
+        return True
+    except OSError:
+        return False
+
+
+def _user_cache_dir() -> str:
+    """numba's per-user cache folder (``numba.misc.appdirs``, without importing numba)."""
+    if sys.platform == "darwin":
+        return os.path.expanduser("~/Library/Caches/numba")
+    if sys.platform == "win32":
+        base = os.environ.get("LOCALAPPDATA") or os.path.expanduser("~\\AppData\\Local")
+        return os.path.join(base, "numba", "Cache")
+    return os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "numba")
+
+
+def configure_cache() -> None:
+    """Make sure the kernels can be defined wherever the package is installed.
+
+    Called when the package is imported, before any kernel module: numba picks a kernel's
+    cache folder when the function is defined. Where the package folder is writable (or
+    numba is loaded already) nothing else is needed and numba is not imported here.
+    Otherwise a last-resort cache locator goes to the end of numba's list: it is used only
+    when no folder can be written, reads the kernels from the package's ``__pycache__`` if
+    they are there (a cache filled at installation), and never writes.
+    """
+    global _configured
+    with _lock:
+        if _configured:
+            return
+        _configured = True
+    if "numba" not in sys.modules and _writable(os.path.join(_PACKAGE_DIR, "__pycache__")):
+        return
+    try:
+        _install_fallback_locator()
+    except Exception:  # an unknown numba: its own locators (and errors) then stand
+        logger.debug("cannot add the read-only cache locator", exc_info=True)
+
+
+def _install_fallback_locator() -> None:
+    from numba.core import caching, event
+
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl")
+    base = getattr(caching, "InTreeCacheLocator", None) or getattr(caching, "_InTreeCacheLocator")
+
+    class ReadOnlyLocator(base):
+        """The package's ``__pycache__``, read only: found whatever can be written."""
+
+        def ensure_cache_path(self) -> None:
+            pass  # nothing is ever saved through this locator (see _no_save_listener)
+
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            if not os.path.exists(py_file):
+                return None
+            return cls(py_func, py_file)
+
+    global _read_only_locator
+    _read_only_locator = ReadOnlyLocator
+    impl._locator_classes.append(ReadOnlyLocator)
+    event.register("numba:compile", _no_save_listener(ReadOnlyLocator))
+
+
+def dispatcher_cache_folder(dispatcher) -> str | None:
+    """The folder a numba dispatcher saves its compilations in, or ``None`` when it saves
+    none (no cache, or only the read-only one)."""
+    cache = getattr(dispatcher, "_cache", None)
+    impl = getattr(cache, "_impl", None)
+    if cache is None or impl is None or not getattr(cache, "_enabled", False):
+        return None
+    if _read_only_locator is not None and isinstance(getattr(impl, "locator", None), _read_only_locator):
+        return None
+    return getattr(cache, "cache_path", None)
+
+
+def kernels_cache_folder() -> str | None:
+    """Where the pivot's kernels are cached (``None``: not cached); imports the pivot."""
+    from . import pivot
+
+    return dispatcher_cache_folder(pivot._run_pass)
+
+
+def _no_cache_warning() -> None:
+    global _no_cache_warned
+    with _lock:
+        if _no_cache_warned:
+            return
+        _no_cache_warned = True
+    logger.warning(
+        "no writable folder for the compiled kernels' cache (the package folder, %s, NUMBA_CACHE_DIR): "
+        "they are compiled for this run only; set NUMBA_CACHE_DIR to a writable folder to keep them",
+        _user_cache_dir(),
+    )
+
+
+def _no_save_listener(locator_class):
+    from numba.core import event
+
+    class NoSave(event.Listener):
+        """Turns off saving for a kernel about to be compiled whose cache is read only."""
+
+        def on_start(self, ev) -> None:
+            cache = getattr(ev.data["dispatcher"], "_cache", None)
+            impl = getattr(cache, "_impl", None)
+            if isinstance(getattr(impl, "locator", None), locator_class):
+                cache.disable()  # (what it loaded stays loaded)
+                _no_cache_warning()
+
+        def on_end(self, ev) -> None:
+            pass
+
+    return NoSave()
+
+
+# --------------------------------------------------------------------------- reporting
+
+_quiet = threading.local()
+
+
+class _QuietFilter(logging.Filter):
+    """Drops the records of a thread inside :func:`quiet_thread`."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not getattr(_quiet, "active", False)
+
+
+_QUIET_FILTER = _QuietFilter()
+
+
+@contextlib.contextmanager
+def quiet_thread(loggers: tuple[str, ...] = ("hybrid_mesher.pivot", "hybrid_mesher.normals", "hybrid_mesher.holes")) -> Iterator[None]:
+    """Silence the given loggers for the calling thread only (a background warm-up whose
+    passes are not the run's); other threads log as usual."""
+    for name in loggers:
+        lg = logging.getLogger(name)
+        if _QUIET_FILTER not in lg.filters:
+            lg.addFilter(_QUIET_FILTER)
+    _quiet.active = True
+    try:
+        yield
+    finally:
+        _quiet.active = False
+
+
+class CompileReport:
+    """Counts numba compilations while active and tells the user once that they happen.
+
+    On the first compilation one line goes to ``stream``: that the kernels are compiled
+    once and where they are cached. With ``show`` (a terminal's progress line, see
+    :class:`hybrid_mesher.stats.ProgressLine`) a live count follows on that line, and the
+    line is finished with the total when :meth:`close` is called. Nothing at all is
+    written when nothing is compiled (every later run).
+
+    Parameters
+    ----------
+    stream : text stream
+        Where the line goes (stderr).
+    show : callable(text), optional
+        Draws a transient status text (a terminal); without it the line is plain.
+    clock : callable
+        Seconds, monotonic.
+    """
+
+    def __init__(self, stream: TextIO, show: Callable[[str], None] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.stream = stream
+        self.show = show
+        self.clock = clock
+        self.count = 0
+        self.t0: float | None = None
+        self._last_draw = -float("inf")
+        self._lock = threading.Lock()
+        self._where = None
+
+    def _headline(self) -> str:
+        where = self._where
+        cached = f"cached in {where}" if where else "not cached: no writable folder"
+        return f"compiling the numba kernels, once ({cached})"
+
+    def started(self, where: str | None) -> None:
+        """One more compilation started, to be cached in ``where`` (``None``: not cached);
+        called from numba's compile event, in any thread."""
+        with self._lock:
+            self.count += 1
+            now = self.clock()
+            first = self.t0 is None
+            if first:
+                self.t0 = now
+                self._where = where
+            if self.show is None:
+                if first:
+                    self._write(self._headline() + " ...\n")
+                return
+            if first or now - self._last_draw >= 0.1:
+                self._last_draw = now
+                self.show(f"{self._headline()}: {self.count} compiled, {now - self.t0:.0f} s")
+
+    def close(self) -> None:
+        """End of the run: on a terminal, the final line with the count and the time."""
+        with self._lock:
+            if self.t0 is None:
+                return
+            logger.info("%d kernel compilations in %.1f s", self.count, self.clock() - self.t0)
+            if self.show is not None:
+                self.show("")
+                self._write(f"{self._headline()}: {self.count} compiled in {self.clock() - self.t0:.0f} s\n")
+
+    def _write(self, text: str) -> None:
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (OSError, ValueError):  # a closed or broken stream must not fail the run
+            pass
+
+
+_reports: list[CompileReport] = []
+_listening = False
+
+
+def _listen() -> None:
+    """Register the one listener that feeds the active reports (once per process)."""
+    global _listening
+    from numba.core import event
+
+    class Listener(event.Listener):
+        def on_start(self, ev) -> None:
+            if not _reports:
+                return
+            where = dispatcher_cache_folder(ev.data["dispatcher"])
+            for report in list(_reports):
+                report.started(where)
+
+        def on_end(self, ev) -> None:
+            pass
+
+    with _lock:
+        if _listening:
+            return
+        _listening = True
+        event.register("numba:compile", Listener())
+
+
+@contextlib.contextmanager
+def compile_report(report: CompileReport | None) -> Iterator[CompileReport | None]:
+    """Feed ``report`` with numba's compile events while the block runs (``None``: nothing).
+
+    numba is imported by the first kernel module the block loads; until then the listener
+    is registered from a daemon thread, so that a run whose kernels come from the cache
+    still loads numba in the background (see ``files.mesh_file``)."""
+    if report is None:
+        yield None
+        return
+    with _lock:
+        _reports.append(report)
+    if "numba" in sys.modules:
+        _listen()
+    else:
+        threading.Thread(target=_listen, name="hybrid-mesher-compile-events", daemon=True).start()
+    try:
+        yield report
+    finally:
+        with _lock:
+            _reports.remove(report)
+        report.close()
+
+
+# --------------------------------------------------------------------------- warm-up
+
+
+def warm_up(modules: tuple[str, ...] = KERNEL_MODULES) -> int:
+    """Load (and on a first run compile and cache) the kernels of ``modules`` by running
+    each on a tiny input; nothing is meshed or written but the cache.
+
+    Returns
+    -------
+    int
+        The number of kernels (dispatcher specialisations) loaded.
+    """
+    import numpy as np
+
+    with quiet_thread():
+        if "pivot" in modules:
+            from . import pivot
+
+            pivot.warm_up()
+        if "normals" in modules or "holes" in modules:
+            from .config import Settings
+            from .core import reconstruct
+
+            # a sphere with a small hole: estimated normals, and a hole to fill
+            points = _sphere(600)
+            points = points[points[:, 2] < 0.97]
+            settings = Settings(normals="estimate" if "normals" in modules else "auto")
+            reconstruct(points, None if "normals" in modules else points.copy(), settings=settings)
+        if "scans" in modules:
+            from .scans import reconstruct_scans
+
+            # two overlapping scans of the sphere, seen from above and from below
+            a, b = _sphere(300), _sphere(300) * 1.001
+            scan_index = np.repeat(np.arange(2), 300)
+            scanners = np.array([[0.0, 0.0, 5.0], [0.0, 0.0, -5.0]])
+            reconstruct_scans(np.concatenate([a, b]), scan_index, scanners)
+    return _loaded_kernels()
+
+
+def _sphere(n: int):
+    """(n, 3) float64 points spread evenly on the unit sphere (Fibonacci lattice)."""
+    import numpy as np
+
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    phi = k * 2.399963229728653  # golden angle
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def _loaded_kernels() -> int:
+    from numba.core.registry import CPUDispatcher
+
+    n = 0
+    for name in ("geometry",) + KERNEL_MODULES:
+        mod = sys.modules.get(f"{__package__}.{name}")
+        if mod is None:
+            continue
+        for obj in vars(mod).values():
+            if isinstance(obj, CPUDispatcher):
+                n += len(obj.overloads)
+    return n
