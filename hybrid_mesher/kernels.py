@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import sys
 import tempfile
@@ -335,16 +336,18 @@ def warm_up(modules: tuple[str, ...] = KERNEL_MODULES) -> int:
 
             # a sphere with a small hole: estimated normals, and a hole to fill
             points = _sphere(600)
-            points = points[points[:, 2] < 0.97]
+            points = points[points[:, 2] < 0.9]  # (about 19 boundary edges: filled)
             settings = Settings(normals="estimate" if "normals" in modules else "auto")
             reconstruct(points, None if "normals" in modules else points.copy(), settings=settings)
         if "scans" in modules:
             from .scans import reconstruct_scans
 
-            # two overlapping scans of the sphere, seen from above and from below
-            a, b = _sphere(300), _sphere(300) * 1.001
+            # two overlapping scans of the sphere, seen from above and from below; the
+            # second's points fall between the first's, and are inserted into its mesh
+            c, s = math.cos(0.1), math.sin(0.1)
+            a, b = _sphere(300), _sphere(300) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) * 1.001
             scan_index = np.repeat(np.arange(2), 300)
-            scanners = np.array([[0.0, 0.0, 5.0], [0.0, 0.0, -5.0]])
+            scanners = np.array([[0.0, 0.0, 5.0, 1.0], [0.0, 0.0, -5.0, 1.0]])  # positions (x, y, z, 1)
             reconstruct_scans(np.concatenate([a, b]), scan_index, scanners)
     return _loaded_kernels()
 
