@@ -66,11 +66,13 @@ def configure_cache() -> None:
     """Make sure the kernels can be defined wherever the package is installed.
 
     Called when the package is imported, before any kernel module: numba picks a kernel's
-    cache folder when the function is defined. Where the package folder is writable (or
-    numba is loaded already) nothing else is needed and numba is not imported here.
-    Otherwise a last-resort cache locator goes to the end of numba's list: it is used only
-    when no folder can be written, reads the kernels from the package's ``__pycache__`` if
-    they are there (a cache filled at installation), and never writes.
+    cache folder when the function is defined. Where the package folder is writable,
+    numba's own locators suffice and numba is not imported here (a run whose kernels come
+    from the cache loads it in the background). Otherwise, or when numba is loaded
+    already (at no cost then), a last-resort cache locator goes to the end of numba's
+    list: it is used only when no folder can be written, reads the kernels from the
+    package's ``__pycache__`` if they are there (a cache filled at installation), and
+    never writes.
     """
     global _configured
     with _lock:
