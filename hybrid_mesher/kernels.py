@@ -293,18 +293,15 @@ def _listen() -> None:
 def compile_report(report: CompileReport | None) -> Iterator[CompileReport | None]:
     """Feed ``report`` with numba's compile events while the block runs (``None``: nothing).
 
-    numba is imported by the first kernel module the block loads; until then the listener
-    is registered from a daemon thread, so that a run whose kernels come from the cache
-    still loads numba in the background (see ``files.mesh_file``)."""
+    Imports numba (its event module) now, in the calling thread: before the block starts
+    any thread of its own that loads kernels, so that numba is never imported by two
+    threads at once."""
     if report is None:
         yield None
         return
+    _listen()
     with _lock:
         _reports.append(report)
-    if "numba" in sys.modules:
-        _listen()
-    else:
-        threading.Thread(target=_listen, name="hybrid-mesher-compile-events", daemon=True).start()
     try:
         yield report
     finally:
