@@ -86,10 +86,11 @@ def cloud(tmp_path):
 
 
 def report_rows(stderr: str) -> dict[str, str]:
-    """The report table's rows (name -> value); warning lines before it are skipped."""
+    """The report table's rows (name -> value); warning lines and the first run's compile
+    line before it are skipped."""
     rows = {}
     for line in stderr.splitlines():
-        if line.startswith("warning: "):
+        if line.startswith(("warning: ", "compiling the numba kernels")):
             continue
         m = re.fullmatch(r"(\S+(?: \S+)?)\s{2,}(.*)", line)
         assert m, f"not a report row: {line!r}"
