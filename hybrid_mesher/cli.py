@@ -295,8 +295,8 @@ def main(
             raise click.UsageError("--warm-up takes no INPUT or -o", ctx)
         _warm_up_kernels(quiet)
         return
-    for name, given in (("input_paths", input_paths), ("output_path", output_path)):
-        if not given:
+    for name, given in (("input_paths", input_paths or None), ("output_path", output_path)):
+        if given is None:  # (an empty -o "" is given, and refused below in one line)
             raise click.MissingParameter(ctx=ctx, param=next(p for p in ctx.command.params if p.name == name))
     input_path = input_paths[0]  # names the run in messages
     scan_set = len(input_paths) > 1 or is_scan_set_file(input_path)

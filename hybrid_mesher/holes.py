@@ -1179,6 +1179,21 @@ def _flaps(b: _Boundary, loop_ids, removable: np.ndarray | None) -> tuple[np.nda
     return fid, fa, fc
 
 
+def _replacement_keeps_manifold(faces, removed, kept_patches, patches, n: int) -> bool:
+    """Whether removing the rows ``removed`` of ``faces`` and adding ``patches`` (beside the
+    ``kept_patches`` already added) leaves an oriented manifold. Only faces around the changed
+    vertices can break: those are checked, not the whole mesh."""
+    keep = np.ones(len(faces), bool)
+    keep[removed] = False
+    touched = np.zeros(n, bool)
+    touched[faces[removed].ravel()] = True
+    for t in patches:
+        touched[t.ravel()] = True
+    around = np.concatenate([faces[keep]] + list(kept_patches))
+    around = around[touched[around].any(axis=1)]
+    return _is_oriented_manifold(np.concatenate([around] + list(patches)), n)
+
+
 def _is_oriented_manifold(faces: np.ndarray, n: int) -> bool:
     d = directed_edges(faces)
     nk = np.int64(max(n, 1))
@@ -1302,15 +1317,7 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     # a ring whose patch did not survive (its loop was only joined) stays
     stay = removed_label < 0
     removed, removed_label = removed[~stay], removed_label[~stay]
-    keep = np.ones(len(faces), bool)
-    keep[removed] = False
-    touched = np.zeros(n, bool)
-    touched[faces[removed].ravel()] = True
-    for t in patches:
-        touched[t.ravel()] = True
-    around = faces[keep]
-    around = around[touched[around].any(axis=1)]
-    if not _is_oriented_manifold(np.concatenate([around] + patches), n):
+    if not _replacement_keeps_manifold(faces, removed, [], patches, n):
         logger.debug("opening up stubborn loops dropped: the patches would not form an oriented manifold")
         return empty, empty, []
     logger.debug("opened up %d stubborn loops: %d faces replaced by %d", len(label_of_comp), len(removed),
@@ -1437,14 +1444,7 @@ def fill_holes(
             new2 = [patches2[i] for i in order2]
             keep = np.ones(len(faces), bool)
             keep[gone] = False
-            # only faces around the changed vertices can break: check those, not the whole mesh
-            touched = np.zeros(n, bool)
-            touched[faces[gone].ravel()] = True
-            for t in new2:
-                touched[t.ravel()] = True
-            around = np.concatenate([faces[keep]] + new)
-            around = around[touched[around].any(axis=1)]
-            if len(gone) and _is_oriented_manifold(np.concatenate([around] + new2), n):
+            if len(gone) and _replacement_keeps_manifold(faces, gone, new, new2, n):
                 logger.debug("removed %d flaps; %d more loops filled", len(gone), len(new2))
                 removed = gone.astype(np.int64)
                 removed_label = gone_label

@@ -108,7 +108,9 @@ def test_first_run_compiles_neither_normals_nor_hole_filling(first_run):
     _, _, compiled, _ = first_run
     modules = {name.rsplit(".", 1)[0] for name in compiled}
     assert "hybrid_mesher.pivot" in modules  # the pivot was compiled, from nothing
-    assert not {m for m in modules if m in ("hybrid_mesher.normals", "hybrid_mesher.holes", "hybrid_mesher.scans")}
+    assert not {m for m in modules if m in ("hybrid_mesher.normals", "hybrid_mesher.holes")}
+    # (the point-insertion kernels, shared with scan sets, compile when some point was left
+    # unreached: inserting those is a stage of every in-core run)
 
 
 def test_first_run_compiles_each_pivot_kernel_once(first_run):
