@@ -118,8 +118,8 @@ def test_output_grows_while_slices_are_written(torus_file, tmp_path, with_normal
     out = tmp_path / "out.ply"
     src = torus_file
     if with_normals:
-        points, normals = torus_cloud(160, 24)
-        points[:, 0] *= 2.0
+        points, normals = torus_cloud(320, 24)  # the torus of ``torus_file``, with its normals
+        points[:, 0] *= 4.0
         src = write_ply_file(tmp_path.parent / f"{tmp_path.name}-torus.ply", vertex_array(points, normals))
     sizes = []
 
