@@ -1079,6 +1079,7 @@ def mesh_file_streaming(
         except OutputError as e:
             # a slice workspace file that cannot be written: the output cannot be
             raise _workspace_error(e, output_path) from None
+    stats.points += stats.points_filtered  # (the rows above were numbered after filtering)
     stats.record(timer, monitor)
     logger.info(
         "%s: %d points, %d triangles, %d slices, peak %.0f MB", output_path, stats.points, stats.triangles,
