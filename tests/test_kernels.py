@@ -115,7 +115,7 @@ def test_first_run_compiles_neither_normals_nor_hole_filling(first_run):
 
 def test_first_run_compiles_each_pivot_kernel_once(first_run):
     _, _, compiled, _ = first_run
-    ours = {name: n for name, n in compiled.items() if name.startswith("hybrid_mesher.")}
+    ours = {name: n for name, n in compiled.items() if name.startswith("hybrid_mesher.pivot.")}
     assert len(ours) >= 20  # (the pivot's kernels and helpers)
     assert {name: n for name, n in ours.items() if n != 1} == {}
 

@@ -24,6 +24,11 @@ CHILD = (
 
 
 def test_monitor_sees_child_allocation():
+    import resource
+
+    # ru_maxrss of the children only grows past the largest child this process ever waited for
+    # (earlier tests may have had larger ones): only then is it reported
+    earlier_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
     with PeakMemoryMonitor(interval=0.01) as mem:
         baseline = mem.sampled_peak_bytes
         child = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -38,7 +43,8 @@ def test_monitor_sees_child_allocation():
     assert held - baseline >= 100 * MB
     assert mem.sampled_peak_bytes >= held
     # the child has exited and been waited for, so RUSAGE_CHILDREN knows its peak too
-    assert mem.maxrss_children_bytes >= 100 * MB
+    if earlier_children < 100 * MB:
+        assert mem.maxrss_children_bytes >= 100 * MB
     assert mem.peak_bytes >= mem.sampled_peak_bytes
     assert mem.peak_mb == mem.peak_bytes / MB
     assert mem.samples >= 3  # entry, the explicit one, exit
