@@ -100,7 +100,7 @@ class _Grid:
 _HASH_MULTIPLIER = np.uint64(11400714819323198485)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _hash_slot(key, mask):
     return np.int64(((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)) & np.uint64(mask))
 
@@ -116,7 +116,7 @@ def _fill_hash(table, cell_keys):
         table[h, 1] = c
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _hash_find(table, key):
     """Cell number of an occupied cell's key, or -1."""
     mask = table.shape[0] - 1
@@ -272,7 +272,7 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
 # --------------------------------------------------------------------------- kernel helpers
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _cell_of(x, y, z, origin, cell):
     return (
         np.int64(math.floor((x - origin[0]) / cell)),
@@ -281,7 +281,7 @@ def _cell_of(x, y, z, origin, cell):
     )
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _cell_number(i, j, k, dims, keys):
     """Number of the occupied cell (i, j, k), or -1 when it is empty or out of bounds."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
@@ -289,7 +289,7 @@ def _cell_number(i, j, k, dims, keys):
     return _hash_find(keys, i * dims[3] + j * dims[4] + k * dims[5])
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _cell_range(i, j, k, dims, keys, starts):
     """Range in ``order`` of the points in cell (i, j, k); empty when out of bounds."""
     c = _cell_number(i, j, k, dims, keys)
@@ -298,7 +298,7 @@ def _cell_range(i, j, k, dims, keys, starts):
     return starts[c], starts[c + 1]
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     """Range in ``order`` of block ``r`` of the 27 cells around cell (ci, cj, ck).
 
@@ -321,7 +321,7 @@ def _block_points(here, ci, cj, ck, dims, keys, starts, rows):
     return total
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
     ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(i), np.int64(j), np.int64(k))
@@ -341,7 +341,7 @@ def _circumcenter(P, i, j, k):
     return True, P[i, 0] + cx, P[i, 1] + cy, P[i, 2] + cz, r2, nx, ny, nz
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _ball_center(P, i, j, k, radius, side):
     """Center of the ball of ``radius`` through points i, j, k on the ``side`` (+1/-1) of
     the oriented normal (pj-pi)x(pk-pi). Returns ok, center, unit normal."""
@@ -359,7 +359,7 @@ def _ball_center(P, i, j, k, radius, side):
     return True, cx + h * nx, cy + h * ny, cz + h * nz, nx, ny, nz
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _find_edge(vhead, ev, enext, a, b):
     e = vhead[a]
     while e >= 0:
@@ -374,7 +374,7 @@ def _find_edge(vhead, ev, enext, a, b):
     return -1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _on_front(vhead, ev, enext, enf, v):
     """True when vertex v has an incident edge used by only one face."""
     e = vhead[v]
@@ -418,7 +418,7 @@ def _push(queue, inq, counters, e):
     inq[e] = True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _unlink(v, e, ev, enext, vhead):
     """Take edge e out of vertex v's list (v is closed: an empty list becomes -2)."""
     prev = -1
@@ -487,7 +487,7 @@ def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queu
                 _release_vertex(u, ev, enf, enext, vhead, counters, inq)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _inside_wedge(P, v, p, q, dx, dy, dz):
     """Does direction d from v point into triangle (v, p, q) (strictly, near its plane)?"""
     ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(v), np.int64(p), np.int64(q))
@@ -613,7 +613,7 @@ def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     return True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _turn(y, x, eps):
     """How far the ball turns to reach direction (x, y), as a number in [0, 4) growing with
     the angle over [0, 2 pi) (a "diamond angle": a division instead of an arc tangent; only
@@ -668,7 +668,7 @@ def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, row
     best_angle = 1e300
     best_agrees = False
     here = _cell_number(ci, cj, ck, dims, keys)
-    if _block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
+    if max_block < _NO_BLOCK_LIMIT and _block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
         return -1  # the ball is far larger than the spacing here: it is not needed here
     for r in range(9 if here >= 0 else 27):
         lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
@@ -803,6 +803,8 @@ def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, sta
 #: never in dense parts (already meshed by the first ball) or in volume clutter (vegetation),
 #: where it would only cost time.
 MAX_BLOCK_POINTS = 1000
+#: ``max_block`` of a pass without the limit (the first)
+_NO_BLOCK_LIMIT = np.iinfo(np.int64).max
 #: a seed triangle at a vertex is looked for among this many of its nearest unused neighbours
 SEED_NEIGHBOURS = 16
 
@@ -825,7 +827,7 @@ def _find_seed(
     rz = 0.0
     n_ref = 0
     here = _cell_number(ci, cj, ck, dims, keys)
-    if _block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
+    if max_block < _NO_BLOCK_LIMIT and _block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
         return -1, -1, -1
     for r in range(9 if here >= 0 else 27):
         lo, hi = _block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
@@ -885,7 +887,7 @@ def _find_seed(
     return -1, -1, -1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 def _room(ev, counters):
     """Edge slots left: never used, or released."""
     return ev.shape[0] - counters[1] + counters[7]
@@ -1105,7 +1107,7 @@ def _pass(
     left alone: there the spacing is much finer than this ball needs (or the points are
     volume clutter rather than a surface)."""
     if max_block < 0:
-        max_block = np.iinfo(np.int64).max
+        max_block = _NO_BLOCK_LIMIT
     added = seeds = 0
     resume = False
     while True:
