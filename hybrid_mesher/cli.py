@@ -55,6 +55,24 @@ class _Failure(click.ClickException):
         self.exit_code = exit_code
 
 
+def _file_identity(path: str | None) -> tuple[int, int] | None:
+    """(inode, mtime) of the file ``path`` names (through a link), or None."""
+    try:
+        st = os.stat(output_target(path)) if path else None
+    except (OSError, ValueError, HybridMesherError):
+        return None
+    return (st.st_ino, st.st_mtime_ns) if st is not None else None
+
+
+def _remove_if_written(path: str | None, before: tuple[int, int] | None) -> None:
+    """An interrupted run leaves no output: remove the mesh if this run already renamed it
+    into place (the signal came in its last moments), but never a file it did not write."""
+    now = _file_identity(path)
+    if now is not None and now != before:
+        with contextlib.suppress(OSError, HybridMesherError):
+            os.unlink(output_target(path))
+
+
 class _Terminated(KeyboardInterrupt):
     """SIGTERM, raised like Ctrl-C so that every ``finally`` and context manager cleans up."""
 
@@ -302,6 +320,7 @@ def main(
     scan_set = len(input_paths) > 1 or is_scan_set_file(input_path)
     if scan_set and n_slices is not None:
         raise click.UsageError("--slices needs a single input cloud; scan sets are meshed in core", ctx)
+    before = _file_identity(output_path)
     try:
         point_filter = PointFilter.from_options(classes, returns)
         if scan_set and point_filter is not None:
@@ -368,8 +387,10 @@ def main(
     except MemoryError:
         raise _Failure(f"{input_path}: out of memory") from None
     except _Terminated:
+        _remove_if_written(output_path, before)
         raise _Failure(f"{input_path}: terminated (SIGTERM)", EXIT_SIGTERM) from None
     except KeyboardInterrupt:
+        _remove_if_written(output_path, before)
         raise _Failure(f"{input_path}: interrupted (SIGINT)", EXIT_SIGINT) from None
     except OSError as e:
         # library code turns the I/O errors it expects into OutputError/InputError;
