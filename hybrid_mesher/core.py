@@ -252,7 +252,7 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
     unreached = np.flatnonzero(~used)
     if len(unreached) == 0:
         return faces, 0
-    from .scans import INSERTED, insert_points
+    from .insertion import INSERTED, insert_points
 
     result = insert_points(points, normals, faces, unreached, max_distance=max_distance)
     return result.faces, int(np.count_nonzero(result.status == INSERTED))
@@ -393,6 +393,7 @@ def reconstruct(
     stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds, p.points_reached) for p in pivoted.passes]
     faces_local = pivoted.faces
     pivoted_boundary = pivoted.boundary_edges
+    boundary_vertices = pivoted.boundary_vertices
     del pivoted
 
     t0 = time.perf_counter()
@@ -407,6 +408,7 @@ def reconstruct(
         filled = fill_holes(
             local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=unreached,
             insert_later=settings.insert_unreached, max_width=hole_width_limit(settings, diameters[-1]),
+            boundary_vertices=boundary_vertices,
         )
         faces_local = np.asarray(filled.faces)
         stats.holes_found = filled.holes_found

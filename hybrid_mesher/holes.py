@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
@@ -309,14 +309,50 @@ def _edge_counts(faces, n):
     return ukeys[:nu].copy(), count
 
 
-def _boundary(points: np.ndarray, faces: np.ndarray) -> _Boundary:
-    """Half-edge structure of the boundary and its cycles (vectorized apart from the walk)."""
+def _boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = None) -> _Boundary:
+    """Half-edge structure of the boundary and its cycles (vectorized apart from the walk).
+
+    ``near`` ((n,) bool), when given, holds every vertex of the boundary (and may hold
+    more): only the faces touching those are looked at. Every edge at such a vertex lies
+    in those faces, so the boundary, and the edge keys at those vertices, come out as over
+    the whole mesh, in time that follows the holes rather than the mesh.
+    """
+    if near is None:
+        return _boundary_of(points, faces)
+    rows = np.flatnonzero(near[faces].any(axis=1))
+    b = _boundary_of(points, faces[rows], near)
+    return replace(b, b_face=rows[b.b_face])
+
+
+def _vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
+    """(n,) bool: the vertices appearing in any of the index arrays."""
+    mask = np.zeros(n, bool)
+    for a in arrays:
+        mask[np.asarray(a).ravel()] = True
+    return mask
+
+
+def _boundary_half_edges(faces: np.ndarray, n: int) -> np.ndarray:
+    """(b, 2) int64: the edges of ``faces`` (m, 3) used by one face only."""
+    if len(faces) == 0:
+        return np.zeros((0, 2), np.int64)
+    _, count = _edge_counts(faces, np.int64(max(n, 1)))
+    once = np.flatnonzero(count == 1)
+    k, j = np.divmod(once, len(faces))
+    return np.column_stack([faces[j, k], faces[j, (k + 1) % 3]])
+
+
+def _boundary_of(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = None) -> _Boundary:
     n = len(points)
     m = len(faces)
     nk = np.int64(max(n, 1))
     ukeys, count = _edge_counts(faces.astype(np.int64, copy=False), nk)  # half-edge k * m + j
     is_boundary = (count == 1).reshape(3, m)
     del count
+    if near is not None:
+        # faces touching ``near`` only: an edge away from it may have its other face left out
+        for k in range(3):
+            is_boundary[k] &= near[faces[:, k]] & near[faces[:, (k + 1) % 3]]
     if not is_boundary.any():
         empty = np.zeros(0, np.int64)
         no_cycles = np.zeros(1, np.int64), np.zeros(0, bool)
@@ -1071,7 +1107,7 @@ def _loop_widths(points: np.ndarray, b: _Boundary) -> np.ndarray:
 
 def _fill_round(
     points, normals, faces, unreached, max_hole_edges, required_edges=None, excluded_edges=None, insert_later=False,
-    max_width=None,
+    max_width=None, near=None,
 ):
     """One filling round over the closed loops of ``faces``.
 
@@ -1079,8 +1115,8 @@ def _fill_round(
     one of those boundary half-edges are attempted; with ``excluded_edges``, no loop holding one
     of those is. Returns the boundary, the patches by loop id, the loop ids closed as fragments
     inside a patch, the loops left open (id -> reason), the points inserted and the eligibility
-    mask."""
-    b = _boundary(points, faces)
+    mask. ``near``: as for :func:`_boundary`."""
+    b = _boundary(points, faces, near)
     starts = b.cycle_starts
     sizes = np.diff(starts)
     closed = b.cycle_closed
@@ -1185,12 +1221,9 @@ def _replacement_keeps_manifold(faces, removed, kept_patches, patches, n: int) -
     vertices can break: those are checked, not the whole mesh."""
     keep = np.ones(len(faces), bool)
     keep[removed] = False
-    touched = np.zeros(n, bool)
-    touched[faces[removed].ravel()] = True
-    for t in patches:
-        touched[t.ravel()] = True
-    around = np.concatenate([faces[keep]] + list(kept_patches))
-    around = around[touched[around].any(axis=1)]
+    touched = _vertex_mask(n, faces[removed], *patches)
+    around = [faces[keep & touched[faces].any(axis=1)]] + [t[touched[t].any(axis=1)] for t in kept_patches]
+    around = np.concatenate(around)
     return _is_oriented_manifold(np.concatenate([around] + list(patches)), n)
 
 
@@ -1210,7 +1243,7 @@ RING_GROWTH = 3
 RING_ROUNDS = 2
 
 
-def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, max_width=None):
+def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, max_width=None, near=None):
     """Close small loops that no patch fits as they are (a diagonal the patch needs is already
     an edge elsewhere, a loop pinched or folded by noise) by opening them up: the faces around
     the loop's vertices are removed, and the larger loop left is filled with the loop's former
@@ -1225,11 +1258,13 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     removed_label : (r,) int64
         For each, which of ``patches`` replaces it.
     patches : list of (t, 3) int64
+
+    ``near``: as for :func:`_boundary`.
     """
     empty = np.zeros(0, np.int64)
     n = len(points)
     nk = np.int64(max(n, 1))
-    b = _boundary(points, faces)
+    b = _boundary(points, faces, near)
     sizes = np.diff(b.cycle_starts)
     small = b.cycle_closed & (sizes >= 3) & (sizes <= max_hole_edges)
     if max_width is not None and small.any():
@@ -1245,23 +1280,27 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     first[v[::-1]] = lid[::-1]
     label[v] = lid
     label[v[label[v] != first[v]]] = -2
-    corner = label[faces]
+    # only faces at a loop vertex can be on a ring (all of them lie at ``near`` vertices)
+    rows = np.flatnonzero((label[faces] != -1).any(axis=1)) if near is None else np.flatnonzero(near[faces].any(axis=1))
+    corner = label[faces[rows]]
     ring = (corner >= 0).any(axis=1)
     owner = np.where(ring, corner.max(axis=1), -1)
     # a face touching two loops, a shared vertex, or a face that must stay: skip the loops involved
     bad_face = ring & (((corner >= 0) & (corner != owner[:, None])).any(axis=1) | (corner == -2).any(axis=1))
     if removable is not None:
-        bad_face |= ring & ~removable
+        bad_face |= ring & ~removable[rows]
     bad_loop = np.zeros(len(sizes), bool)
     bad_loop[corner[bad_face][corner[bad_face] >= 0]] = True
     ring &= ~bad_loop[np.maximum(owner, 0)]
     if not ring.any():
         return empty, empty, []
-    ring_ids = np.flatnonzero(ring)
+    ring_local = np.flatnonzero(ring)
+    ring_ids = rows[ring_local]
+    owner = owner[ring_local]  # the loop of each ring face
     rf = faces[ring_ids]
     d = directed_edges(rf)
     reversed_keys = d[:, 1] * nk + d[:, 0]
-    ring_loop = np.tile(owner[ring_ids], 3)
+    ring_loop = np.tile(owner, 3)
     required = np.unique(reversed_keys)
     # boundary edges of loops too large to fill: a merged loop holding one is left alone
     large = b.cycle_closed & (sizes >= 3) & ~small
@@ -1272,8 +1311,13 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     used = np.zeros(n, bool)
     used[rest.ravel()] = True
     unreached2 = ~used if unreached is None else (unreached | ~used)
+    near_rest = None
+    if near is not None:
+        near_rest = near.copy()
+        near_rest[rf.ravel()] = True
     b2, patches2, joined2, _, _, _ = _fill_round(
-        points, normals, rest, unreached2, RING_GROWTH * max_hole_edges, required_edges=required, excluded_edges=excluded
+        points, normals, rest, unreached2, RING_GROWTH * max_hole_edges, required_edges=required, excluded_edges=excluded,
+        near=near_rest,
     )
     if not patches2 or len(b2.cycle_edges) == 0:
         return empty, empty, []
@@ -1300,7 +1344,7 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     _, comp = connected_components(g, directed=False)
     comp_ok = np.ones(comp.max() + 1, bool)
     np.logical_and.at(comp_ok, comp[n_small:], closed2)
-    ring_comp = comp[owner[ring_ids]]
+    ring_comp = comp[owner]
     gone = comp_ok[ring_comp]
     if not gone.any():
         return empty, empty, []
@@ -1335,6 +1379,7 @@ def fill_holes(
     removable: np.ndarray | None = None,
     insert_later: bool = False,
     max_width: float | None = None,
+    boundary_vertices: np.ndarray | None = None,
 ) -> HoleFillResult:
     """Close the small holes of a triangle mesh with Delaunay patches.
 
@@ -1368,6 +1413,10 @@ def fill_holes(
         Loops wider than this (twice their area over their perimeter: the radius of a round
         hole, the width of a crack) stay open: a point-free opening wider than the largest
         ball is part of the object (a scan's base, an edge), not a gap the balls missed.
+    boundary_vertices : (k,) int or None
+        Every vertex on the boundary of ``faces`` (more may be given), as a mesher that
+        tracked its front knows them: the work then follows the holes, not the mesh size.
+        None: found here, in one pass over all edges.
 
     Returns
     -------
@@ -1390,8 +1439,15 @@ def fill_holes(
         if removable.shape != (len(faces),):
             raise InputError(f"removable must have shape ({len(faces)},), got {removable.shape}")
     n = len(points)
+    if boundary_vertices is None:
+        near = _vertex_mask(n, _boundary_half_edges(faces, n))
+    else:
+        boundary_vertices = np.asarray(boundary_vertices, np.int64)
+        if len(boundary_vertices) and (boundary_vertices.min() < 0 or boundary_vertices.max() >= n):
+            raise InputError(f"boundary_vertices must lie in [0, {n})")
+        near = _vertex_mask(n, boundary_vertices)
     b, patches, joined, failed, points_added, eligible = _fill_round(
-        points, normals, faces, unreached, max_hole_edges, insert_later=insert_later, max_width=max_width
+        points, normals, faces, unreached, max_hole_edges, insert_later=insert_later, max_width=max_width, near=near
     )
     closed = b.cycle_closed
     sizes = np.diff(b.cycle_starts)
@@ -1415,8 +1471,9 @@ def fill_holes(
         unreached2 = ~used if unreached is None else (unreached | ~used)
         nk = np.int64(max(n, 1))
         required = np.unique(flap_a * nk + flap_c)
+        near_first = near | _vertex_mask(n, faces[flaps], *new)
         b2, patches2, joined2, _, _, _ = _fill_round(
-            points, normals, first, unreached2, max_hole_edges, required_edges=required
+            points, normals, first, unreached2, max_hole_edges, required_edges=required, near=near_first
         )
         if patches2:
             # a flap goes when the loop along its third edge was filled
@@ -1454,20 +1511,27 @@ def fill_holes(
                 inserted[tips] = False
                 points_added += int(inserted[np.unique(np.concatenate(new2))].sum()) if new2 else 0
                 filled_count += len(new2)
+                near |= _vertex_mask(n, faces[gone])
                 faces = faces[keep]
             elif len(gone):
                 logger.debug("flap removal dropped: the patches would not form an oriented manifold")
     for _ in range(RING_ROUNDS if failed else 0):
         current = np.concatenate([faces] + new).astype(np.int64, copy=False) if new else faces
-        kept_rows = np.setdiff1d(np.arange(len(faces) + len(removed)), removed)  # input rows of ``faces``
+        alive = np.ones(len(faces) + len(removed), bool)
+        alive[removed] = False
+        kept_rows = np.flatnonzero(alive)  # input rows of ``faces``
+        near |= _vertex_mask(n, *new)
         can_go = np.zeros(len(current), bool)
         can_go[: len(faces)] = True if removable is None else removable[kept_rows]
         used = np.zeros(n, bool)
         used[current.ravel()] = True
         unreached3 = ~used if unreached is None else (unreached | ~used)
-        gone, gone_label, new3 = _ring_round(points, normals, current, can_go, unreached3, max_hole_edges, max_width)
+        gone, gone_label, new3 = _ring_round(
+            points, normals, current, can_go, unreached3, max_hole_edges, max_width, near=near
+        )
         if not len(gone):
             break
+        near |= _vertex_mask(n, faces[gone])
         if len(gone):
             used_before = used.copy()
             keep = np.ones(len(faces), bool)

@@ -34,7 +34,7 @@ logger = logging.getLogger(__name__)
 
 _PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
 #: the kernel modules, in the order a full warm-up loads them
-KERNEL_MODULES = ("pivot", "normals", "holes", "scans")
+KERNEL_MODULES = ("pivot", "normals", "holes", "insertion")
 
 _configured = False
 _no_cache_warned = False
@@ -338,7 +338,7 @@ def warm_up(modules: tuple[str, ...] = KERNEL_MODULES) -> int:
             points = points[points[:, 2] < 0.9]  # (about 19 boundary edges: filled)
             settings = Settings(normals="estimate" if "normals" in modules else "auto")
             reconstruct(points, None if "normals" in modules else points.copy(), settings=settings)
-        if "scans" in modules:
+        if "insertion" in modules:
             from .scans import reconstruct_scans
 
             # two overlapping scans of the sphere, seen from above and from below; the

@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -64,11 +64,14 @@ class PivotResult:
     passes : list of PivotPass
     boundary_edges : int
         Edges used by one triangle only (-1: not counted).
+    boundary_vertices : (k,) int32 or None
+        The distinct vertices of those edges, in input numbers (None: not known).
     """
 
     faces: np.ndarray
     passes: list[PivotPass]
     boundary_edges: int = -1
+    boundary_vertices: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- grid
@@ -1096,6 +1099,11 @@ class _Front:
     def boundary_edges(self) -> int:
         return int(np.count_nonzero(self.enf[: self.counters[1]] == 1))
 
+    def boundary_vertices(self) -> np.ndarray:
+        """(k,) int32 sorted: the vertices of the front edges (edges of one face)."""
+        ne = self.counters[1]
+        return np.unique(self.ev[:ne][self.enf[:ne] == 1])
+
 
 def _pass(
     P, N, radius: float, grid: _Grid, front: _Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int],
@@ -1440,6 +1448,7 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
         if on_pass is not None:
             on_pass(len(passes), len(diameters))
     boundary = front.boundary_edges()
+    boundary_vertices = perm[front.boundary_vertices()]
     parts.append(front.faces[: front.n_faces])
     del front, vhead, first  # only the faces are needed from here on
     o = 0
@@ -1451,7 +1460,7 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
     del parts
     faces = buffer[:o]
     _renumber(faces, perm)
-    return PivotResult(faces, passes, boundary)
+    return PivotResult(faces, passes, boundary, boundary_vertices)
 
 
 def warm_up() -> None:

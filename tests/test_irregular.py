@@ -108,3 +108,70 @@ def test_explicit_diameters_keep_their_meaning():
     points, normals = random_sphere_cloud(5000)
     result = reconstruct(points, normals, settings=Settings(diameter=0.1, max_diameter=0.2))
     assert [p.diameter for p in result.stats.passes] == pytest.approx([0.1, 0.15, 0.2])
+
+
+# --------------------------------------------------------------------------- work that follows the holes
+
+
+def _holey_random_sphere():
+    """A random sphere with ten small bald patches (holes to fill) and a few points left
+    over inside some (points to insert), pivoted without filling."""
+    from hybrid_mesher.pivot import ball_pivot
+
+    points, normals = random_sphere_cloud(30000, seed=5)
+    rng = np.random.default_rng(5)
+    centres = random_sphere_cloud(10, seed=6)[0]
+    d2 = ((points[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+    bald = d2 < 0.03**2
+    keep = ~bald | (rng.random(len(points)) < 0.1)
+    points, normals = points[keep], normals[keep]
+    diameter = estimate_spacing_profile(points).diameter
+    pivoted = ball_pivot(points, normals, [diameter])
+    return points, normals, pivoted
+
+
+def test_the_pivot_reports_the_vertices_of_its_boundary():
+    points, _, pivoted = _holey_random_sphere()
+    d = directed_edges(pivoted.faces)
+    und = np.sort(d, axis=1)
+    keys, counts = np.unique(und[:, 0] * len(points) + und[:, 1], return_counts=True)
+    once = keys[counts == 1]
+    expected = np.unique(np.concatenate([once // len(points), once % len(points)]))
+    assert len(expected) > 30  # the patches left holes
+    np.testing.assert_array_equal(np.sort(pivoted.boundary_vertices), expected)
+
+
+def test_filling_with_the_pivot_boundary_gives_the_same_mesh_as_searching_all_edges():
+    from hybrid_mesher.holes import fill_holes
+
+    points, normals, pivoted = _holey_random_sphere()
+    unreached = np.ones(len(points), bool)
+    unreached[pivoted.faces.ravel()] = False
+    searched = fill_holes(points, normals, pivoted.faces, max_hole_edges=24, unreached=unreached)
+    given = fill_holes(points, normals, pivoted.faces, max_hole_edges=24, unreached=unreached,
+                       boundary_vertices=pivoted.boundary_vertices)
+    assert searched.holes_filled > 5
+    np.testing.assert_array_equal(given.faces, searched.faces)
+    # a superset of the boundary (every vertex) may be given too
+    everything = fill_holes(points, normals, pivoted.faces, max_hole_edges=24, unreached=unreached,
+                            boundary_vertices=np.arange(len(points)))
+    np.testing.assert_array_equal(everything.faces, searched.faces)
+
+
+def test_inserting_into_the_mesh_near_the_points_matches_indexing_the_whole_mesh(monkeypatch):
+    from hybrid_mesher import insertion
+
+    points, normals, pivoted = _holey_random_sphere()
+    # new samples of the same sphere, which no face uses yet
+    extra, extra_normals = random_sphere_cloud(30, seed=7)
+    candidates = np.arange(len(points), len(points) + len(extra))
+    points, normals = np.concatenate([points, extra]), np.concatenate([normals, extra_normals])
+    local = insertion.insert_points(points, normals, pivoted.faces, candidates, max_distance=0.01)
+    rows, ring = insertion._rows_around(points, pivoted.faces.astype(np.int64), candidates)
+    assert len(rows) < len(pivoted.faces) // 2  # only the part around the points was indexed
+    monkeypatch.setattr(insertion, "INDEX_REACH_EDGES", 1e9)  # the whole mesh
+    whole = insertion.insert_points(points, normals, pivoted.faces, candidates, max_distance=0.01)
+    assert (local.status == insertion.INSERTED).sum() > 0
+    np.testing.assert_array_equal(local.status, whole.status)
+    np.testing.assert_array_equal(local.faces, whole.faces)
+    assert mesh_report(local.faces, len(points)).is_clean

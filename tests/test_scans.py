@@ -18,10 +18,9 @@ from scipy.spatial.transform import Rotation
 from hybrid_mesher.config import Settings
 from hybrid_mesher.errors import ConfigError, InputError, OutputError
 from hybrid_mesher.io.conf import quaternion_matrix, read_conf
+from hybrid_mesher.insertion import INSERTED, insert_points
 from hybrid_mesher.scans import (
-    INSERTED,
     facing,
-    insert_points,
     mesh_scans,
     read_scans,
     reconstruct_scans,

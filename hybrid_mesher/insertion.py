@@ -1,0 +1,664 @@
+"""Point insertion: points the surface missed, added into the triangles they lie on.
+
+A point is located by a walk over the mesh, seen along its own normal, then splits the
+triangle it falls in (or the edge it falls on); the edges around it are flipped until
+Delaunay in its tangent plane. Splits and flips keep an edge-manifold, consistently
+oriented mesh so, and each inserted point adds two triangles.
+
+Only the part of the mesh around the points is indexed (adjacency, edge table, start
+faces): inserting a few hundred points into a mesh of millions of faces costs about as
+much as inserting them into a small one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .geometry import triangle_edges
+from .pivot import _hash_slot
+
+logger = logging.getLogger(__name__)
+
+#: a triangle made by inserting a point must face the point's normal within about 84 degrees
+#: (0 lets spikes through: 0.05 % of the bunny's surface folded; 0.2 leaves 5 % of the
+#: points out)
+INSERT_MIN_COS = 0.1
+#: a flip must leave both new faces facing the inserted point's normal within about 70 degrees
+FLIP_MIN_COS = 0.35
+#: barycentric coordinate below which a point counts as lying on the opposite edge
+EDGE_FRACTION = 0.1
+#: a point with two barycentric coordinates below this lies on a vertex: not inserted
+VERTEX_FRACTION = 0.02
+#: a point projecting farther outside a boundary edge than this (barycentric) is not inserted
+OUTSIDE_FRACTION = 0.25
+#: how many triangles a point location walk visits at most
+_WALK_STEPS = 64
+#: centroids looked at to find a start face whose normal agrees with the point's
+_START_CANDIDATES = 8
+
+# insertion outcome codes (InsertResult.status)
+NOT_TRIED, INSERTED, OFF_SURFACE, NEAR_VERTEX, OUTSIDE, FOLD = 0, 1, 2, 3, 4, 5
+_STATUS_NAMES = {
+    NOT_TRIED: "not_tried",
+    INSERTED: "inserted",
+    OFF_SURFACE: "off_surface",
+    NEAR_VERTEX: "near_vertex",
+    OUTSIDE: "outside",
+    FOLD: "fold",
+}
+
+
+
+@dataclass(frozen=True)
+class InsertResult:
+    """Output of :func:`insert_points`.
+
+    Attributes
+    ----------
+    faces : (m', 3) int32
+        The mesh with the points inserted (the input faces are changed in place by splits
+        and flips, so face order and count differ from the input's).
+    status : (c,) int8
+        Outcome per candidate: ``INSERTED`` (1), or why not: ``OFF_SURFACE`` (2: farther
+        than ``max_distance`` from the surface along its normal, or no face there faces
+        its way), ``NEAR_VERTEX`` (3: on an existing vertex), ``OUTSIDE`` (4: beyond the
+        mesh's boundary), ``FOLD`` (5: a new triangle would not face its normal),
+        ``NOT_TRIED`` (0: already a vertex).
+    """
+
+    faces: np.ndarray
+    status: np.ndarray
+
+    def counts(self) -> dict[str, int]:
+        """Candidates per outcome, by name."""
+        c = np.bincount(self.status.astype(np.int64), minlength=len(_STATUS_NAMES))
+        return {name: int(c[code]) for code, name in _STATUS_NAMES.items()}
+
+
+def _face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Face across each edge ``faces[f, k] -> faces[f, (k + 1) % 3]``, -1 for none.
+
+    Only edges shared by exactly two faces with opposite directions are linked; edges
+    of a non-manifold or inconsistently oriented spot count as boundary, so no split or
+    flip ever crosses them.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    m = len(f)
+    if m == 0:
+        return np.zeros((0, 3), np.int32)
+    a = f.ravel()
+    b = f[:, [1, 2, 0]].ravel()
+    key = a * n_vertices + b
+    und = np.minimum(a, b) * n_vertices + np.maximum(a, b)
+    _, inv, count = np.unique(und, return_inverse=True, return_counts=True)
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    twin_key = b * n_vertices + a
+    pos = np.minimum(np.searchsorted(sk, twin_key), len(sk) - 1)
+    hit = (sk[pos] == twin_key) & (count[inv] == 2)
+    # a directed edge used twice (orientation conflict) links nothing
+    dup = np.zeros(len(key), dtype=bool)
+    same = sk[1:] == sk[:-1]
+    dup[order[1:][same]] = True
+    dup[order[:-1][same]] = True
+    hit &= ~dup
+    nbr = np.where(hit, order[pos] // 3, -1)
+    return nbr.reshape(m, 3).astype(np.int32)
+
+
+#: the mesh indexed around the points to insert reaches this many typical edge lengths
+#: beyond each (a location walk rarely crosses more than a few faces; one that reaches the
+#: edge of the indexed part stops there)
+INDEX_REACH_EDGES = 6
+
+
+def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces near the points to insert, and the faces around those.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    faces : (m, 3) int64
+    targets : (c,) int64
+        The points to insert.
+
+    Returns
+    -------
+    rows : (w,) int64
+        Sorted rows of ``faces`` with a vertex within about ``INDEX_REACH_EDGES`` typical edge
+        lengths of a target (grid cells of that size around each).
+    ring : (r,) int64
+        Sorted rows of the faces with a vertex in a face of ``rows`` (``rows`` among them):
+        every edge at a vertex of ``rows`` lies in these faces.
+    """
+    m = len(faces)
+    all_rows = np.arange(m, dtype=np.int64)
+    sample = faces[:: max(1, m // 4096)]
+    lengths = np.linalg.norm(points[sample[:, 1]] - points[sample[:, 0]], axis=1)
+    typical = float(np.median(lengths)) if len(lengths) else 0.0
+    used = np.zeros(len(points), bool)
+    used[faces.ravel()] = True
+    vertices = np.flatnonzero(used)
+    del used
+    lo = points.min(axis=0)
+    extent = float((points.max(axis=0) - lo).max())
+    # (cells no smaller than a millionth of the extent: the keys below stay within int64)
+    cell = max(INDEX_REACH_EDGES * typical, extent * 1e-6)
+    if not cell > 0.0 or extent <= 2.0 * cell:
+        return all_rows, all_rows
+    dims = np.int64(extent / cell) + 3
+
+    def keys(ijk: np.ndarray) -> np.ndarray:
+        return (ijk[:, 0] * dims + ijk[:, 1]) * dims + ijk[:, 2]
+
+    target_cells = np.floor((points[targets] - lo) / cell).astype(np.int64) + 1
+    offsets = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
+    wanted = np.unique(keys((target_cells[:, None, :] + offsets[None, :, :]).reshape(-1, 3)))
+    vertex_keys = keys(np.floor((points[vertices] - lo) / cell).astype(np.int64) + 1)
+    pos = np.minimum(np.searchsorted(wanted, vertex_keys), len(wanted) - 1)
+    inside = np.zeros(len(points), bool)
+    inside[vertices[wanted[pos] == vertex_keys]] = True
+    rows = np.flatnonzero(inside[faces].any(axis=1))
+    if 2 * len(rows) > m:
+        return all_rows, all_rows
+    around = np.zeros(len(points), bool)
+    around[faces[rows].ravel()] = True
+    return rows, np.flatnonzero(around[faces].any(axis=1))
+
+
+def _work_adjacency(faces: np.ndarray, rows: np.ndarray, ring: np.ndarray, n_vertices: int) -> np.ndarray:
+    """:func:`_face_adjacency` of ``faces[rows]`` as part of the whole mesh: (w, 3) int32
+    positions in ``rows``, -1 for a boundary edge, -2 for an edge shared with a face outside
+    ``rows`` (the edge of the indexed part: not to be crossed or split)."""
+    if len(rows) == len(faces):
+        return _face_adjacency(faces, n_vertices)
+    across = _face_adjacency(faces[ring], n_vertices)  # positions in ``ring``
+    position = np.full(len(ring), -2, np.int64)
+    in_rows = np.searchsorted(ring, rows)  # rows is a subset of ring
+    position[in_rows] = np.arange(len(rows))
+    mine = across[in_rows].astype(np.int64)
+    return np.where(mine < 0, mine, position[np.maximum(mine, 0)]).astype(np.int32)
+
+
+# The edge set: open addressing over int64 keys, -1 empty, -2 deleted. ``fill[0]`` counts
+# the slots ever taken (live or deleted); past 70 % the table is rebuilt from its live keys,
+# which are at most a quarter of it, so every probe sequence ends.
+
+
+@numba.njit(cache=True)
+def _edge_find(table, key):
+    """Slot of ``key`` in the edge set, or -1."""
+    mask = table.shape[0] - 1
+    h = _hash_slot(key, mask)
+    while True:
+        k = table[h]
+        if k == key:
+            return h
+        if k == -1:
+            return -1
+        h = (h + 1) & mask
+
+
+@numba.njit(cache=True)
+def _edge_put(table, fill, key):
+    mask = table.shape[0] - 1
+    h = _hash_slot(key, mask)
+    free = -1
+    while True:
+        k = table[h]
+        if k == key:
+            return
+        if k == -2 and free < 0:
+            free = h  # reusable once the key is known to be absent
+        if k == -1:
+            if free >= 0:
+                table[free] = key
+            else:
+                table[h] = key
+                fill[0] += 1
+            return
+        h = (h + 1) & mask
+
+
+@numba.njit(cache=True)
+def _edge_add(table, fill, key):
+    _edge_put(table, fill, key)
+    if fill[0] * 10 > table.shape[0] * 7:
+        live = table[table >= 0].copy()
+        table[:] = -1
+        fill[0] = 0
+        for i in range(live.shape[0]):
+            _edge_put(table, fill, live[i])
+
+
+@numba.njit(cache=True)
+def _edge_remove(table, key):
+    slot = _edge_find(table, key)
+    if slot >= 0:
+        table[slot] = -2
+
+
+@numba.njit(cache=True)
+def _edge_key(a, b, n):
+    return (min(a, b) * n + max(a, b)) if a != b else -3
+
+
+@numba.njit(cache=True)
+def _fill_edges(faces, nf, table, fill, n):
+    for f in range(nf):
+        for k in range(3):
+            _edge_add(table, fill, _edge_key(np.int64(faces[f, k]), np.int64(faces[f, (k + 1) % 3]), n))
+
+
+@numba.njit(cache=True)
+def _unit_normal(P, a, b, c):
+    ex, ey, ez, fx, fy, fz, nx, ny, nz = triangle_edges(P, a, b, c)
+    length = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if length == 0.0:
+        return 0.0, 0.0, 0.0
+    return nx / length, ny / length, nz / length
+
+
+@numba.njit(cache=True)
+def _barycentric(P, a, b, c, q, rx, ry, rz):
+    """Triangle (a, b, c) and point q seen along the unit direction r (q's normal).
+
+    Returns ok (the triangle faces r, not edge-on), the barycentric coordinates of q's
+    projection, and the signed distance from q along r to the triangle's plane."""
+    ex, ey, ez, fx, fy, fz, nx, ny, nz = triangle_edges(P, a, b, c)
+    area = nx * rx + ny * ry + nz * rz  # twice the area of the triangle's shadow along r
+    nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if not area > 1e-9 * nl:
+        return False, 0.0, 0.0, 0.0, 0.0
+    gx = P[q, 0] - P[a, 0]
+    gy = P[q, 1] - P[a, 1]
+    gz = P[q, 2] - P[a, 2]
+    lb = ((gy * fz - gz * fy) * rx + (gz * fx - gx * fz) * ry + (gx * fy - gy * fx) * rz) / area
+    lc = ((ey * gz - ez * gy) * rx + (ez * gx - ex * gz) * ry + (ex * gy - ey * gx) * rz) / area
+    h = (gx * nx + gy * ny + gz * nz) / area
+    return True, 1.0 - lb - lc, lb, lc, h
+
+
+@numba.njit(cache=True)
+def _set_face(faces, nbr, f, a, b, c, across_ab, across_bc, across_ca):
+    """Face ``f`` becomes (a, b, c), with the faces across its edges a-b, b-c and c-a."""
+    faces[f, 0] = a
+    faces[f, 1] = b
+    faces[f, 2] = c
+    nbr[f, 0] = across_ab
+    nbr[f, 1] = across_bc
+    nbr[f, 2] = across_ca
+
+
+@numba.njit(cache=True)
+def _local(faces, f, v):
+    for j in range(3):
+        if faces[f, j] == v:
+            return j
+    return -1
+
+
+@numba.njit(cache=True)
+def _relink(faces, nbr, g, u, w, new):
+    """In face g, point its edge u -> w at face ``new``."""
+    if g < 0:
+        return
+    for j in range(3):
+        if faces[g, j] == u and faces[g, (j + 1) % 3] == w:
+            nbr[g, j] = new
+            return
+
+
+@numba.njit(cache=True)
+def _tangent_angle(P, x, u, w, mx, my, mz):
+    """Angle at x of triangle (x, u, w) projected on the plane with unit normal m."""
+    ax, ay, az, bx, by, bz, _, _, _ = triangle_edges(P, x, u, w)
+    h = ax * mx + ay * my + az * mz
+    ax -= h * mx
+    ay -= h * my
+    az -= h * mz
+    h = bx * mx + by * my + bz * mz
+    bx -= h * mx
+    by -= h * my
+    bz -= h * mz
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    return math.atan2(abs(cx * mx + cy * my + cz * mz), ax * bx + ay * by + az * bz)
+
+
+@numba.njit(cache=True)
+def _agrees(P, a, b, c, rx, ry, rz, min_cos):
+    nx, ny, nz = _unit_normal(P, a, b, c)
+    if nx == 0.0 and ny == 0.0 and nz == 0.0:
+        return False
+    return nx * rx + ny * ry + nz * rz >= min_cos
+
+
+@numba.njit(cache=True)
+def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
+    """Delaunay flip of the edge of face f opposite its vertex x; the other face, or -1.
+
+    f = (u, w, x) and its neighbour g = (w, u, y) become (u, y, x) and (y, w, x) when the
+    angles at x and y, seen along the unit direction r (the normal of x), sum to more than
+    pi, both new faces face r by at least ``min_cos`` (the quad is convex seen along r) and
+    the new edge x-y does not exist yet."""
+    j = _local(faces, f, x)
+    k = (j + 1) % 3
+    u = faces[f, k]
+    w = faces[f, (k + 1) % 3]
+    g = nbr[f, k]
+    if g < 0:
+        return -1
+    jg = -1
+    for t in range(3):
+        if faces[g, t] == w and faces[g, (t + 1) % 3] == u:
+            jg = t
+    if jg < 0:
+        return -1
+    y = faces[g, (jg + 2) % 3]
+    if y == x:
+        return -1
+    if _tangent_angle(P, x, u, w, rx, ry, rz) + _tangent_angle(P, y, w, u, rx, ry, rz) <= math.pi + 1e-9:
+        return -1
+    if not (_agrees(P, u, y, x, rx, ry, rz, min_cos) and _agrees(P, y, w, x, rx, ry, rz, min_cos)):
+        return -1
+    if _edge_find(table, _edge_key(np.int64(x), np.int64(y), n)) >= 0:
+        return -1  # x and y are already joined elsewhere: the flip would duplicate that edge
+    A = nbr[f, (k + 1) % 3]  # across w -> x
+    B = nbr[f, (k + 2) % 3]  # across x -> u
+    C = nbr[g, (jg + 1) % 3]  # across u -> y
+    D = nbr[g, (jg + 2) % 3]  # across y -> w
+    _set_face(faces, nbr, f, u, y, x, C, g, B)
+    _set_face(faces, nbr, g, y, w, x, D, A, f)
+    _relink(faces, nbr, C, y, u, f)
+    _relink(faces, nbr, A, x, w, g)
+    _edge_remove(table, _edge_key(np.int64(u), np.int64(w), n))
+    _edge_add(table, fill, _edge_key(np.int64(x), np.int64(y), n))
+    return g
+
+
+@numba.njit(cache=True)
+def _insert_kernel(
+    P, N, cand, start, faces, nbr, nf0, table, fill, max_dist, min_cos, flip_cos, edge_eps, vertex_eps, outside, stack,
+    status,
+):
+    """Insert the candidate points one by one; returns the new face count.
+
+    Each point is located by walking from its start face towards it (across the edge
+    whose barycentric coordinate is most negative), then splits the face it projects
+    into (1 -> 3), or the edge it projects onto (2 -> 4, or 1 -> 2 on the boundary), and
+    the edges around it are flipped to Delaunay in their tangent plane."""
+    n = np.int64(P.shape[0])
+    nf = nf0
+    cap = stack.shape[0]
+    for t in range(cand.shape[0]):
+        q = cand[t]
+        f = start[t]
+        if f < 0:
+            continue
+        rx = N[q, 0]
+        ry = N[q, 1]
+        rz = N[q, 2]
+        best = -1
+        best_lm = -1e300
+        prev = -1
+        for _ in range(_WALK_STEPS):
+            ok, l0, l1, l2, h = _barycentric(P, faces[f, 0], faces[f, 1], faces[f, 2], q, rx, ry, rz)
+            if not ok:
+                break  # a face seen edge-on or from behind: no way on from here
+            lm = min(l0, min(l1, l2))
+            if lm > best_lm:
+                best_lm = lm
+                best = f
+            if lm >= 0.0:
+                break
+            jm = 0 if l0 == lm else (1 if l1 == lm else 2)
+            g = nbr[f, (jm + 1) % 3]
+            if g < 0 or g == prev:
+                break  # at the boundary, or q lies over the ridge between f and g
+            prev = f
+            f = g
+        if best < 0:
+            status[t] = OFF_SURFACE
+            continue
+        f = best
+        ok, l0, l1, l2, h = _barycentric(P, faces[f, 0], faces[f, 1], faces[f, 2], q, rx, ry, rz)
+        if abs(h) > max_dist:
+            status[t] = OFF_SURFACE
+            continue
+        if min(l0, min(l1, l2)) < -outside:
+            status[t] = OUTSIDE
+            continue
+        on_vertex = (1 if l0 < vertex_eps else 0) + (1 if l1 < vertex_eps else 0) + (1 if l2 < vertex_eps else 0)
+        if on_vertex >= 2:
+            status[t] = NEAR_VERTEX
+            continue
+        lm = min(l0, min(l1, l2))
+        small = 1 if lm < edge_eps else 0
+        a = faces[f, 0]
+        b = faces[f, 1]
+        c = faces[f, 2]
+        if small == 0:
+            if not (
+                _agrees(P, a, b, q, rx, ry, rz, min_cos)
+                and _agrees(P, b, c, q, rx, ry, rz, min_cos)
+                and _agrees(P, c, a, q, rx, ry, rz, min_cos)
+            ):
+                status[t] = FOLD
+                continue
+            A = nbr[f, 0]
+            B = nbr[f, 1]
+            C = nbr[f, 2]
+            f1 = nf
+            f2 = nf + 1
+            nf += 2
+            _set_face(faces, nbr, f, a, b, q, A, f1, f2)
+            _set_face(faces, nbr, f1, b, c, q, B, f2, f)
+            _set_face(faces, nbr, f2, c, a, q, C, f, f1)
+            _relink(faces, nbr, B, c, b, f1)
+            _relink(faces, nbr, C, a, c, f2)
+            stack[0] = f
+            stack[1] = f1
+            stack[2] = f2
+            top = 3
+            _edge_add(table, fill, _edge_key(np.int64(a), np.int64(q), n))
+            _edge_add(table, fill, _edge_key(np.int64(b), np.int64(q), n))
+            _edge_add(table, fill, _edge_key(np.int64(c), np.int64(q), n))
+        else:
+            j = 0 if l0 == lm else (1 if l1 == lm else 2)
+            k = (j + 1) % 3
+            u = faces[f, k]
+            w = faces[f, (k + 1) % 3]
+            x = faces[f, j]
+            g = nbr[f, k]
+            A = nbr[f, (k + 1) % 3]
+            B = nbr[f, (k + 2) % 3]
+            if g >= 0:
+                jg = -1
+                for s in range(3):
+                    if faces[g, s] == w and faces[g, (s + 1) % 3] == u:
+                        jg = s
+                if jg < 0:
+                    status[t] = FOLD
+                    continue
+                y = faces[g, (jg + 2) % 3]
+                C = nbr[g, (jg + 1) % 3]
+                D = nbr[g, (jg + 2) % 3]
+                if not (
+                    _agrees(P, u, q, x, rx, ry, rz, min_cos)
+                    and _agrees(P, q, w, x, rx, ry, rz, min_cos)
+                    and _agrees(P, w, q, y, rx, ry, rz, min_cos)
+                    and _agrees(P, q, u, y, rx, ry, rz, min_cos)
+                ):
+                    status[t] = FOLD
+                    continue
+                f1 = nf
+                g1 = nf + 1
+                nf += 2
+                _set_face(faces, nbr, f, u, q, x, g1, f1, B)
+                _set_face(faces, nbr, f1, q, w, x, g, A, f)
+                _set_face(faces, nbr, g, w, q, y, f1, g1, D)
+                _set_face(faces, nbr, g1, q, u, y, f, C, g)
+                _relink(faces, nbr, A, x, w, f1)
+                _relink(faces, nbr, C, y, u, g1)
+                stack[0] = f
+                stack[1] = f1
+                stack[2] = g
+                stack[3] = g1
+                top = 4
+                _edge_add(table, fill, _edge_key(np.int64(y), np.int64(q), n))
+            else:
+                if g < -1:
+                    status[t] = OUTSIDE  # the edge of the indexed part: the mesh goes on beyond it
+                    continue
+                if not (_agrees(P, u, q, x, rx, ry, rz, min_cos) and _agrees(P, q, w, x, rx, ry, rz, min_cos)):
+                    status[t] = FOLD
+                    continue
+                f1 = nf
+                nf += 1
+                _set_face(faces, nbr, f, u, q, x, -1, f1, B)
+                _set_face(faces, nbr, f1, q, w, x, -1, A, f)
+                _relink(faces, nbr, A, x, w, f1)
+                stack[0] = f
+                stack[1] = f1
+                top = 2
+            _edge_remove(table, _edge_key(np.int64(u), np.int64(w), n))
+            _edge_add(table, fill, _edge_key(np.int64(u), np.int64(q), n))
+            _edge_add(table, fill, _edge_key(np.int64(w), np.int64(q), n))
+            _edge_add(table, fill, _edge_key(np.int64(x), np.int64(q), n))
+        status[t] = INSERTED
+        # Lawson flips around q: every face popped has q as a vertex
+        while top > 0:
+            top -= 1
+            f0 = stack[top]
+            g0 = _flip_opposite(P, faces, nbr, table, fill, n, f0, q, rx, ry, rz, flip_cos)
+            if g0 >= 0 and top + 2 <= cap:
+                stack[top] = f0
+                stack[top + 1] = g0
+                top += 2
+    return nf
+
+
+def insert_points(
+    points: np.ndarray,
+    normals: np.ndarray,
+    faces: np.ndarray,
+    candidates: np.ndarray,
+    *,
+    max_distance: float,
+    min_cos: float = INSERT_MIN_COS,
+    edge_fraction: float = EDGE_FRACTION,
+) -> InsertResult:
+    """Insert points into the triangle mesh they lie on, keeping it manifold and oriented.
+
+    Each candidate (in the order given) is looked at along its own normal: it is located
+    by a walk over the mesh from the face whose centroid is nearest (among the nearest
+    few, the first facing the same way), then inserted by splitting the face it falls in,
+    or the edge it falls on; the edges around it are then flipped until Delaunay in its
+    tangent plane. Every new face must face the point's normal (within
+    ``acos(min_cos)``), so no insertion folds the surface over. Splits and flips never
+    create an edge used by more than two faces or a reversed edge, so an edge-manifold,
+    consistently oriented mesh stays so, and every inserted point adds two faces (one on
+    a boundary edge).
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        All points: the mesh's vertices and the candidates.
+    normals : (n, 3) float64
+        Oriented unit normals; a point is only inserted into a face on its normal side.
+    faces : (m, 3) int
+        Edge-manifold, consistently oriented triangles.
+    candidates : (c,) int
+        Points to insert; those already used by ``faces`` are skipped (``NOT_TRIED``).
+    max_distance : float
+        A point farther than this (along its normal) from the face it falls in is not
+        inserted.
+    min_cos : float
+        Every new triangle's normal must make at least this cosine with the point's normal.
+    edge_fraction : float
+        A point whose barycentric coordinate in its face is below this for one vertex
+        splits the opposite edge instead of the face (no sliver along that edge).
+
+    Returns
+    -------
+    InsertResult
+    """
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    nrm = np.ascontiguousarray(normals, dtype=np.float64)
+    f_in = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    cand = np.asarray(candidates, dtype=np.int64).ravel()
+    status = np.zeros(len(cand), dtype=np.int8)
+    if len(f_in) == 0 or len(cand) == 0:
+        return InsertResult(f_in.astype(np.int32), status)
+    used = np.zeros(len(p), dtype=bool)
+    used[f_in.ravel()] = True
+    todo = np.flatnonzero(~used[cand])
+    del used
+    if len(todo) == 0:
+        return InsertResult(f_in.astype(np.int32), status)
+    # the part of the mesh the insertions can touch, and the faces around it
+    rows, ring = _rows_around(p, f_in, cand[todo])
+    work = f_in[rows]
+    m = len(work)
+    cap = m + 2 * len(todo)
+    out = np.empty((cap, 3), dtype=np.int32)
+    out[:m] = work
+    nbr = np.full((cap, 3), -1, dtype=np.int32)
+    nbr[:m] = _work_adjacency(f_in, rows, ring, len(p))
+    # start faces: nearest centroids, preferring one that faces the point's side
+    centroids = p[work].mean(axis=1)
+    fn = np.cross(p[work[:, 1]] - p[work[:, 0]], p[work[:, 2]] - p[work[:, 0]])
+    k = min(_START_CANDIDATES, m)
+    _, near = cKDTree(centroids).query(p[cand[todo]], k=k, workers=-1)
+    near = near.reshape(len(todo), k)
+    agree = np.einsum("ijk,ik->ij", fn[near], nrm[cand[todo]]) > 0
+    pick = np.where(agree.any(axis=1), np.argmax(agree, axis=1), 0)
+    start = near[np.arange(len(todo)), pick].astype(np.int64)
+    # every edge at a vertex of the indexed part (no split or flip may duplicate one); at
+    # most 1.5 edges per face, and the table keeps them under a quarter full
+    ring_faces = np.ascontiguousarray(f_in[ring])
+    table = np.full(1 << max(4, int(math.ceil(math.log2(6 * (len(ring_faces) + 2 * len(todo)) + 1)))), -1, dtype=np.int64)
+    fill = np.zeros(1, dtype=np.int64)
+    _fill_edges(ring_faces, len(ring_faces), table, fill, len(p))
+    del ring_faces
+    sub_status = np.zeros(len(todo), dtype=np.int8)
+    stack = np.empty(4096, dtype=np.int64)
+    nf = _insert_kernel(
+        p,
+        nrm,
+        cand[todo],
+        start,
+        out,
+        nbr,
+        m,
+        table,
+        fill,
+        float(max_distance),
+        float(min_cos),
+        FLIP_MIN_COS,
+        float(edge_fraction),
+        VERTEX_FRACTION,
+        OUTSIDE_FRACTION,
+        stack,
+        sub_status,
+    )
+    status[todo] = sub_status
+    if m == len(f_in):
+        faces_out = out[:nf].copy()
+    else:
+        # the indexed faces go back to their rows (changed by splits and flips), new ones after
+        faces_out = np.empty((len(f_in) + nf - m, 3), np.int32)
+        faces_out[: len(f_in)] = f_in
+        faces_out[rows] = out[:m]
+        faces_out[len(f_in) :] = out[m:nf]
+    result = InsertResult(faces_out, status)
+    logger.info("inserted points: %s", ", ".join(f"{k} {v}" for k, v in result.counts().items() if v))
+    return result
