@@ -28,7 +28,7 @@ from .io.filters import RETURN_MODES, PointFilter
 from .io.inputs import is_scan_set_file
 from .kernels import CompileReport, compile_report
 from .slices import parse_size
-from .stats import ProgressLine, RunStats, write_json
+from .stats import ProgressLine, RunStats, release_freed_memory_promptly, write_json
 from .streaming import mesh_file_streaming, needs_streaming
 
 __all__ = ["main", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_MEMORY", "EXIT_SIGINT", "EXIT_SIGTERM"]
@@ -308,6 +308,7 @@ def main(
     130 interrupted, 143 terminated."""
     verbosity = verbose - quiet
     handler = _configure_logging(verbosity)
+    release_freed_memory_promptly()
     if warm_up:
         if input_paths or output_path is not None:
             raise click.UsageError("--warm-up takes no INPUT or -o", ctx)

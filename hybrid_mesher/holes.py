@@ -38,6 +38,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from .config import TOLERANCES
 from .errors import ConfigError, InputError
+from .pivot import _hash_slot
 from .topology import directed_edges
 
 __all__ = ["HoleFillResult", "fill_holes", "boundary_cycles"]
@@ -67,9 +68,9 @@ class HoleFillResult:
 
     Attributes
     ----------
-    faces : (m', 3) int64
+    faces : (m', 3) int32 or int64
         The input faces except ``faces_removed``, unchanged and in their order, followed by
-        the patch faces.
+        the patch faces; int32 when the input faces are (the mesh is not copied to int64).
     holes_found : int
         Closed boundary loops (simple cycles) in the input mesh, of any size.
     holes_filled : int
@@ -332,27 +333,95 @@ def _vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
     return mask
 
 
+@numba.njit(cache=True, nogil=True)
+def _half_edge_twins(keys, reversed_keys):
+    """For each half-edge (directed key ``from * n + to``, all >= 0), the one half-edge with
+    its reversed key, or -1 when there is none or several, or when its own key repeats
+    (an orientation conflict links nothing). A hash table instead of a sort of all keys."""
+    m = keys.shape[0]
+    size = 16
+    while size < 2 * m:
+        size *= 2
+    table = np.full(size, -1, np.int64)
+    first = np.empty(size, np.int64)
+    count = np.zeros(size, np.int64)
+    for h in range(m):
+        s = _table_slot(table, keys[h])
+        if table[s] == -1:
+            table[s] = keys[h]
+            first[s] = h
+        count[s] += 1
+    twin = np.full(m, -1, np.int64)
+    for h in range(m):
+        if count[_table_slot(table, keys[h])] != 1:
+            continue
+        s = _table_slot(table, reversed_keys[h])
+        if table[s] == reversed_keys[h] and count[s] == 1:
+            twin[h] = first[s]
+    return twin
+
+
+@numba.njit(cache=True, nogil=True)
+def _open_half_edges(faces, n):
+    """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j) lies in no other
+    face. Faces are listed by vertex (a counting sort), and each edge a -> b is looked
+    for among the faces at a: a few memory reads per edge, no sort of all edge keys."""
+    m = faces.shape[0]
+    start = np.zeros(n + 1, np.int64)
+    for f in range(m):
+        for k in range(3):
+            start[faces[f, k] + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    at_vertex = np.empty(3 * m, np.int64)
+    for f in range(m):
+        for k in range(3):
+            v = faces[f, k]
+            at_vertex[fill[v]] = f
+            fill[v] += 1
+    open_edge = np.zeros(3 * m, np.bool_)
+    for f in range(m):
+        for k in range(3):
+            a = faces[f, k]
+            b = faces[f, (k + 1) % 3]
+            shared = False
+            for i in range(start[a], start[a + 1]):
+                g = at_vertex[i]
+                if g != f and (faces[g, 0] == b or faces[g, 1] == b or faces[g, 2] == b):
+                    shared = True
+                    break
+            open_edge[k * m + f] = not shared
+    return open_edge
+
+
 def _boundary_half_edges(faces: np.ndarray, n: int) -> np.ndarray:
     """(b, 2) int64: the edges of ``faces`` (m, 3) used by one face only."""
     if len(faces) == 0:
         return np.zeros((0, 2), np.int64)
-    _, count = _edge_counts(faces, np.int64(max(n, 1)))
-    once = np.flatnonzero(count == 1)
+    once = np.flatnonzero(_open_half_edges(faces.astype(np.int64, copy=False), max(n, 1)))
     k, j = np.divmod(once, len(faces))
     return np.column_stack([faces[j, k], faces[j, (k + 1) % 3]])
 
 
 def _boundary_of(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = None) -> _Boundary:
+    faces = faces.astype(np.int64, copy=False)  # (the kernels take int64: one version of each)
     n = len(points)
     m = len(faces)
     nk = np.int64(max(n, 1))
-    ukeys, count = _edge_counts(faces.astype(np.int64, copy=False), nk)  # half-edge k * m + j
-    is_boundary = (count == 1).reshape(3, m)
-    del count
-    if near is not None:
-        # faces touching ``near`` only: an edge away from it may have its other face left out
-        for k in range(3):
-            is_boundary[k] &= near[faces[:, k]] & near[faces[:, (k + 1) % 3]]
+    is_boundary = _open_half_edges(faces, max(n, 1)).reshape(3, m)  # half-edge k * m + j
+    lo = np.minimum(faces, np.roll(faces, -1, axis=1)).T  # (3, m): edge k of face j
+    hi = np.maximum(faces, np.roll(faces, -1, axis=1)).T
+    if near is None:
+        ukeys = np.unique(lo * nk + hi)
+    else:
+        # faces touching ``near`` only: an edge away from it may have its other face left
+        # out; the edges indexed are those between two ``near`` vertices (the only ones a
+        # patch between loop vertices could repeat)
+        both = near[lo] & near[hi]
+        is_boundary &= both
+        ukeys = np.unique(lo[both] * nk + hi[both])
+    del lo, hi
     if not is_boundary.any():
         empty = np.zeros(0, np.int64)
         no_cycles = np.zeros(1, np.int64), np.zeros(0, bool)
@@ -367,14 +436,7 @@ def _boundary_of(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None 
     b_he = np.flatnonzero(is_boundary[:, sel].ravel())  # same (k, face) order as topology.boundary_edges
 
     # twins: the unique half-edge running the other way, when this one is unique too
-    dkey = ds[:, 0] * nk + ds[:, 1]
-    order = np.argsort(dkey, kind="stable")
-    sk = dkey[order]
-    rkey = ds[:, 1] * nk + ds[:, 0]
-    left = np.searchsorted(sk, rkey, "left")
-    right = np.searchsorted(sk, rkey, "right")
-    own = np.searchsorted(sk, dkey, "right") - np.searchsorted(sk, dkey, "left")
-    he_twin = np.where((right - left == 1) & (own == 1), order[np.minimum(left, len(sk) - 1)], -1).astype(np.int64)
+    he_twin = _half_edge_twins(ds[:, 0] * nk + ds[:, 1], ds[:, 1] * nk + ds[:, 0])
     he_next = (np.arange(3 * ms, dtype=np.int64) + ms) % (3 * ms)
     he_bid = np.full(3 * ms, -1, dtype=np.int64)
     he_bid[b_he] = np.arange(len(b_he))
@@ -411,7 +473,8 @@ def _check_inputs(points, normals, faces, unreached):
         faces = np.zeros((0, 3), dtype=np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
         raise InputError(f"faces must be an (m, 3) integer array, got {faces.dtype} {faces.shape}")
-    faces = faces.astype(np.int64, copy=False)
+    if faces.dtype != np.int32:
+        faces = faces.astype(np.int64, copy=False)  # (int32 stays: a large mesh is not copied)
     if len(faces) and (faces.min() < 0 or faces.max() >= n):
         raise InputError(f"face indices must lie in [0, {n}), got [{faces.min()}, {faces.max()}]")
     if normals is not None:
@@ -639,7 +702,7 @@ def _table_slot(table, key):
     """Slot of ``key`` (>= 0) in the open-addressing table (-1 = empty), or the empty slot
     where it would go."""
     mask = table.shape[0] - 1
-    h = (key * 0x9E3779B97F4A7C15) & mask
+    h = _hash_slot(key, mask)
     while table[h] != -1 and table[h] != key:
         h = (h + 1) & mask
     return h
@@ -1465,7 +1528,7 @@ def fill_holes(
     if len(flaps):
         keep = np.ones(len(faces), bool)
         keep[flaps] = False
-        first = np.concatenate([faces[keep]] + new) if new else faces[keep]
+        first = np.concatenate([faces[keep]] + [t.astype(faces.dtype) for t in new]) if new else faces[keep]
         used = np.zeros(n, bool)
         used[first.ravel()] = True
         unreached2 = ~used if unreached is None else (unreached | ~used)
@@ -1488,9 +1551,13 @@ def fill_holes(
             kept = set(patches2)
             # a flap that stays keeps its tip: a patch of another loop that took the tip as an
             # unreached point would meet the flap there, so it goes too (until nothing changes)
+            patch_ids = np.array(sorted(patches2), np.int64)
+            patch_vertices = np.concatenate([patches2[i].ravel() for i in patch_ids.tolist()])
+            patch_of = np.repeat(patch_ids, [patches2[i].size for i in patch_ids.tolist()])
             while True:
                 stays = ~np.isin(flap_loop, list(kept))
-                blocked = {i for i in kept if np.isin(patches2[i], tips[stays]).any()}
+                stay_tip = _vertex_mask(n, tips[stays])
+                blocked = set(np.unique(patch_of[stay_tip[patch_vertices]]).tolist()) & kept
                 if not blocked:
                     break
                 kept -= blocked
@@ -1516,7 +1583,7 @@ def fill_holes(
             elif len(gone):
                 logger.debug("flap removal dropped: the patches would not form an oriented manifold")
     for _ in range(RING_ROUNDS if failed else 0):
-        current = np.concatenate([faces] + new).astype(np.int64, copy=False) if new else faces
+        current = np.concatenate([faces] + [t.astype(faces.dtype) for t in new]) if new else faces
         alive = np.ones(len(faces) + len(removed), bool)
         alive[removed] = False
         kept_rows = np.flatnonzero(alive)  # input rows of ``faces``
@@ -1544,7 +1611,7 @@ def fill_holes(
             inserted = np.zeros(n, bool)
             inserted[np.concatenate(new3).ravel()] = True
             points_added += int((inserted & ~used_before).sum())
-    out = np.concatenate([faces] + new).astype(np.int64, copy=False) if new else faces.copy()
+    out = np.concatenate([faces] + [t.astype(faces.dtype) for t in new]) if new else faces.copy()
     labels = np.repeat(np.arange(len(new), dtype=np.int64), [len(t) for t in new])
     faces_added = len(labels)
     too_large = closed & (sizes > max_hole_edges)

@@ -124,7 +124,7 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     Parameters
     ----------
     points : (n, 3) float64
-    faces : (m, 3) int64
+    faces : (m, 3) int32 or int64
     targets : (c,) int64
         The points to insert.
 
@@ -593,7 +593,9 @@ def insert_points(
     """
     p = np.ascontiguousarray(points, dtype=np.float64)
     nrm = np.ascontiguousarray(normals, dtype=np.float64)
-    f_in = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    f_in = np.asarray(faces).reshape(-1, 3)
+    if f_in.dtype != np.int32:
+        f_in = f_in.astype(np.int64, copy=False)  # (int32 stays: a large mesh is not copied)
     cand = np.asarray(candidates, dtype=np.int64).ravel()
     status = np.zeros(len(cand), dtype=np.int8)
     if len(f_in) == 0 or len(cand) == 0:
@@ -624,7 +626,7 @@ def insert_points(
     start = near[np.arange(len(todo)), pick].astype(np.int64)
     # every edge at a vertex of the indexed part (no split or flip may duplicate one); at
     # most 1.5 edges per face, and the table keeps them under a quarter full
-    ring_faces = np.ascontiguousarray(f_in[ring])
+    ring_faces = np.ascontiguousarray(f_in[ring], dtype=np.int32)  # (the one face type of the kernels)
     table = np.full(1 << max(4, int(math.ceil(math.log2(6 * (len(ring_faces) + 2 * len(todo)) + 1)))), -1, dtype=np.int64)
     fill = np.zeros(1, dtype=np.int64)
     _fill_edges(ring_faces, len(ring_faces), table, fill, len(p))

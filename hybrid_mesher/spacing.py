@@ -263,7 +263,8 @@ def estimate_spacing_profile(points: np.ndarray, tree=None, sample: int = SPACIN
 
     chosen = sample_rows(len(points), sample)
     centres = points[chosen]
-    tree = cKDTree(points) if tree is None else tree
+    # (an unbalanced tree builds in half the time and answers these few queries as fast)
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False) if tree is None else tree
     rough = rough_spacing(centres, len(points))
     # the reaches of the streamed path, which only collects the points that near a sampled one
     d, _ = tree.query(centres, k=min(8, len(points)), distance_upper_bound=NEAREST_REACH * rough, workers=-1)

@@ -64,6 +64,29 @@ def _maxrss_bytes(who: int) -> int:
     return int(value) if sys.platform == "darwin" else int(value) * 1024
 
 
+#: blocks at least this large are mapped on their own and given back to the system when
+#: freed (glibc's default threshold grows with every large block freed, up to 32 MiB, and
+#: then keeps freed blocks below it: the mesh's temporaries would stay counted in the RSS)
+LARGE_BLOCK_BYTES = 4 << 20
+
+
+def release_freed_memory_promptly() -> bool:
+    """Have the C allocator return large freed blocks to the system (glibc only): the peak
+    memory then measures what a run holds, not what it once held. Process-wide, so it is
+    the command's (and its workers') choice, not the library's. Returns whether it applied."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        m_mmap_threshold = -3
+        return bool(libc.mallopt(m_mmap_threshold, LARGE_BLOCK_BYTES))
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+
+
 class PeakMemoryMonitor:
     """Peak resident memory of this process and its children while the block runs.
 

@@ -84,7 +84,7 @@ from .spacing import (
     sample_rows,
     spacing_from_neighbours,
 )
-from .stats import PeakMemoryMonitor, RunStats, RunTimer
+from .stats import PeakMemoryMonitor, RunStats, RunTimer, release_freed_memory_promptly
 
 __all__ = [
     "StreamStats",
@@ -742,6 +742,7 @@ def _init_worker(parent: int) -> None:
     """Worker initializer: Ctrl-C is the parent's to handle (it stops the workers), and a
     parent killed outright (SIGKILL), which stops nothing, takes the workers with it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    release_freed_memory_promptly()
     if os.getppid() != parent:  # gone already
         os._exit(1)
     threading.Thread(target=_exit_with_parent, args=(parent,), name="hybrid-mesher-parent-watch", daemon=True).start()
