@@ -487,15 +487,15 @@ def test_flap_folded_over_a_hole_is_replaced_by_the_patch():
     assert (n[:, 2] > 0).all()
 
 
-def test_edge_counts_match_a_sort_of_the_edge_keys():
-    from hybrid_mesher.holes import _edge_counts
+def test_open_half_edges_match_a_count_of_the_edge_keys():
+    from hybrid_mesher.holes import _open_half_edges
 
     rng = np.random.default_rng(3)
     n = 40
-    faces = rng.integers(0, n, size=(300, 3))
-    ukeys, count = _edge_counts(faces, n)
-    d = directed_edges(faces)
+    faces = np.argsort(rng.random((300, n)), axis=1)[:, :3]  # three distinct vertices each
+    opened = _open_half_edges(faces, n)
+    d = directed_edges(faces)  # half-edge k * m + j, as the kernel numbers them
     keys = np.minimum(d[:, 0], d[:, 1]) * n + np.maximum(d[:, 0], d[:, 1])
-    expect_keys, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    np.testing.assert_array_equal(ukeys, expect_keys)
-    np.testing.assert_array_equal(count, counts[inverse])
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    assert 0 < opened.sum() < len(opened)
+    np.testing.assert_array_equal(opened, counts[inverse] == 1)
