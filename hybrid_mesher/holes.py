@@ -254,9 +254,22 @@ def _boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = N
     """
     if near is None:
         return _boundary_of(points, faces)
-    rows = np.flatnonzero(near[faces].any(axis=1))
+    rows = np.flatnonzero(_touching(near, faces))
     b = _boundary_of(points, faces[rows], near)
     return replace(b, b_face=rows[b.b_face])
+
+
+def _touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: faces with a vertex in ``mask`` ((n,) bool)."""
+    return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
+
+
+def _within_a_ring(near: np.ndarray, faces: np.ndarray, patches: list[np.ndarray]) -> np.ndarray:
+    """(m,) bool: the faces with a vertex at most one edge away from ``near`` (through
+    ``faces`` or ``patches``). Every face a round of opening up or of flap removal can
+    change or must check lies among those and ``patches``."""
+    reach = near | _vertex_mask(len(near), faces[_touching(near, faces)], *patches)
+    return _touching(reach, faces)
 
 
 def _vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
@@ -1256,7 +1269,8 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
         For each, which of ``patches`` replaces it.
     patches : list of (t, 3) int64
 
-    ``near``: as for :func:`_boundary`.
+    ``near``: as for :func:`_boundary`. With it, ``faces`` need only hold the faces within
+    one ring of ``near`` (:func:`_within_a_ring`), and ``unreached`` must be exact.
     """
     empty = np.zeros(0, np.int64)
     n = len(points)
@@ -1278,7 +1292,7 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     label[v] = lid
     label[v[label[v] != first[v]]] = -2
     # only faces at a loop vertex can be on a ring (all of them lie at ``near`` vertices)
-    rows = np.flatnonzero((label[faces] != -1).any(axis=1)) if near is None else np.flatnonzero(near[faces].any(axis=1))
+    rows = np.flatnonzero((label[faces] != -1).any(axis=1)) if near is None else np.flatnonzero(_touching(near, faces))
     corner = label[faces[rows]]
     ring = (corner >= 0).any(axis=1)
     owner = np.where(ring, corner.max(axis=1), -1)
@@ -1305,9 +1319,10 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     keep = np.ones(len(faces), bool)
     keep[ring_ids] = False
     rest = faces[keep]
-    used = np.zeros(n, bool)
-    used[rest.ravel()] = True
-    unreached2 = ~used if unreached is None else (unreached | ~used)
+    # the ring's vertices that no face keeps join the unreached points (``faces`` may be
+    # only the mesh around the loops: points beyond it are not unused for that)
+    freed = _vertex_mask(n, rf) & ~_vertex_mask(n, rest[_touching(_vertex_mask(n, rf), rest)])
+    unreached2 = freed if unreached is None else (unreached | freed)
     near_rest = None
     if near is not None:
         near_rest = near.copy()
@@ -1462,13 +1477,15 @@ def fill_holes(
     if len(flaps):
         keep = np.ones(len(faces), bool)
         keep[flaps] = False
-        first = np.concatenate([faces[keep]] + [t.astype(faces.dtype) for t in new]) if new else faces[keep]
-        used = np.zeros(n, bool)
-        used[first.ravel()] = True
+        used = _vertex_mask(n, faces[keep], *new)
         unreached2 = ~used if unreached is None else (unreached | ~used)
+        del used
         nk = np.int64(max(n, 1))
         required = np.unique(flap_a * nk + flap_c)
         near_first = near | _vertex_mask(n, faces[flaps], *new)
+        # the boundary at ``near_first`` is all this round looks at: the faces touching it
+        first = faces[keep & _touching(near_first, faces)]
+        first = np.concatenate([first] + [t.astype(faces.dtype) for t in new]) if new else first
         b2, patches2, joined2, _, _, _ = _fill_round(
             points, normals, first, unreached2, max_hole_edges, required_edges=required, near=near_first
         )
@@ -1517,21 +1534,26 @@ def fill_holes(
             elif len(gone):
                 logger.debug("flap removal dropped: the patches would not form an oriented manifold")
     for _ in range(RING_ROUNDS if failed else 0):
-        current = np.concatenate([faces] + [t.astype(faces.dtype) for t in new]) if new else faces
         alive = np.ones(len(faces) + len(removed), bool)
         alive[removed] = False
         kept_rows = np.flatnonzero(alive)  # input rows of ``faces``
+        del alive
         near |= _vertex_mask(n, *new)
+        # the faces a ring can take or a patch must be checked against: one ring around
+        # ``near`` (the patches so far all lie at ``near``)
+        local_rows = np.flatnonzero(_within_a_ring(near, faces, new))
+        current = np.concatenate([faces[local_rows]] + [t.astype(faces.dtype) for t in new])
         can_go = np.zeros(len(current), bool)
-        can_go[: len(faces)] = True if removable is None else removable[kept_rows]
-        used = np.zeros(n, bool)
-        used[current.ravel()] = True
+        can_go[: len(local_rows)] = True if removable is None else removable[kept_rows[local_rows]]
+        used = _vertex_mask(n, faces, *new)
         unreached3 = ~used if unreached is None else (unreached | ~used)
         gone, gone_label, new3 = _ring_round(
             points, normals, current, can_go, unreached3, max_hole_edges, max_width, near=near
         )
+        del current, can_go
         if not len(gone):
             break
+        gone = local_rows[gone]  # rows of ``faces``
         near |= _vertex_mask(n, faces[gone])
         if len(gone):
             used_before = used.copy()

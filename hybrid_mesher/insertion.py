@@ -160,16 +160,29 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     target_cells = np.floor((points[targets] - lo) / cell).astype(np.int64) + 1
     offsets = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
     wanted = np.unique(keys((target_cells[:, None, :] + offsets[None, :, :]).reshape(-1, 3)))
-    vertex_keys = keys(np.floor((points[vertices] - lo) / cell).astype(np.int64) + 1)
-    pos = np.minimum(np.searchsorted(wanted, vertex_keys), len(wanted) - 1)
-    inside = np.zeros(len(points), bool)
-    inside[vertices[wanted[pos] == vertex_keys]] = True
-    rows = np.flatnonzero(inside[faces].any(axis=1))
+    inside = _in_cells(points, vertices, lo, float(cell), dims, wanted)
+    rows = np.flatnonzero(inside[faces[:, 0]] | inside[faces[:, 1]] | inside[faces[:, 2]])
     if 2 * len(rows) > m:
         return all_rows, all_rows
     around = np.zeros(len(points), bool)
     around[faces[rows].ravel()] = True
-    return rows, np.flatnonzero(around[faces].any(axis=1))
+    return rows, np.flatnonzero(around[faces[:, 0]] | around[faces[:, 1]] | around[faces[:, 2]])
+
+
+@numba.njit(cache=True, nogil=True)
+def _in_cells(points, vertices, lo, cell, dims, wanted):
+    """(n,) bool: the ``vertices`` whose grid cell (``(i * dims + j) * dims + k``, indices
+    from 1) is among the sorted keys ``wanted`` (one pass, no (n, 3) temporaries)."""
+    inside = np.zeros(points.shape[0], np.bool_)
+    for t in range(vertices.shape[0]):
+        v = vertices[t]
+        i = np.int64(math.floor((points[v, 0] - lo[0]) / cell)) + 1
+        j = np.int64(math.floor((points[v, 1] - lo[1]) / cell)) + 1
+        k = np.int64(math.floor((points[v, 2] - lo[2]) / cell)) + 1
+        key = (i * dims + j) * dims + k
+        pos = np.searchsorted(wanted, key)
+        inside[v] = pos < wanted.shape[0] and wanted[pos] == key
+    return inside
 
 
 def _work_adjacency(faces: np.ndarray, rows: np.ndarray, ring: np.ndarray, n_vertices: int) -> np.ndarray:
