@@ -50,7 +50,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 
@@ -89,6 +89,8 @@ from .stats import PeakMemoryMonitor, RunStats, RunTimer, release_freed_memory_p
 __all__ = [
     "StreamStats",
     "mesh_file_streaming",
+    "SliceExecutor",
+    "ProcessSliceExecutor",
     "needs_streaming",
     "estimate_spacing_streaming",
     "mesh_slice",
@@ -808,7 +810,38 @@ def _in_worker(fn: Callable[[_SliceTask], dict], task: _SliceTask, level: int) -
         pkg.removeHandler(handler)
 
 
-class _Runner:
+class SliceExecutor(Protocol):
+    """Where the slice tasks of a streamed run execute.
+
+    The driver (:func:`mesh_file_streaming`) keeps at most ``capacity`` tasks in flight,
+    submits each when its inputs are ready, and appends the results in slice order
+    whatever order they finish in, so any executor gives the same output bytes. A task
+    is a picklable function of one :class:`_SliceTask` whose inputs and outputs are files
+    in the run's workspace: an executor whose workers see that folder can run it anywhere.
+    Used as a context manager around the run.
+
+    Attributes
+    ----------
+    capacity : int
+        Tasks run at the same time.
+    threads : int
+        Threads each task may use (-1: all of the machine's).
+    """
+
+    capacity: int
+    threads: int
+
+    def __enter__(self) -> SliceExecutor: ...
+
+    def __exit__(self, exc_type, exc, tb) -> None: ...
+
+    def submit(self, fn: Callable[[_SliceTask], dict], task: _SliceTask) -> Future:
+        """Start ``fn(task)``; the future's result is ``(fn(task), log records)``, the
+        records (:class:`logging.LogRecord`) to be emitted here."""
+        ...
+
+
+class ProcessSliceExecutor:
     """Runs slice tasks here (``workers == 1``) or in a pool of worker processes.
 
     Worker processes are started with ``spawn``: a fork would copy this process's
@@ -824,7 +857,7 @@ class _Runner:
         self._pool: ProcessPoolExecutor | None = None
         self._level = logging.getLogger(__name__).getEffectiveLevel()
 
-    def __enter__(self) -> _Runner:
+    def __enter__(self) -> ProcessSliceExecutor:
         if self.workers > 1:
             with _sigint_ignored():
                 self._pool = ProcessPoolExecutor(
@@ -945,6 +978,7 @@ def mesh_file_streaming(
     progress: ProgressCallback | None = None,
     after_slice: Callable[[int], None] | None = None,
     point_filter: PointFilter | None = None,
+    executor: SliceExecutor | None = None,
 ) -> StreamStats:
     """Mesh a point cloud (PLY, LAS or LAZ) into a PLY mesh without holding the whole cloud in memory.
 
@@ -973,6 +1007,9 @@ def mesh_file_streaming(
         Called after each slice's faces are appended (for tests and progress bars).
     point_filter : PointFilter, optional
         Mesh and write only the points it keeps, as :func:`~hybrid_mesher.files.mesh_file` does.
+    executor : SliceExecutor, optional
+        Where the slice tasks run (default: a :class:`ProcessSliceExecutor` of ``workers``
+        processes); the output does not depend on it.
 
     Returns
     -------
@@ -1051,7 +1088,11 @@ def mesh_file_streaming(
         target = Path(output_target(out_path))
         _check_free_space(output_path, target.parent, source, bounds)
         try:
-            with slice_workspace(target.parent if str(target.parent) else None) as work, _Runner(stats.workers, source.name) as runner:
+            if executor is None:
+                executor = ProcessSliceExecutor(stats.workers, source.name)
+            else:
+                stats.workers = executor.capacity
+            with slice_workspace(target.parent if str(target.parent) else None) as work, executor as runner:
                 with timer.phase("read"):
                     files = bucket_points(source, plan, work, chunk_points)
                 base = _SliceTask(0, plan, files[0], work, settings, normals_mode, runner.threads,
@@ -1231,7 +1272,7 @@ def _mesh_slices(
     name: str,
     base: _SliceTask,
     files: list[SliceFile],
-    runner: _Runner,
+    runner: SliceExecutor,
     writer: PlyMeshWriter,
     nonfinite: np.ndarray,
     stats: StreamStats,

@@ -174,6 +174,78 @@ def test_same_input_same_bytes(torus_file, tmp_path):
     assert a.read_bytes() == b.read_bytes()
 
 
+class ShuffledExecutor:
+    """Runs the slice tasks in this process, one at a time on a thread of its own, taking
+    the next one at random among those submitted (as a cluster's workers finish in any
+    order)."""
+
+    def __init__(self, capacity: int, seed: int) -> None:
+        import random
+        import threading
+
+        self.capacity, self.threads = capacity, 1
+        self._random = random.Random(seed)
+        self._pending: list = []
+        self._ready = threading.Condition()
+        self._thread = threading.Thread(target=self._work, daemon=True)
+        self._stop = False
+        self.ran: list[str] = []
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with self._ready:
+            self._stop = True
+            self._ready.notify()
+        self._thread.join()
+
+    def submit(self, fn, task):
+        from concurrent.futures import Future
+
+        future = Future()
+        with self._ready:
+            self._pending.append((fn, task, future))
+            self._ready.notify()
+        return future
+
+    def _work(self) -> None:
+        import time
+
+        while True:
+            with self._ready:
+                while not self._pending and not self._stop:
+                    self._ready.wait()
+                if self._stop and not self._pending:
+                    return
+            time.sleep(0.02)  # let the driver submit what else is ready
+            with self._ready:
+                fn, task, future = self._pending.pop(self._random.randrange(len(self._pending)))
+            self.ran.append(f"{fn.__name__}:{task.index}")
+            try:
+                future.set_result((fn(task), []))
+            except BaseException as exc:  # handed to the driver, as a pool would
+                future.set_exception(exc)
+
+
+def test_any_executor_finishing_tasks_in_any_order_gives_the_same_bytes(torus_file, tmp_path):
+    reference = tmp_path / "reference.ply"
+    mesh_file_streaming(torus_file, reference, Settings(), n_slices=4)
+    orders = []
+    for seed in (1, 2, 3):
+        shuffled = tmp_path / f"shuffled{seed}.ply"
+        executor = ShuffledExecutor(capacity=3, seed=seed)
+        stats = mesh_file_streaming(torus_file, shuffled, Settings(), n_slices=4, executor=executor)
+        assert stats.workers == 3 and stats.slices == 4
+        # the normals pass and the meshing pass, each of the four slices, all through the executor
+        kinds = ("_normals_task", "_mesh_task")
+        assert sorted(executor.ran) == sorted(f"{kind}:{i}" for kind in kinds for i in range(4))
+        assert shuffled.read_bytes() == reference.read_bytes()
+        orders.append([int(r.split(":")[1]) for r in executor.ran if r.startswith("_mesh")])
+    assert any(order != sorted(order) for order in orders), orders  # slices did finish out of order
+
+
 def test_cores_are_two_overlaps_wide(torus_file, tmp_path):
     # more slices than fit: as many as can have cores of two overlap widths
     stats = mesh_file_streaming(torus_file, tmp_path / "o.ply", Settings(), n_slices=40)
