@@ -38,8 +38,8 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from .config import TOLERANCES
 from .errors import ConfigError, InputError
-from .pivot import _hash_slot
-from .topology import directed_edges
+from .hashing import table_slot
+from .topology import directed_edges, half_edge_twins, open_half_edges
 
 __all__ = ["HoleFillResult", "fill_holes", "boundary_cycles"]
 
@@ -280,73 +280,11 @@ def _vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
     return mask
 
 
-@numba.njit(cache=True, nogil=True)
-def _half_edge_twins(keys, reversed_keys):
-    """For each half-edge (directed key ``from * n + to``, all >= 0), the one half-edge with
-    its reversed key, or -1 when there is none or several, or when its own key repeats
-    (an orientation conflict links nothing). A hash table instead of a sort of all keys."""
-    m = keys.shape[0]
-    size = 16
-    while size < 2 * m:
-        size *= 2
-    table = np.full(size, -1, np.int64)
-    first = np.empty(size, np.int64)
-    count = np.zeros(size, np.int64)
-    for h in range(m):
-        s = _table_slot(table, keys[h])
-        if table[s] == -1:
-            table[s] = keys[h]
-            first[s] = h
-        count[s] += 1
-    twin = np.full(m, -1, np.int64)
-    for h in range(m):
-        if count[_table_slot(table, keys[h])] != 1:
-            continue
-        s = _table_slot(table, reversed_keys[h])
-        if table[s] == reversed_keys[h] and count[s] == 1:
-            twin[h] = first[s]
-    return twin
-
-
-@numba.njit(cache=True, nogil=True)
-def _open_half_edges(faces, n):
-    """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j) lies in no other
-    face. Faces are listed by vertex (a counting sort), and each edge a -> b is looked
-    for among the faces at a: a few memory reads per edge, no sort of all edge keys."""
-    m = faces.shape[0]
-    start = np.zeros(n + 1, np.int64)
-    for f in range(m):
-        for k in range(3):
-            start[faces[f, k] + 1] += 1
-    for v in range(n):
-        start[v + 1] += start[v]
-    fill = start[:-1].copy()
-    at_vertex = np.empty(3 * m, np.int64)
-    for f in range(m):
-        for k in range(3):
-            v = faces[f, k]
-            at_vertex[fill[v]] = f
-            fill[v] += 1
-    open_edge = np.zeros(3 * m, np.bool_)
-    for f in range(m):
-        for k in range(3):
-            a = faces[f, k]
-            b = faces[f, (k + 1) % 3]
-            shared = False
-            for i in range(start[a], start[a + 1]):
-                g = at_vertex[i]
-                if g != f and (faces[g, 0] == b or faces[g, 1] == b or faces[g, 2] == b):
-                    shared = True
-                    break
-            open_edge[k * m + f] = not shared
-    return open_edge
-
-
 def _boundary_half_edges(faces: np.ndarray, n: int) -> np.ndarray:
     """(b, 2) int64: the edges of ``faces`` (m, 3) used by one face only."""
     if len(faces) == 0:
         return np.zeros((0, 2), np.int64)
-    once = np.flatnonzero(_open_half_edges(faces.astype(np.int64, copy=False), max(n, 1)))
+    once = np.flatnonzero(open_half_edges(faces.astype(np.int64, copy=False), max(n, 1)))
     k, j = np.divmod(once, len(faces))
     return np.column_stack([faces[j, k], faces[j, (k + 1) % 3]])
 
@@ -356,7 +294,7 @@ def _boundary_of(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None 
     n = len(points)
     m = len(faces)
     nk = np.int64(max(n, 1))
-    is_boundary = _open_half_edges(faces, max(n, 1)).reshape(3, m)  # half-edge k * m + j
+    is_boundary = open_half_edges(faces, max(n, 1)).reshape(3, m)  # half-edge k * m + j
     lo = np.minimum(faces, np.roll(faces, -1, axis=1)).T  # (3, m): edge k of face j
     hi = np.maximum(faces, np.roll(faces, -1, axis=1)).T
     if near is None:
@@ -383,7 +321,7 @@ def _boundary_of(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None 
     b_he = np.flatnonzero(is_boundary[:, sel].ravel())  # same (k, face) order as topology.boundary_edges
 
     # twins: the unique half-edge running the other way, when this one is unique too
-    he_twin = _half_edge_twins(ds[:, 0] * nk + ds[:, 1], ds[:, 1] * nk + ds[:, 0])
+    he_twin = half_edge_twins(ds[:, 0] * nk + ds[:, 1], ds[:, 1] * nk + ds[:, 0])
     he_next = (np.arange(3 * ms, dtype=np.int64) + ms) % (3 * ms)
     he_bid = np.full(3 * ms, -1, dtype=np.int64)
     he_bid[b_he] = np.arange(len(b_he))
@@ -644,17 +582,6 @@ def _key_in_sorted(keys, key):
     return lo < keys.shape[0] and keys[lo] == key
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
-def _table_slot(table, key):
-    """Slot of ``key`` (>= 0) in the open-addressing table (-1 = empty), or the empty slot
-    where it would go."""
-    mask = table.shape[0] - 1
-    h = _hash_slot(key, mask)
-    while table[h] != -1 and table[h] != key:
-        h = (h + 1) & mask
-    return h
-
-
 @numba.njit(cache=True)
 def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys, n, added, min_quality, rim_min_cos, shape_weight, tris, ok):
     """Close loops by their minimum-area triangulation, one after the other.
@@ -699,7 +626,7 @@ def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys
                     continue
                 vj = loop_vertices[s0 + j]
                 key = min(vi, vj) * n + max(vi, vj)
-                forbidden[i, j] = _key_in_sorted(edge_keys, key) or added[_table_slot(added, key)] == key
+                forbidden[i, j] = _key_in_sorted(edge_keys, key) or added[table_slot(added, key)] == key
         local = _dp_triangulation(p, nref, rim_normals[s0 : s0 + k], forbidden, min_quality, rim_min_cos, shape_weight)
         if local.shape[0] == 0:
             ok[l] = False
@@ -717,7 +644,7 @@ def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys
                     vx = loop_vertices[s0 + x]
                     vy = loop_vertices[s0 + y]
                     key = min(vx, vy) * n + max(vx, vy)
-                    added[_table_slot(added, key)] = key
+                    added[table_slot(added, key)] = key
 
 
 # --------------------------------------------------------------------------------------------

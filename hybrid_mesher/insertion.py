@@ -21,7 +21,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .geometry import triangle_edges
-from .pivot import _hash_slot
+from .hashing import hash_slot
+from .topology import half_edge_twins
 
 logger = logging.getLogger(__name__)
 
@@ -92,24 +93,10 @@ def _face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     m = len(f)
     if m == 0:
         return np.zeros((0, 3), np.int32)
-    a = f.ravel()
+    a = f.ravel()  # half-edge 3 f + k
     b = f[:, [1, 2, 0]].ravel()
-    key = a * n_vertices + b
-    und = np.minimum(a, b) * n_vertices + np.maximum(a, b)
-    _, inv, count = np.unique(und, return_inverse=True, return_counts=True)
-    order = np.argsort(key, kind="stable")
-    sk = key[order]
-    twin_key = b * n_vertices + a
-    pos = np.minimum(np.searchsorted(sk, twin_key), len(sk) - 1)
-    hit = (sk[pos] == twin_key) & (count[inv] == 2)
-    # a directed edge used twice (orientation conflict) links nothing
-    dup = np.zeros(len(key), dtype=bool)
-    same = sk[1:] == sk[:-1]
-    dup[order[1:][same]] = True
-    dup[order[:-1][same]] = True
-    hit &= ~dup
-    nbr = np.where(hit, order[pos] // 3, -1)
-    return nbr.reshape(m, 3).astype(np.int32)
+    twin = half_edge_twins(a * n_vertices + b, b * n_vertices + a)
+    return np.where(twin >= 0, twin // 3, -1).reshape(m, 3).astype(np.int32)
 
 
 #: the mesh indexed around the points to insert reaches this many typical edge lengths
@@ -208,7 +195,7 @@ def _work_adjacency(faces: np.ndarray, rows: np.ndarray, ring: np.ndarray, n_ver
 def _edge_find(table, key):
     """Slot of ``key`` in the edge set, or -1."""
     mask = table.shape[0] - 1
-    h = _hash_slot(key, mask)
+    h = hash_slot(key, mask)
     while True:
         k = table[h]
         if k == key:
@@ -221,7 +208,7 @@ def _edge_find(table, key):
 @numba.njit(cache=True)
 def _edge_put(table, fill, key):
     mask = table.shape[0] - 1
-    h = _hash_slot(key, mask)
+    h = hash_slot(key, mask)
     free = -1
     while True:
         k = table[h]

@@ -32,6 +32,7 @@ from typing import Callable
 import numba
 import numpy as np
 
+from .hashing import hash_slot
 from .config import TOLERANCES, Settings
 from .geometry import triangle_edges
 
@@ -99,20 +100,11 @@ class _Grid:
     rows: np.ndarray
 
 
-#: Fibonacci hashing multiplier (2^64 / golden ratio)
-_HASH_MULTIPLIER = np.uint64(11400714819323198485)
-
-
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
-def _hash_slot(key, mask):
-    return np.int64(((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)) & np.uint64(mask))
-
-
 @numba.njit(cache=True, nogil=True)
 def _fill_hash(table, cell_keys):
     mask = table.shape[0] - 1
     for c in range(cell_keys.shape[0]):
-        h = _hash_slot(cell_keys[c], mask)
+        h = hash_slot(cell_keys[c], mask)
         while table[h, 1] >= 0:
             h = (h + 1) & mask
         table[h, 0] = cell_keys[c]
@@ -123,7 +115,7 @@ def _fill_hash(table, cell_keys):
 def _hash_find(table, key):
     """Cell number of an occupied cell's key, or -1."""
     mask = table.shape[0] - 1
-    h = _hash_slot(key, mask)
+    h = hash_slot(key, mask)
     while True:
         number = table[h, 1]
         if number < 0:

@@ -5,9 +5,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-__all__ = ["MeshReport", "mesh_report", "directed_edges", "boundary_edges", "boundary_loops"]
+from .hashing import table_slot
+
+__all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "boundary_edges", "boundary_loops"]
 
 logger = logging.getLogger(__name__)
 
@@ -27,6 +30,68 @@ def directed_edges(faces: np.ndarray) -> np.ndarray:
     """
     f = np.asarray(faces, dtype=np.int64)
     return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+
+
+@numba.njit(cache=True, nogil=True)
+def half_edge_twins(keys, reversed_keys):
+    """For each half-edge (directed key ``from * n + to``, all >= 0), the one half-edge with
+    its reversed key, or -1 when there is none or several, or when its own key repeats
+    (an orientation conflict links nothing). A hash table instead of a sort of all keys."""
+    m = keys.shape[0]
+    size = 16
+    while size < 2 * m:
+        size *= 2
+    table = np.full(size, -1, np.int64)
+    first = np.empty(size, np.int64)
+    count = np.zeros(size, np.int64)
+    for h in range(m):
+        s = table_slot(table, keys[h])
+        if table[s] == -1:
+            table[s] = keys[h]
+            first[s] = h
+        count[s] += 1
+    twin = np.full(m, -1, np.int64)
+    for h in range(m):
+        if count[table_slot(table, keys[h])] != 1:
+            continue
+        s = table_slot(table, reversed_keys[h])
+        if table[s] == reversed_keys[h] and count[s] == 1:
+            twin[h] = first[s]
+    return twin
+
+
+@numba.njit(cache=True, nogil=True)
+def open_half_edges(faces, n):
+    """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j) lies in no other
+    face. Faces are listed by vertex (a counting sort), and each edge a -> b is looked
+    for among the faces at a: a few memory reads per edge, no sort of all edge keys."""
+    m = faces.shape[0]
+    start = np.zeros(n + 1, np.int64)
+    for f in range(m):
+        for k in range(3):
+            start[faces[f, k] + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    at_vertex = np.empty(3 * m, np.int64)
+    for f in range(m):
+        for k in range(3):
+            v = faces[f, k]
+            at_vertex[fill[v]] = f
+            fill[v] += 1
+    open_edge = np.zeros(3 * m, np.bool_)
+    for f in range(m):
+        for k in range(3):
+            a = faces[f, k]
+            b = faces[f, (k + 1) % 3]
+            shared = False
+            for i in range(start[a], start[a + 1]):
+                g = at_vertex[i]
+                if g != f and (faces[g, 0] == b or faces[g, 1] == b or faces[g, 2] == b):
+                    shared = True
+                    break
+            open_edge[k * m + f] = not shared
+    return open_edge
 
 
 def _edge_keys(edges: np.ndarray, n_vertices: int) -> np.ndarray:

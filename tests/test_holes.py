@@ -488,12 +488,12 @@ def test_flap_folded_over_a_hole_is_replaced_by_the_patch():
 
 
 def test_open_half_edges_match_a_count_of_the_edge_keys():
-    from hybrid_mesher.holes import _open_half_edges
+    from hybrid_mesher.topology import open_half_edges
 
     rng = np.random.default_rng(3)
     n = 40
     faces = np.argsort(rng.random((300, n)), axis=1)[:, :3]  # three distinct vertices each
-    opened = _open_half_edges(faces, n)
+    opened = open_half_edges(faces, n)
     d = directed_edges(faces)  # half-edge k * m + j, as the kernel numbers them
     keys = np.minimum(d[:, 0], d[:, 1]) * n + np.maximum(d[:, 0], d[:, 1])
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)

@@ -1,0 +1,34 @@
+"""Open-addressing hash tables over int64 keys, for the compiled kernels.
+
+One hash function serves every table of the package (the pivot's grid cells and edge
+lookups, the hole filler's added edges, the insertion's edge set, the half-edge twins):
+Fibonacci hashing, whose high bits spread consecutive keys (neighbouring cells, edges of
+one vertex) over the whole table.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["HASH_MULTIPLIER", "hash_slot", "table_slot"]
+
+#: Fibonacci hashing multiplier (2^64 / golden ratio)
+HASH_MULTIPLIER = np.uint64(11400714819323198485)
+
+
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+def hash_slot(key, mask):
+    """First slot of ``key`` in a table of ``mask + 1`` slots (a power of two)."""
+    return np.int64(((np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)) & np.uint64(mask))
+
+
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+def table_slot(table, key):
+    """Slot of ``key`` (>= 0) in the table (-1 = empty), or the empty slot where it would go
+    (linear probing)."""
+    mask = table.shape[0] - 1
+    h = hash_slot(key, mask)
+    while table[h] != -1 and table[h] != key:
+        h = (h + 1) & mask
+    return h
