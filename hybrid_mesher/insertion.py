@@ -608,6 +608,9 @@ def insert_points(
         return InsertResult(f_in.astype(np.int32), status)
     # the part of the mesh the insertions can touch, and the faces around it
     rows, ring = _rows_around(p, f_in, cand[todo])
+    if len(rows) == 0:  # no face anywhere near (far outliers): nothing to insert them into
+        status[todo] = OFF_SURFACE
+        return InsertResult(f_in.astype(np.int32), status)
     work = f_in[rows]
     m = len(work)
     cap = m + 2 * len(todo)

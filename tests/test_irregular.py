@@ -175,3 +175,16 @@ def test_inserting_into_the_mesh_near_the_points_matches_indexing_the_whole_mesh
     np.testing.assert_array_equal(local.status, whole.status)
     np.testing.assert_array_equal(local.faces, whole.faces)
     assert mesh_report(local.faces, len(points)).is_clean
+
+
+def test_points_far_from_every_face_are_not_inserted():
+    from hybrid_mesher import insertion
+
+    points, normals, pivoted = _holey_random_sphere()
+    far = np.array([[1e4, 1e4, 1e4], [-1e4, 0.0, 0.0]])
+    points = np.concatenate([points, far])
+    normals = np.concatenate([normals, [[0.0, 0.0, 1.0]] * 2])
+    candidates = np.arange(len(points) - 2, len(points))
+    result = insertion.insert_points(points, normals, pivoted.faces, candidates, max_distance=0.01)
+    assert (result.status == insertion.OFF_SURFACE).all()
+    np.testing.assert_array_equal(result.faces, pivoted.faces)
