@@ -144,6 +144,65 @@ def test_chunks_are_the_rows_read_whole(tmp_path, suffix):
     assert np.concatenate([c for _, c in chunks]).tobytes() == whole.tobytes()
 
 
+@pytest.mark.parametrize("point_format", range(11))
+def test_rows_are_laspys_values_in_every_point_format(tmp_path, point_format):
+    """Random bytes in every field (bit fields, waveform fields, extra bytes scaled, in
+    arrays, 64-bit): each property of the rows read whole and in chunks, LAS and LAZ,
+    is laspy's own value for it, byte for byte."""
+    from hybrid_mesher.io.las import _columns
+
+    rng = np.random.default_rng(point_format)
+    version = "1.4" if point_format >= 6 else ("1.3" if point_format >= 4 else "1.2")
+    header = laspy.LasHeader(point_format=point_format, version=version)
+    header.offsets, header.scales = np.array(OFFSET), np.array([0.001, 0.002, 0.0005])
+    header.add_extra_dim(laspy.ExtraBytesParams(name="gain", type=np.int16, scales=np.array([0.5]),
+                                                offsets=np.array([3.0])))
+    header.add_extra_dim(laspy.ExtraBytesParams(name="echo", type="3u1"))
+    header.add_extra_dim(laspy.ExtraBytesParams(name="big", type=np.int64))
+    las = laspy.LasData(header)
+    n = 5_000
+    las.points = laspy.ScaleAwarePointRecord.zeros(n, header=header)
+    raw = las.points.array
+    raw.view(np.uint8)[:] = rng.integers(0, 256, raw.nbytes, dtype=np.uint8)
+    for axis in "XYZ":
+        raw[axis] = rng.integers(-(2**31), 2**31, n, dtype=np.int64)
+    for suffix in (".las", ".laz"):
+        path = tmp_path / f"f{point_format}{suffix}"
+        las.write(str(path))
+        record = laspy.read(str(path)).points
+        columns = _columns(record.point_format)
+        expected = np.empty(n, dtype=[(c.name, c.dtype) for c in columns])
+        with np.errstate(invalid="ignore", over="ignore"):
+            for c in columns:
+                expected[c.name] = np.asarray(c.get(record))
+        whole = read_las(path).vertex
+        assert whole.dtype == expected.dtype
+        assert whole.tobytes() == expected.tobytes(), suffix
+        chunks = [c for _, c in LasVertexSource(path).iter_chunks(1_234)]
+        assert np.concatenate(chunks).tobytes() == expected.tobytes(), suffix
+
+
+def test_coordinates_beyond_the_limit_under_an_absurd_scale(tmp_path, caplog):
+    """A scale that takes 32-bit coordinates beyond +-1e30: those rows read as NaN
+    (and are counted in the warning), whole and in chunks; the others keep their value."""
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.offsets, header.scales = np.zeros(3), np.array([1e25, 1.0, 1.0])
+    las = laspy.LasData(header)
+    las.points = laspy.ScaleAwarePointRecord.zeros(6, header=header)
+    las.points.array["X"] = [0, 1, 10**6, -(10**6), 7, 10**9]
+    las.points.array["Y"] = np.arange(6)
+    path = tmp_path / "absurd.las"
+    las.write(str(path))
+    expected = np.array([0.0, 1e25, np.nan, np.nan, 7 * 1e25, np.nan])
+    with caplog.at_level("WARNING"):
+        whole = read_las(path).vertex
+    np.testing.assert_array_equal(whole["x"], expected)
+    np.testing.assert_array_equal(whole["y"], np.arange(6))
+    assert "3 points with a coordinate beyond +-1e+30 are treated as non-finite" in caplog.text
+    chunks = np.concatenate([c for _, c in LasVertexSource(path).iter_chunks(4)])
+    assert chunks.tobytes() == whole.tobytes()
+
+
 # --------------------------------------------------------------------------- filters
 
 

@@ -151,11 +151,97 @@ def las_vertex_dtype(point_format: Any) -> np.dtype:
     return np.dtype([(c.name, c.dtype) for c in _columns(point_format)])
 
 
+#: output bytes converted at a time: a block of the vertex rows and of the records they
+#: come from stays in the CPU cache while every property is written into it, where
+#: property after property over the whole arrays would stream them through memory each time
+_BLOCK_BYTES = 512 * 1024
+
+
+def _field_offset(view: Any, raw: np.ndarray, address: int) -> int | None:
+    """The byte offset in a record of the values of ``view`` when ``view`` is one
+    scalar field of the records ``raw``, which start at ``address`` (a strided view
+    into them), else ``None``."""
+    if not isinstance(view, np.ndarray) or view.ndim != 1 or len(view) != len(raw) or view.strides != (raw.itemsize,):
+        return None
+    offset = view.ctypes.data - address
+    return offset if 0 <= offset <= raw.itemsize - view.itemsize else None
+
+
+def _bytes_view(array: np.ndarray, offset: int, size: int) -> np.ndarray:
+    """Bytes ``offset`` to ``offset + size`` of each row of the contiguous ``array``, one void value a row."""
+    return np.ndarray((len(array),), dtype=np.dtype(f"V{size}"), buffer=array, offset=offset, strides=(array.itemsize,))
+
+
+def _bit_table(record: Any, offset: int, columns: list[_Column], dtype: np.dtype) -> np.ndarray:
+    """Rows of ``dtype`` holding the values laspy gives ``columns`` (bit fields of the
+    record's byte at ``offset``) for each of that byte's 256 values."""
+    import laspy
+
+    raw = record.array
+    probe = np.zeros(256, dtype=raw.dtype)
+    probe.view(np.uint8).reshape(256, raw.itemsize)[:, offset] = np.arange(256, dtype=np.uint8)
+    probe_record = laspy.ScaleAwarePointRecord(probe, record.point_format, record.scales, record.offsets)
+    table = np.zeros(256, dtype=dtype)
+    for c in columns:
+        table[c.name] = np.asarray(c.get(probe_record))
+    return table
+
+
 def _to_vertex(record: Any, columns: list[_Column], dtype: np.dtype) -> np.ndarray:
-    out = np.empty(len(record), dtype=dtype)
+    """The vertex rows of a laspy record, ``np.asarray(column.get(record))`` for each column.
+
+    A property that is a field of the record of the same type is copied as bytes, and
+    side-by-side runs of them (the same in the record and the output) as one; bit
+    fields of one byte that are side by side in the output are looked up together in
+    a 256-row table; the others (scaled coordinates, extra bytes of other types) are
+    laspy's values. The rows are made block by block.
+    """
+    import laspy
+
+    n = len(record)
+    out = np.empty(n, dtype=dtype)
+    if n == 0:
+        return out
+    raw = record.array
+    by_byte = raw.flags.c_contiguous
+    address = raw.ctypes.data
+    # (kind, offset in the record, offset in the output, bytes, columns) of each run
+    runs: list[list[Any]] = []
+    for c in columns:
+        view = c.get(record)
+        kind, src = "value", None
+        if by_byte and isinstance(view, np.ndarray) and view.dtype == c.dtype:
+            src = _field_offset(view, raw, address)
+            kind = "copy" if src is not None else kind
+        elif by_byte and isinstance(view, laspy.point.dims.SubFieldView) and view.array.itemsize == 1:
+            src = _field_offset(view.array, raw, address)
+            kind = "bits" if src is not None else kind
+        dst, size = dtype.fields[c.name][1], c.dtype.itemsize
+        last = runs[-1] if runs else None
+        if (
+            last is not None and kind == last[0] != "value" and dst == last[2] + last[3]
+            and src == (last[1] + last[3] if kind == "copy" else last[1])
+        ):
+            last[3] += size
+            last[4].append(c)
+        else:
+            runs.append([kind, src, dst, size, [c], view])
+    steps: list[tuple[np.ndarray, Callable[[slice], np.ndarray]]] = []
+    for kind, src, dst, size, cols, view in runs:
+        if kind == "copy":
+            steps.append((_bytes_view(out, dst, size), _bytes_view(raw, src, size).__getitem__))
+        elif kind == "bits":
+            table = _bytes_view(_bit_table(record, src, cols, dtype), dst, size)
+            byte = raw.view(np.uint8).reshape(n, raw.itemsize)[:, src]
+            steps.append((_bytes_view(out, dst, size), (lambda rows, t=table, b=byte: t[b[rows]])))
+        else:
+            steps.append((out[cols[0].name], (lambda rows, v=view: np.asarray(v[rows]))))
+    block = max(1, _BLOCK_BYTES // dtype.itemsize)
     with np.errstate(invalid="ignore", over="ignore"):  # absurd scales and offsets become NaN or Inf, then dropped
-        for c in columns:
-            out[c.name] = np.asarray(c.get(record))
+        for start in range(0, n, block):
+            rows = slice(start, start + block)
+            for target, values in steps:
+                target[rows] = values(rows)
     return out
 
 
@@ -210,6 +296,11 @@ class _Opened:
         except BaseException:
             reader.close()
             raise
+        # X * scale + offset of a 32-bit X: with a bound well inside the limit (every
+        # real tile), no coordinate can be beyond it, nor NaN, and the pass over the
+        # coordinates that looks for them is skipped
+        bound = 2.0**31 * np.abs(np.asarray(header.scales, float)) + np.abs(np.asarray(header.offsets, float))
+        self.in_range = bool(np.all(bound < COORDINATE_LIMIT / 2))
 
     def _check(self, laspy: Any) -> None:
         path, header = self.name, self.header
@@ -361,7 +452,7 @@ def read_las(path: str | os.PathLike) -> PointCloud:
         vertex = opened.read_all()
     finally:
         opened.close()
-    out_of_range = sanitize_vertex(vertex)
+    out_of_range = 0 if opened.in_range else sanitize_vertex(vertex)
     if out_of_range:
         _warn_out_of_range(name, out_of_range)
     points, _ = point_arrays(vertex)
@@ -432,7 +523,7 @@ class LasVertexSource:
         out_of_range = 0
         try:
             for start, chunk in opened.chunks(chunk_points):
-                out_of_range += sanitize_vertex(chunk)
+                out_of_range += 0 if opened.in_range else sanitize_vertex(chunk)
                 yield start, chunk
         finally:
             opened.close()
