@@ -997,6 +997,8 @@ def mesh_file_streaming(
     with PeakMemoryMonitor() as monitor:
         with timer.phase("read"):
             source = open_source(input_path, point_filter)
+            for name in getattr(source, "list_properties", ()):  # (as read_cloud says it in core)
+                logger.warning("%s: vertex list property '%s' is not carried over to the output", source.name, name)
             bounds = scan_bounds(source, chunk_points)
         if settings.normals == "input" and not source.has_normals:
             raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")

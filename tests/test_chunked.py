@@ -276,3 +276,87 @@ def test_shared_scans(name, list_len):
     src = PlyVertexSource(path)
     assert src.n_vertices == len(expected)
     assert_rows_equal(read_chunked(src, 4999), expected)
+
+
+def _varying_lists(n: int, seed: int = 1) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Scalar vertex rows and two list properties whose lengths change from row to row
+    (the first row's lists the longest)."""
+    rng = np.random.default_rng(seed)
+    scalars = make_vertices(n, with_normals=False, seed=seed)
+    labels = [np.arange(7 if k == 0 else rng.integers(0, 5), dtype=np.int32) + k for k in range(n)]
+    tags = [rng.integers(0, 256, 9 if k == 0 else rng.integers(0, 3)).astype(np.uint8) for k in range(n)]
+    return scalars, labels, tags
+
+
+def _write_varying(path: Path, fmt: str, scalars: np.ndarray, labels: list, tags: list, *,
+                   len_type: str = "u1") -> Path:
+    """Vertex rows: red, labels (list), x, y, z, quality, tags (list), label: lists between
+    the scalars and after them. Written here (plyfile writes the scalars of a big-endian
+    row with lists in little-endian order)."""
+    text, order = FORMATS[fmt]
+    names = scalars.dtype.names
+    ply_type = {"u1": "uchar", "i1": "char", "u2": "ushort", "i2": "short", "i4": "int", "f4": "float", "f8": "double"}
+    props = [f"property {ply_type[scalars.dtype[n].str[1:]]} {n}" for n in names]
+    props.insert(1, f"property list {ply_type[len_type]} int labels")
+    props.insert(6, "property list ushort uchar tags")
+    header = "\n".join(["ply", f"format {fmt} 1.0", f"element vertex {len(scalars)}", *props, "end_header"]) + "\n"
+    body = []
+    for k, row in enumerate(scalars):
+        values = [row[n] for n in names]
+        parts = [(values[0], scalars.dtype[names[0]])]
+        parts += [(len(labels[k]), np.dtype(len_type))] + [(x, np.dtype("i4")) for x in labels[k]]
+        parts += [(values[j], scalars.dtype[names[j]]) for j in range(1, len(names) - 1)]
+        parts += [(len(tags[k]), np.dtype("u2"))] + [(x, np.dtype("u1")) for x in tags[k]]
+        parts += [(values[-1], scalars.dtype[names[-1]])]
+        if text:
+            body.append(" ".join(repr(float(v)) if t.kind == "f" else str(int(v)) for v, t in parts) + "\n")
+        else:
+            body.append(b"".join(np.array(v, dtype=t.newbyteorder(order)).tobytes() for v, t in parts))
+    path.write_bytes(header.encode() + ("".join(body).encode() if text else b"".join(body)))
+    return path
+
+
+@pytest.mark.filterwarnings("ignore:loadtxt")  # plyfile reading the expected rows' empty ASCII lists
+@pytest.mark.parametrize("fmt", list(FORMATS))
+@pytest.mark.parametrize("chunk_points", [1, 7, 1000])
+def test_vertex_lists_of_varying_length(tmp_path, fmt, chunk_points, monkeypatch):
+    """Lists whose lengths change from row to row (from the second row on, where a
+    chunk's rows of the first row's size end): the scalars as plyfile reads them."""
+    import hybrid_mesher.io.chunked as chunked
+
+    monkeypatch.setattr(chunked._VaryingRows, "BLOCK_BYTES", 64)  # rows split across reads
+    scalars, labels, tags = _varying_lists(300)
+    path = _write_varying(tmp_path / "v.ply", fmt, scalars, labels, tags)
+    source = PlyVertexSource(path)
+    assert source.list_properties == ["labels", "tags"]
+    assert source.vertex_dtype.names == scalars.dtype.names
+    chunks = list(source.iter_chunks(chunk_points))
+    assert [s for s, _ in chunks] == list(range(0, 300, chunk_points))
+    got = np.concatenate([c for _, c in chunks])
+    expected = plyfile.PlyData.read(str(path))["vertex"].data
+    for name in scalars.dtype.names:
+        np.testing.assert_array_equal(got[name], expected[name], err_msg=name)
+        np.testing.assert_array_equal(got[name], scalars[name], err_msg=name)
+
+
+def test_vertex_lists_of_varying_length_truncated_and_negative(tmp_path):
+    scalars, labels, tags = _varying_lists(50)
+    path = _write_varying(tmp_path / "v.ply", "binary_little_endian", scalars, labels, tags)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.ply"
+    cut.write_bytes(data[:-3])
+    with pytest.raises(InputError, match=r"cut.ply: truncated data: element 'vertex': row 49: early end-of-file"):
+        list(PlyVertexSource(cut).iter_chunks(20))
+    labels[3] = np.zeros(0, np.int32)
+    path = _write_varying(tmp_path / "neg.ply", "binary_little_endian", scalars, labels, tags, len_type="i1")
+    data = bytearray(path.read_bytes())
+    head = data.index(b"end_header\n") + len(b"end_header\n")
+    row = scalars.dtype.itemsize + 1 + 2  # scalars and the two list lengths
+    # after rows 0-2, row 3's labels length (its "red" first) becomes -1
+    at = head + sum(row + 4 * len(labels[k]) + len(tags[k]) for k in range(3)) + 1
+    assert data[at] == 0
+    data[at] = 0xFF
+    neg = tmp_path / "neg.ply"
+    neg.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=r"neg.ply: malformed data: element 'vertex': row 3: negative list length"):
+        list(PlyVertexSource(neg).iter_chunks(20))

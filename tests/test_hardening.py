@@ -561,12 +561,14 @@ def test_a_header_just_below_the_limit_is_read(tmp_path, out_dir):
 # --------------------------------------------------------------------------- files both readers take
 
 
-def _with_list_property(vertex: np.ndarray, width: int) -> np.ndarray:
+def _with_list_property(vertex: np.ndarray, width: int | np.ndarray) -> np.ndarray:
+    """``vertex`` with a list property ``labels`` of ``width`` values (an array: per row)."""
+    widths = np.broadcast_to(width, len(vertex))
     v = np.empty(len(vertex), dtype=vertex.dtype.descr + [("labels", object)])
     for name in vertex.dtype.names:
         v[name] = vertex[name]
     for k in range(len(v)):
-        v["labels"][k] = np.arange(width, dtype=np.int32)
+        v["labels"][k] = np.arange(widths[k], dtype=np.int32)
     return v
 
 
@@ -598,6 +600,34 @@ def test_files_meshed_in_core_are_meshed_when_streamed(tmp_path, out_dir, stream
     assert len(v) == len(points) and np.allclose(v["x"], points[:, 0].astype(np.float32))
     report = mesh_report(faces, len(v))
     assert report.is_clean and report.edges_boundary == 0, report
+
+
+@pytest.mark.parametrize("text", [False, True], ids=["binary", "ascii"])
+def test_vertex_lists_of_varying_length_are_meshed_when_streamed(tmp_path, text):
+    """A vertex list property whose length changes from row to row (the first row's the
+    longest): the streamed run meshes it as the in-core one does, the list left out of
+    the output with the same warning."""
+    points, _ = capsule()
+    widths = np.random.default_rng(3).integers(0, 4, len(points))
+    widths[0] = 6
+    element = plyfile.PlyElement.describe(_with_list_property(vertex_array(points), widths), "vertex",
+                                          len_types={"labels": "u1"}, val_types={"labels": "i4"})
+    src = tmp_path / "varying.ply"
+    plyfile.PlyData([element], text=text).write(str(src))
+    meshes = []
+    for streamed in (False, True):
+        out = tmp_path / f"m{int(streamed)}.ply"
+        result = run(src, out, streamed)
+        assert result.exit_code == 0, result.output
+        assert f"warning: {src}: vertex list property 'labels' is not carried over to the output" in result.stderr
+        meshes.append(read_mesh(out))
+    (core_v, core_f), (s4_v, s4_f) = meshes
+    assert core_v.dtype.names == s4_v.dtype.names == ("x", "y", "z", "nx", "ny", "nz")
+    for axis in "xyz":
+        np.testing.assert_array_equal(s4_v[axis], core_v[axis])
+        np.testing.assert_array_equal(core_v[axis], points[:, "xyz".index(axis)].astype(np.float32))
+    assert face_set(s4_f) == face_set(core_f)
+    assert mesh_report(s4_f, len(s4_v)).is_clean
 
 
 @pytest.mark.parametrize("streamed", [False, True], ids=["in-core", "streamed"])

@@ -14,6 +14,7 @@ import io
 import itertools
 import logging
 import os
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -32,6 +33,98 @@ logger = logging.getLogger(__name__)
 DEFAULT_CHUNK_POINTS = 250_000
 
 _NORMAL_NAMES = ("nx", "ny", "nz")
+
+
+class _RowLayout:
+    """Where the scalars of a binary row with list properties are.
+
+    ``lists`` holds, for each list property in row order, the bytes from the end of the
+    previous list (or the row's start) to its length, the length's ``struct`` format
+    and the bytes of one value; ``tail`` the bytes after the last list. ``scalars``
+    holds, for each scalar property, its offset in a row whose lists are all empty,
+    the number of lists before it, its size and its offset in ``vertex_dtype``.
+    """
+
+    def __init__(self, lists: list[tuple[int, struct.Struct, int]], tail: int,
+                 scalars: list[tuple[int, int, int, int]]) -> None:
+        self.lists = lists
+        self.tail = tail
+        self.scalars = scalars
+
+
+class _VaryingRows:
+    """Binary vertex rows whose lists change length, read from a file's position on.
+
+    Each row's list lengths give where the next row starts (one step a row, in Python);
+    the scalars of a block of rows are then gathered from the bytes at once.
+    """
+
+    #: bytes read at a time (more when a row is longer)
+    BLOCK_BYTES = 1 << 20
+
+    def __init__(self, source: PlyVertexSource, f) -> None:
+        self.source = source
+        self.layout = source._layout
+        self.f = f
+        self.pending = b""  # bytes read past the last row returned
+
+    def read(self, k: int, start: int) -> np.ndarray:
+        """The next ``k`` rows (the ``start``-th row first) as ``vertex_dtype`` rows."""
+        src, layout = self.source, self.layout
+        out = np.empty(k, dtype=src.vertex_dtype)
+        view = out.view(np.uint8).reshape(k, src.vertex_dtype.itemsize)
+        done = 0
+        while done < k:
+            buf = self.pending + self.f.read(self.BLOCK_BYTES)
+            starts, extra, end = self._rows(buf, k - done, start + done)
+            m = len(starts)
+            if m == 0:
+                if len(buf) == len(self.pending):  # nothing more to read: the file ends inside a row
+                    raise InputError(
+                        f"{src.name}: truncated data: element 'vertex': row {start + done}: early end-of-file"
+                    )
+                self.pending = buf  # a row longer than the block: read on
+                continue
+            data = np.frombuffer(buf, dtype=np.uint8)
+            for const, before, size, dst in layout.scalars:
+                at = starts + const + (extra[:, before] if before else 0)
+                view[done : done + m, dst : dst + size] = data[at[:, None] + np.arange(size)]
+            self.pending = buf[end:]
+            done += m
+        return out
+
+    def _rows(self, buf: bytes, k: int, first: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Up to ``k`` whole rows at the start of ``buf``: their starts, the bytes of
+        their first ``j`` lists' values (column ``j``), and where the last one ends."""
+        lists, tail = self.layout.lists, self.layout.tail
+        size = len(buf)
+        starts: list[int] = []
+        extras: list[list[int]] = []
+        pos = 0
+        while len(starts) < k:
+            at = pos
+            values = [0]
+            for skip, length, item in lists:
+                at += skip
+                if at + length.size > size:
+                    break
+                n = length.unpack_from(buf, at)[0]
+                if n < 0:
+                    raise InputError(
+                        f"{self.source.name}: malformed data: element 'vertex': row {first + len(starts)}: "
+                        "negative list length"
+                    )
+                at += length.size + n * item
+                values.append(values[-1] + n * item)
+            else:
+                if at + tail <= size:
+                    starts.append(pos)
+                    extras.append(values)
+                    pos = at + tail
+                    continue
+            break
+        return (np.array(starts, dtype=np.int64), np.array(extras, dtype=np.int64).reshape(len(starts), len(lists) + 1),
+                pos)
 
 
 class PlyVertexSource:
@@ -115,8 +208,8 @@ class PlyVertexSource:
                 raise InputError(f"{self.name}: vertex element has no {axis!r} property")
             if isinstance(props[axis], plyfile.PlyListProperty):
                 raise InputError(f"{self.name}: vertex property {axis!r} is a list, expected a scalar")
-        #: list properties of the vertex element: read (as lists of the first row's
-        #: length, the same in every row) but not part of ``vertex_dtype``
+        #: list properties of the vertex element: read past (their lengths may change
+        #: from row to row) but not part of ``vertex_dtype``, as in read_cloud
         self.list_properties = [p.name for p in vertex.properties if isinstance(p, plyfile.PlyListProperty)]
         prop_names = [p.name for p in vertex.properties]
         try:
@@ -155,15 +248,19 @@ class PlyVertexSource:
                 continue
             offset += int(e.count) * np.dtype([(p.name, p.dtype(byte_order)) for p in e.properties]).itemsize
         self._data_offset = offset
-        # the rows as stored: list properties of the first row's length
+        # the rows as stored: list properties of the first row's length (rows of other
+        # lengths are read one by one, see _iter_binary and _parse_ascii_block)
         self._lengths = self._first_lengths(vertex, byte_order) if self.list_properties else {}
         self._row_dtype = self._stored_dtype(vertex, byte_order, self._lengths)
+        self._layout = self._row_layout(vertex, byte_order) if self.list_properties else None
 
         if not self._text:
-            need = self.n_vertices * self._row_dtype.itemsize
+            # every row holds at least its scalars and list lengths (empty lists)
+            shortest = self._stored_dtype(vertex, byte_order, {name: 0 for name in self.list_properties}).itemsize
+            need = self.n_vertices * shortest
             have = max(file_size - offset, 0)
             if have < need:
-                rows = have // self._row_dtype.itemsize
+                rows = have // shortest
                 raise InputError(
                     f"{self.name}: truncated data: element 'vertex': row {rows}: early end-of-file "
                     f"({need - have} bytes missing)"
@@ -266,19 +363,43 @@ class PlyVertexSource:
                 done += k
         return row
 
-    def _scalars(self, rows: np.ndarray, start: int) -> np.ndarray:
-        """The scalar properties of stored rows (rows whose lists change length refused)."""
-        if not self.list_properties:
-            return rows
+    def _row_layout(self, element, byte_order: str) -> _RowLayout:
+        """Where the scalars of a row are, given its list lengths (see :class:`_RowLayout`)."""
+        lists: list[tuple[int, struct.Struct, int]] = []
+        scalars: list[tuple[int, int, int, int]] = []
+        fixed = 0  # bytes since the last list's values
+        const = 0  # bytes of scalars and list lengths since the row's start
+        for p in element.properties:
+            if isinstance(p, plyfile.PlyListProperty):
+                len_t, val_t = (np.dtype(t) for t in p.list_dtype(byte_order))
+                if len_t.kind not in "iu":
+                    raise InputError(f"{self.name}: malformed header: list property {p.name!r} has a "
+                                     f"non-integer length type")
+                code = {1: "b", 2: "h", 4: "i", 8: "q"}[len_t.itemsize]
+                code = code if len_t.kind == "i" else code.upper()
+                lists.append((fixed, struct.Struct((">" if len_t.str[0] == ">" else "<") + code), val_t.itemsize))
+                fixed = 0
+                const += len_t.itemsize
+                continue
+            size = np.dtype(p.dtype(byte_order)).itemsize
+            scalars.append((const, len(lists), size, self.vertex_dtype.fields[p.name][1]))
+            fixed += size
+            const += size
+        return _RowLayout(lists, fixed, scalars)
+
+    def _first_change(self, rows: np.ndarray) -> int | None:
+        """The first of fixed-size ``rows`` whose lists are not of the first row's lengths."""
+        changed = None
         for name, n in self._lengths.items():
             bad = np.flatnonzero(rows[f"{name}\nlen"] != n)
-            if len(bad):
-                r = int(bad[0])
-                got = int(rows[f"{name}\nlen"][r])
-                raise InputError(
-                    f"{self.name}: vertex list property {name!r} changes length at row {start + r} (from {n} to "
-                    f"{got}); streaming needs vertex rows of one size"
-                )
+            if len(bad) and (changed is None or bad[0] < changed):
+                changed = int(bad[0])
+        return changed
+
+    def _scalars(self, rows: np.ndarray) -> np.ndarray:
+        """The scalar properties of stored rows."""
+        if not self.list_properties:
+            return rows
         chunk = np.empty(len(rows), dtype=self.vertex_dtype)
         for name in self.vertex_dtype.names:
             chunk[name] = rows[name]
@@ -341,14 +462,29 @@ class PlyVertexSource:
         with open(self.path, "rb") as f:
             f.seek(self._data_offset)
             start = 0
+            varying: _VaryingRows | None = None
             while start < self.n_vertices:
                 k = min(chunk_points, self.n_vertices - start)
+                if varying is not None:
+                    yield start, varying.read(k, start)
+                    start += k
+                    continue
                 chunk = np.fromfile(f, dtype=self._row_dtype, count=k)
-                if len(chunk) < k:  # the file shrank after the header check
+                # rows of the first row's list lengths, up to the first that differs: from
+                # there on the rows are found one by one
+                changed = self._first_change(chunk) if self.list_properties else None
+                if changed is None and len(chunk) < k:  # the file shrank after the header check
                     raise InputError(
                         f"{self.name}: truncated data: element 'vertex': row {start + len(chunk)}: early end-of-file"
                     )
-                yield start, self._scalars(chunk, start)
+                if changed is None:
+                    yield start, self._scalars(chunk)
+                    start += k
+                    continue
+                f.seek(self._data_offset + (start + changed) * self._row_dtype.itemsize)
+                varying = _VaryingRows(self, f)
+                rest = varying.read(k - changed, start + changed)
+                yield start, np.concatenate([self._scalars(chunk[:changed]), rest])
                 start += k
 
     def _iter_ascii(self, chunk_points: int) -> Iterator[tuple[int, np.ndarray]]:
@@ -380,10 +516,68 @@ class PlyVertexSource:
             chunk = np.loadtxt(block, dtype=self._row_dtype, comments=None, ndmin=1)
         except ValueError:
             chunk = None
+        if chunk is not None and len(chunk) == len(block) and self.list_properties:
+            changed = self._first_change(chunk)
+            if changed is not None:
+                chunk = None  # tokens that happen to fit the first row's lengths
+        if chunk is None and self.list_properties:
+            # lists of other lengths than the first row's: each row's scalar tokens,
+            # found by its list lengths, parsed as rows of scalars
+            scalar_rows = [self._ascii_scalars(line, start + r) for r, line in enumerate(block)]
+            try:
+                chunk = np.loadtxt(scalar_rows, dtype=self.vertex_dtype, comments=None, ndmin=1)
+            except ValueError:
+                chunk = None
+            if chunk is not None and len(chunk) == len(block):
+                return chunk
+            raise InputError(self._diagnose_scalar_rows(block, scalar_rows, start))
         # loadtxt skips blank lines, so a short result means a row was empty
         if chunk is None or len(chunk) != len(block):
             raise InputError(self._diagnose_ascii(block, start))
-        return self._scalars(chunk, start)
+        return self._scalars(chunk)
+
+    def _ascii_scalars(self, line: str, row: int) -> str:
+        """The scalar tokens of an ASCII row with list properties, as a line of their own."""
+        tokens = line.split()
+        picked: list[str] = []
+        at = 0
+        where = f"{self.name}: malformed data: element 'vertex': row {row}"
+        if not line.endswith("\n"):  # the file ends inside this row: if it is short, it was cut
+            where = where.replace(": malformed data: ", ": truncated data: ", 1)
+        for name in self.property_names:
+            if name not in self.list_properties:
+                if at >= len(tokens):
+                    raise InputError(f"{where}: property {name!r}: early end-of-line")
+                picked.append(tokens[at])
+                at += 1
+                continue
+            try:
+                n = int(tokens[at])
+            except IndexError:
+                raise InputError(f"{where}: property {name!r}: early end-of-line") from None
+            except ValueError:
+                raise InputError(f"{where}: property {name!r}: malformed input {tokens[at]!r}") from None
+            if n < 0:
+                raise InputError(f"{where}: property {name!r}: negative list length")
+            at += 1 + n
+            if at > len(tokens):
+                raise InputError(f"{where}: property {name!r}: early end-of-line")
+        if at != len(tokens):
+            raise InputError(f"{where.replace(': truncated data: ', ': malformed data: ', 1)}: expected end-of-line")
+        return " ".join(picked)
+
+    def _diagnose_scalar_rows(self, block: list[str], scalar_rows: list[str], start: int) -> str:
+        """Message for the first row whose scalar tokens do not parse (error path only)."""
+        for r, (line, scalars) in enumerate(zip(block, scalar_rows)):
+            if "\ufffd" in line:
+                return f"{self.name}: malformed data: non-ASCII bytes in ASCII data"
+            for name, text in zip(self.vertex_dtype.names, scalars.split()):
+                try:
+                    self.vertex_dtype[name].type(text)
+                except (ValueError, OverflowError):
+                    return f"{self.name}: malformed data: element 'vertex': row {start + r}: property {name!r}: " \
+                           f"malformed input {text!r}"
+        return f"{self.name}: malformed data: element 'vertex': rows {start}-{start + len(block) - 1}: malformed input"
 
     def _diagnose_ascii(self, block: list[str], start: int) -> str:
         """Message for the first bad row of a block that failed to parse (error path only)."""
