@@ -119,6 +119,22 @@ def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathL
         raise OutputError(f"{out}: cannot write: permission denied")
 
 
+def unusable_normals(normals: np.ndarray) -> np.ndarray:
+    """Which input normals cannot be used: zero (length at most 1e-12) or not finite.
+
+    Parameters
+    ----------
+    normals : (n, 3) float32 or float64
+
+    Returns
+    -------
+    (n,) bool
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        length = np.sqrt(np.einsum("ij,ij->i", normals, normals, dtype=np.float64))
+    return ~(np.isfinite(length) & (length > 1e-12))
+
+
 def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, bool]:
     """The input's vertex properties, plus float32 ``nx, ny, nz`` when it had none (and
     the computed normals in its own ``nx``/``ny``/``nz`` when it had only some)."""
@@ -327,10 +343,7 @@ def mesh_file(
         stats.points_used = len(points)
         has_normals = normals is not None
         if has_normals and settings.normals != "estimate":
-            with np.errstate(over="ignore", invalid="ignore"):
-                length = np.sqrt(np.einsum("ij,ij->i", normals, normals, dtype=np.float64))
-            bad = int(np.count_nonzero(~(np.isfinite(length) & (length > 1e-12))))
-            del length
+            bad = int(np.count_nonzero(unusable_normals(normals)))
             if bad:
                 problem = f"{bad} input normals are zero or not finite"
                 if settings.normals == "input":

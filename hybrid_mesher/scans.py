@@ -55,7 +55,7 @@ from . import __version__
 from .config import Settings
 from .core import ReconstructionStats, estimate_spacing, reconstruct
 from .errors import ConfigError, InputError, ReconstructionError
-from .files import MeshFileStats, _output_vertices, check_output_path
+from .files import MeshFileStats, _output_vertices, check_output_path, unusable_normals
 from .io.conf import ScanPose, is_conf, read_conf
 from .io.e57 import is_e57, read_e57
 from .io.inputs import read_input
@@ -724,6 +724,34 @@ class MeshScansStats(MeshFileStats):
     scan_reconstruction: dict[str, Any] = field(default_factory=dict)
 
 
+def _usable_scan_normals(scan_set: ScanSet, settings: Settings) -> np.ndarray | None:
+    """The scans' normals to mesh with: ``None`` when some are zero or not finite (all
+    are then estimated, with one warning naming the scans that hold them), as
+    :func:`~hybrid_mesher.files.mesh_file` does for one file.
+
+    Raises
+    ------
+    InputError
+        ``--normals input`` and some normals unusable.
+    """
+    normals = scan_set.normals
+    if normals is None or settings.normals == "estimate":
+        return normals
+    bad = unusable_normals(normals)
+    if not bad.any():
+        return normals
+    counts = np.bincount(scan_set.scan_index[bad], minlength=len(scan_set.scans))
+    held = [(scan_set.scans[i].path, int(counts[i])) for i in np.flatnonzero(counts)]
+    names = held[0][0] if len(held) == 1 else ", ".join(f"{path} ({c})" for path, c in held[:3])
+    if len(held) > 3:
+        names += f" and {len(held) - 3} more scans"
+    problem = f"{int(np.count_nonzero(bad))} input normals are zero or not finite"
+    if settings.normals == "input":
+        raise InputError(f"{names}: --normals input was given but {problem}")
+    logger.warning("%s: %s; estimating all normals", names, problem)
+    return None
+
+
 def mesh_scans(
     input_paths: str | os.PathLike | Sequence[str | os.PathLike],
     output_path: str | os.PathLike,
@@ -796,13 +824,14 @@ def mesh_scans(
         stats.points = len(scan_set) + stats.points_dropped
         stats.points_used = len(scan_set)
 
+        normals = _usable_scan_normals(scan_set, settings)
         with timer.phase("reconstruct"):
             try:
                 result = reconstruct_scans(
                     scan_set.points,
                     scan_set.scan_index,
                     scan_set.scanners,
-                    scan_set.normals,
+                    normals,
                     settings=settings,
                     progress=progress,
                 )

@@ -514,6 +514,51 @@ def test_unusable_normals_are_replaced_with_one_warning_naming_the_file(tmp_path
     assert report.is_clean and report.edges_boundary == 0, report
 
 
+def test_unusable_normals_warning_names_the_file_in_library_calls(tmp_path, out_dir, caplog):
+    """Called as a library (hybrid_mesher.files.mesh_file), the one warning names the file,
+    and the reconstruction's own file-less warning does not follow it."""
+    from hybrid_mesher.files import mesh_file
+
+    points, true_normals = capsule()
+    normals = true_normals.copy()
+    normals[:7] = np.nan
+    src = write_ply_file(tmp_path / "seven.ply", vertex_array(points, normals))
+    with caplog.at_level("WARNING"):
+        mesh_file(src, out_dir / "m.ply")
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert warnings == [f"{src}: 7 input normals are zero or not finite; estimating all normals"]
+
+
+def _scan_pair(tmp_path: Path, bad: tuple[int, int]) -> list[Path]:
+    """The capsule's two halves as two scans, the first ``bad[i]`` normals of scan ``i`` zero."""
+    points, normals = capsule()
+    half = points[:, 2] < np.median(points[:, 2])
+    scans = []
+    for i, part in enumerate((half, ~half)):
+        n = normals[part].copy()
+        n[: bad[i]] = 0.0
+        scans.append(write_ply_file(tmp_path / f"scan{i}.ply", vertex_array(points[part], n)))
+    return scans
+
+
+@pytest.mark.parametrize("bad", [(4, 0), (4, 9)], ids=["one-scan", "two-scans"])
+def test_unusable_normals_of_a_scan_set_are_named_by_scan(tmp_path, out_dir, caplog, bad):
+    """A scan set (several files): the warning names the scans holding unusable normals,
+    once; --normals input refuses them, naming them too."""
+    from hybrid_mesher.scans import mesh_scans
+
+    scans = _scan_pair(tmp_path, bad)
+    with caplog.at_level("WARNING"):
+        mesh_scans(scans, out_dir / "m.ply")
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    names = f"{scans[0]}" if not bad[1] else f"{scans[0]} (4), {scans[1]} (9)"
+    assert warnings == [f"{names}: {sum(bad)} input normals are zero or not finite; estimating all normals"]
+    (out_dir / "m.ply").unlink()
+    result = CliRunner().invoke(main, [*map(str, scans), "-o", str(out_dir / "m.ply"), "--normals", "input"])
+    assert_refused(result, 1, f"{names}: --normals input was given but {sum(bad)} input normals are zero or "
+                   "not finite", out_dir)
+
+
 @PATHS
 def test_partial_input_normals_are_replaced_whole(tmp_path, out_dir, streamed):
     points, true_normals = capsule()
