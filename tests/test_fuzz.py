@@ -253,9 +253,9 @@ def awkward_file(path: Path, rng: random.Random) -> tuple[str, bool]:
         v = np.empty(len(vertex), dtype=fields)
         for name in vertex.dtype.names:
             v[name] = vertex[name]
-        width = rng.choice([0, 1, 3])  # (lists of varying length are refused when streamed)
+        width = rng.choice([0, 1, 3, None])  # None: a length of its own in each row
         for k in range(len(v)):
-            v["labels"][k] = np.arange(width, dtype=np.int32)
+            v["labels"][k] = np.arange(rng.randint(0, 4) if width is None else width, dtype=np.int32)
         vertex = v
     element = plyfile.PlyElement.describe(vertex, "vertex", len_types={"labels": "u1"}, val_types={"labels": "i4"})
     # (plyfile writes the rows of an element with a list property in native byte order)
