@@ -7,8 +7,9 @@ with :func:`hybrid_mesher.io.las.read_las`; its vertex rows are written once to 
 PLY file and, uncompressed, to a LAS file in a temporary folder, and each file is read
 back ``--repeat`` times. One line per format gives the best wall time, the points per
 second and the ratio to binary PLY; the streamed reader (:class:`LasVertexSource`, one
-pass over 250,000-point chunks, as each pass of a streamed run makes) is timed as well.
-Needs the ``las`` extra.
+pass over 250,000-point chunks, as each pass of a streamed run makes) is timed as well,
+and laspy's own read of the records (``read_points``: for LAZ, the decompression in
+lazrs), which the vertex rows are made from. Needs the ``las`` extra.
 """
 
 from __future__ import annotations
@@ -47,6 +48,14 @@ def stream_once(path: Path) -> int:
     return sum(len(chunk) for _, chunk in LasVertexSource(path).iter_chunks())
 
 
+def laspy_records(path: Path) -> int:
+    """laspy's read of every record, without making vertex rows of them."""
+    import laspy
+
+    with laspy.open(str(path)) as reader:
+        return len(reader.read_points(reader.header.point_count))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("tile", nargs="?", type=Path, default=DEFAULT_TILE)
@@ -72,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             (args.tile.suffix.lstrip(".").upper(), args.tile, best_of(args.repeat, lambda: read_las(args.tile))),
             (f"{args.tile.suffix.lstrip('.').upper()} streamed", args.tile,
              best_of(args.repeat, lambda: stream_once(args.tile))),
+            ("laspy records", args.tile, best_of(args.repeat, lambda: laspy_records(args.tile))),
         ]
         base = rows[0][2]
         print(f"{args.tile.name}: {n:,} points, {len(vertex.dtype.names)} properties; best of {args.repeat}")
