@@ -514,6 +514,51 @@ def test_unusable_normals_are_replaced_with_one_warning_naming_the_file(tmp_path
     assert report.is_clean and report.edges_boundary == 0, report
 
 
+def test_unusable_normals_warning_names_the_file_in_library_calls(tmp_path, out_dir, caplog):
+    """Called as a library (hybrid_mesher.files.mesh_file), the one warning names the file,
+    and the reconstruction's own file-less warning does not follow it."""
+    from hybrid_mesher.files import mesh_file
+
+    points, true_normals = capsule()
+    normals = true_normals.copy()
+    normals[:7] = np.nan
+    src = write_ply_file(tmp_path / "seven.ply", vertex_array(points, normals))
+    with caplog.at_level("WARNING"):
+        mesh_file(src, out_dir / "m.ply")
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert warnings == [f"{src}: 7 input normals are zero or not finite; estimating all normals"]
+
+
+def _scan_pair(tmp_path: Path, bad: tuple[int, int]) -> list[Path]:
+    """The capsule's two halves as two scans, the first ``bad[i]`` normals of scan ``i`` zero."""
+    points, normals = capsule()
+    half = points[:, 2] < np.median(points[:, 2])
+    scans = []
+    for i, part in enumerate((half, ~half)):
+        n = normals[part].copy()
+        n[: bad[i]] = 0.0
+        scans.append(write_ply_file(tmp_path / f"scan{i}.ply", vertex_array(points[part], n)))
+    return scans
+
+
+@pytest.mark.parametrize("bad", [(4, 0), (4, 9)], ids=["one-scan", "two-scans"])
+def test_unusable_normals_of_a_scan_set_are_named_by_scan(tmp_path, out_dir, caplog, bad):
+    """A scan set (several files): the warning names the scans holding unusable normals,
+    once; --normals input refuses them, naming them too."""
+    from hybrid_mesher.scans import mesh_scans
+
+    scans = _scan_pair(tmp_path, bad)
+    with caplog.at_level("WARNING"):
+        mesh_scans(scans, out_dir / "m.ply")
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    names = f"{scans[0]}" if not bad[1] else f"{scans[0]} (4), {scans[1]} (9)"
+    assert warnings == [f"{names}: {sum(bad)} input normals are zero or not finite; estimating all normals"]
+    (out_dir / "m.ply").unlink()
+    result = CliRunner().invoke(main, [*map(str, scans), "-o", str(out_dir / "m.ply"), "--normals", "input"])
+    assert_refused(result, 1, f"{names}: --normals input was given but {sum(bad)} input normals are zero or "
+                   "not finite", out_dir)
+
+
 @PATHS
 def test_partial_input_normals_are_replaced_whole(tmp_path, out_dir, streamed):
     points, true_normals = capsule()
@@ -561,12 +606,14 @@ def test_a_header_just_below_the_limit_is_read(tmp_path, out_dir):
 # --------------------------------------------------------------------------- files both readers take
 
 
-def _with_list_property(vertex: np.ndarray, width: int) -> np.ndarray:
+def _with_list_property(vertex: np.ndarray, width: int | np.ndarray) -> np.ndarray:
+    """``vertex`` with a list property ``labels`` of ``width`` values (an array: per row)."""
+    widths = np.broadcast_to(width, len(vertex))
     v = np.empty(len(vertex), dtype=vertex.dtype.descr + [("labels", object)])
     for name in vertex.dtype.names:
         v[name] = vertex[name]
     for k in range(len(v)):
-        v["labels"][k] = np.arange(width, dtype=np.int32)
+        v["labels"][k] = np.arange(widths[k], dtype=np.int32)
     return v
 
 
@@ -598,6 +645,34 @@ def test_files_meshed_in_core_are_meshed_when_streamed(tmp_path, out_dir, stream
     assert len(v) == len(points) and np.allclose(v["x"], points[:, 0].astype(np.float32))
     report = mesh_report(faces, len(v))
     assert report.is_clean and report.edges_boundary == 0, report
+
+
+@pytest.mark.parametrize("text", [False, True], ids=["binary", "ascii"])
+def test_vertex_lists_of_varying_length_are_meshed_when_streamed(tmp_path, text):
+    """A vertex list property whose length changes from row to row (the first row's the
+    longest): the streamed run meshes it as the in-core one does, the list left out of
+    the output with the same warning."""
+    points, _ = capsule()
+    widths = np.random.default_rng(3).integers(0, 4, len(points))
+    widths[0] = 6
+    element = plyfile.PlyElement.describe(_with_list_property(vertex_array(points), widths), "vertex",
+                                          len_types={"labels": "u1"}, val_types={"labels": "i4"})
+    src = tmp_path / "varying.ply"
+    plyfile.PlyData([element], text=text).write(str(src))
+    meshes = []
+    for streamed in (False, True):
+        out = tmp_path / f"m{int(streamed)}.ply"
+        result = run(src, out, streamed)
+        assert result.exit_code == 0, result.output
+        assert f"warning: {src}: vertex list property 'labels' is not carried over to the output" in result.stderr
+        meshes.append(read_mesh(out))
+    (core_v, core_f), (s4_v, s4_f) = meshes
+    assert core_v.dtype.names == s4_v.dtype.names == ("x", "y", "z", "nx", "ny", "nz")
+    for axis in "xyz":
+        np.testing.assert_array_equal(s4_v[axis], core_v[axis])
+        np.testing.assert_array_equal(core_v[axis], points[:, "xyz".index(axis)].astype(np.float32))
+    assert face_set(s4_f) == face_set(core_f)
+    assert mesh_report(s4_f, len(s4_v)).is_clean
 
 
 @pytest.mark.parametrize("streamed", [False, True], ids=["in-core", "streamed"])
