@@ -7,9 +7,11 @@ from dataclasses import dataclass, replace
 
 from .errors import ConfigError
 
-__all__ = ["Settings", "Tolerances", "TOLERANCES", "NORMAL_MODES"]
+__all__ = ["Settings", "Tolerances", "TOLERANCES", "NORMAL_MODES", "ORIENT_MODES"]
 
 NORMAL_MODES = ("auto", "input", "estimate")
+#: orientation rules of estimated normals (see :mod:`hybrid_mesher.normals`)
+ORIENT_MODES = ("auto", "up", "outward", "viewpoint")
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,12 @@ class Settings:
         ``input`` requires them; ``estimate`` ignores them.
     viewpoint : (3,) tuple of float or None
         Orient estimated normals towards this scanner position instead of propagating
-        one orientation over the neighbour graph.
+        one orientation over the neighbour graph (given normals too).
+    orient : {"auto", "up", "outward", "viewpoint"}
+        Which way estimated normals face: ``up`` (the sensor side of a surface scanned
+        from above: terrain, open scenes), ``outward`` (closed objects), ``viewpoint``
+        (towards ``viewpoint``, which it needs and which implies it), ``auto`` (up for an
+        open surface, outward for a closed one).
     normal_neighbors : int
         Neighbours used for PCA normal estimation.
     max_hole : int
@@ -71,6 +78,7 @@ class Settings:
     growth: float = 1.5
     normals: str = "auto"
     viewpoint: tuple[float, float, float] | None = None
+    orient: str = "auto"
     normal_neighbors: int = 16
     max_hole: int = 24
     rotate_ball: bool = True
@@ -96,6 +104,12 @@ class Settings:
         if self.viewpoint is not None:
             if len(self.viewpoint) != 3 or not all(math.isfinite(float(v)) for v in self.viewpoint):
                 raise ConfigError(f"--viewpoint must be three finite numbers X,Y,Z, got {self.viewpoint!r}")
+        if self.orient not in ORIENT_MODES:
+            raise ConfigError(f"--orient must be one of {', '.join(ORIENT_MODES)}, got {self.orient!r}")
+        if self.viewpoint is not None and self.orient not in ("auto", "viewpoint"):
+            raise ConfigError(f"--orient {self.orient} contradicts --viewpoint (which orients towards the viewpoint)")
+        if self.viewpoint is None and self.orient == "viewpoint":
+            raise ConfigError("--orient viewpoint needs --viewpoint X,Y,Z")
         if self.normal_neighbors < 3:
             raise ConfigError(f"normal_neighbors must be at least 3, got {self.normal_neighbors}")
         if self.region_points < 0:

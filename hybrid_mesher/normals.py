@@ -3,8 +3,19 @@
 Orientation either faces a viewpoint (the scanner position) or is propagated over the
 k-nearest-neighbour graph along its minimum spanning tree (Hoppe et al. 1992), so that
 the sign only crosses between nearly parallel normals of neighbours that lie side by
-side on the surface. Each connected piece of the graph is then turned as a whole so
-that the normals at its top face up: outwards for a closed surface.
+side on the surface. Which way each connected piece of the graph then faces is a rule:
+
+* ``"outward"``: the normals at its top face up, which is outwards for a closed surface;
+* ``"up"``: the sensor side of an open scan seen from above (terrain, a forest plot, a
+  range map in its scanner's frame): the normals that are clearly not horizontal are
+  turned up outright, the orientation spreads from them over the steep parts (walls,
+  trunks) along the spanning tree, and a piece they do not reach faces up on balance;
+* ``"viewpoint"``: every normal faces a given scanner position.
+
+``"auto"`` tells a closed surface from an open one by how much the propagated normals
+face one way: over a closed surface they cancel out (the integral of the normal over a
+closed surface is zero), over an open sheet they add up (to its projected area). Open
+surfaces get ``"up"``, closed ones ``"outward"``.
 """
 
 from __future__ import annotations
@@ -14,18 +25,27 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
+from .config import ORIENT_MODES
 from .errors import ConfigError, InputError
 
 __all__ = [
+    "ORIENT_RULES",
+    "OrientedNormals",
     "pca_normals",
     "orient_normals_mst",
+    "orient_normals_up",
     "orient_normals_towards",
+    "surface_balance",
+    "choose_orientation",
+    "check_orient",
     "estimate_normals",
+    "estimate_oriented_normals",
 ]
 
 logger = logging.getLogger(__name__)
@@ -36,6 +56,24 @@ _CHUNK = 200_000
 #: sort orders them; the key is sqrt(weight), ~ angle / 2 for nearly parallel side-by-side
 #: pairs, which keeps resolution where the tree is decided (one level ~ 0.002 degrees)
 _WEIGHT_LEVELS = np.iinfo(np.uint16).max
+
+#: orientation rules: ``auto`` chooses ``up`` or ``outward`` (see the module's docstring)
+ORIENT_RULES = ORIENT_MODES
+#: under the ``up`` rule, normals with ``|n_z|`` at least this (45 degrees or less from
+#: vertical) are turned up outright; the steeper ones are reached by propagation. Two
+#: normals so turned are never more than 90 degrees apart, so the prescribed signs never
+#: contradict the agreement of neighbours that the propagation keeps (with a lower limit,
+#: rough ground and vegetation lose faces: on the Lone Star scan 0.3 gave 24 % more
+#: boundary edges)
+UP_NZ = 0.5 ** 0.5
+#: a cloud whose propagated normals face one way by at least this (see
+#: :func:`surface_balance`) is an open surface: closed ones measure 0.02 or less (the
+#: bunny, the Happy Buddha, the dragon, Armadillo, Lucy, Igea), open scans 0.3 or more
+#: (aerial tiles, a terrestrial forest scan, range maps)
+OPEN_BALANCE = 0.15
+#: ``auto`` decides on at most this many points (a fixed pseudo-random sample), so that an
+#: in-core run and a streamed one, which never holds the whole cloud, decide alike
+AUTO_SAMPLE = 200_000
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -469,16 +507,46 @@ def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, m
     return np.where(vote[label] < 0, -1.0, 1.0)
 
 
+def _up_flips(normals: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Per point, -1 where its piece faces down on balance (sum of ``n_z`` below 0), else +1.
+
+    Parameters
+    ----------
+    normals : (n, 3) float64
+        Normals consistently signed within each piece.
+    label : (n,) int
+        Piece of each point.
+
+    Returns
+    -------
+    (n,) float64
+    """
+    vote = np.bincount(label, normals[:, 2], minlength=len(normals))
+    return np.where(vote[label] < 0, -1.0, 1.0)
+
+
+def _up_signs(normals: np.ndarray) -> np.ndarray:
+    """(n,) int8: the sign turning each normal up where ``|n_z| >= UP_NZ``, else 0 (free)."""
+    z = normals[:, 2]
+    return np.where(z >= UP_NZ, 1, np.where(z <= -UP_NZ, -1, 0)).astype(np.int8)
+
+
 def _orient_core(
-    nb: _Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None
+    nb: _Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None, rule: str = "outward"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Signs (+1/-1) making ``normals`` (leaf order) consistent and outward, and the
-    piece (connected part of the neighbour graph) of each point, both in leaf order.
+    """Signs (+1/-1) making ``normals`` (leaf order) consistent and facing as ``rule``
+    says, and the piece (connected part of the neighbour graph) of each point, both in
+    leaf order.
 
     ``fixed`` ((n,) int8, leaf order, optional) prescribes the sign of some normals (0
-    elsewhere): the piece they join keeps those signs instead of facing outwards."""
+    elsewhere): the piece they join keeps those signs. Under ``rule="outward"`` the other
+    pieces face outwards (their top faces up); under ``"up"`` every normal with
+    ``|n_z| >= UP_NZ`` is prescribed up (``fixed`` is not used) and every piece faces up
+    on balance."""
     length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
     unit = normals / np.where(length > 0, length, 1.0)[:, None]
+    if rule == "up":
+        fixed = _up_signs(unit)
     n, kk = nb.index.shape
     key = np.empty((n, kk), dtype=np.uint16)
     agree = np.empty((n, kk), dtype=np.int8)
@@ -496,6 +564,10 @@ def _orient_core(
     label, sign = _kruskal_signs(order, nb.index, agree, fixed)
     del order
     oriented = unit * sign[:, None]
+    if rule == "up":
+        # the piece joining the prescribed normals faces up on balance too: one vote rule
+        # for every piece, which a streamed run applies to pieces joined across slices
+        return sign * _up_flips(oriented, label), label
     flips = _outward_flips(nb.points, oriented, label, kk)
     prescribed = np.flatnonzero(fixed)
     if len(prescribed):
@@ -612,11 +684,55 @@ def _prescribed_signs(normals: np.ndarray, rows: np.ndarray, reference: np.ndarr
     return fixed
 
 
-def _orient_with(nb: _Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None) -> np.ndarray:
+def _orient_with(
+    nb: _Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None, rule: str = "outward"
+) -> np.ndarray:
     t0 = time.perf_counter()
-    sign = nb.scatter(_orient_core(nb, normals[nb.perm], workers, fixed)[0])
+    sign = nb.scatter(_orient_core(nb, normals[nb.perm], workers, fixed, rule)[0])
     logger.debug("oriented %d normals in %.2f s", len(normals), time.perf_counter() - t0)
     return normals * sign[:, None]
+
+
+def orient_normals_up(points: np.ndarray, normals: np.ndarray, k: int = 16, *, workers: int = -1) -> np.ndarray:
+    """Flip normals into one consistent orientation that faces up: the sensor side of a
+    surface scanned from above.
+
+    Normals with ``|n_z| >= UP_NZ`` are turned up outright; the orientation spreads from
+    them over the steeper normals (walls, trunks, cliffs) along the minimum spanning
+    forest of the neighbour graph (see :func:`orient_normals_mst`), so that a wall takes
+    the side of the ground or roof it joins. A piece of the graph with no such normal
+    faces up on balance (the sum of its ``n_z`` is not negative).
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Point coordinates.
+    normals : (n, 3) float64
+        Normals to orient (any sign; need not be unit length).
+    k : int
+        Neighbours per point in the graph.
+    workers : int
+        Threads; -1 uses all cores.
+
+    Returns
+    -------
+    (n, 3) float64
+        ``normals`` with some rows negated; lengths are unchanged.
+
+    Raises
+    ------
+    InputError
+        ``points`` or ``normals`` have the wrong shape or non-finite values.
+    ConfigError
+        ``k`` is not a positive integer.
+    """
+    p = _as_points(points)
+    v = _as_normals(normals, len(p))
+    k = _check_k(k)
+    if len(p) == 0:
+        return v.copy()
+    nb = _Neighbours(p, k, workers)
+    return _orient_with(nb, v, workers, rule="up")
 
 
 def orient_normals_towards(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
@@ -655,16 +771,246 @@ def _as_viewpoint(viewpoint: np.ndarray) -> np.ndarray:
     return eye
 
 
+def surface_balance(normals: np.ndarray, pieces: np.ndarray, area: np.ndarray | None = None) -> float:
+    """How much consistently oriented normals face one way: the length of each piece's
+    area-weighted normal sum, added over the pieces, per unit area.
+
+    For a closed surface it is about 0 (the integral of the normal over a closed surface
+    vanishes), for an open sheet the mean of ``|n . a|`` over it, ``a`` the direction it
+    faces on balance (1 for a plane, about 0.9 for terrain); its sign within each piece
+    does not matter.
+
+    Parameters
+    ----------
+    normals : (n, 3) float64
+        Unit normals, consistently signed within each piece.
+    pieces : (n,) int
+        Piece of each point.
+    area : (n,) float64, optional
+        Surface area each point stands for (any common scale); equal when not given,
+        which suits evenly sampled clouds only.
+
+    Returns
+    -------
+    float
+        In ``[0, 1]``; 0 for no points.
+    """
+    n = len(normals)
+    if n == 0:
+        return 0.0
+    w = np.ones(n) if area is None else np.asarray(area, np.float64)
+    label = np.unique(np.asarray(pieces), return_inverse=True)[1].ravel()
+    total = np.column_stack([np.bincount(label, normals[:, c] * w) for c in range(3)])
+    return float(np.linalg.norm(total, axis=1).sum() / max(w.sum(), 1e-300))
+
+
+def _point_area(nb: _Neighbours) -> np.ndarray:
+    """(n,) float64, leaf order: the squared distance to the farthest of a point's
+    neighbours, in proportion to the surface area it stands for (its k neighbours
+    cover a disc of that radius), so that dense parts do not outweigh sparse ones."""
+    d = nb.points[nb.index[:, -1]] - nb.points
+    return np.einsum("ij,ij->i", d, d)
+
+
+def _balance_of(nb: _Neighbours, unoriented: np.ndarray, workers: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """:func:`surface_balance` of the outward orientation, with its signs and pieces (leaf order)."""
+    sign, label = _orient_core(nb, unoriented, workers)
+    return surface_balance(unoriented * sign[:, None], label, _point_area(nb)), sign, label
+
+
+def _rule_of(balance: float) -> str:
+    return "up" if balance >= OPEN_BALANCE else "outward"
+
+
+def choose_orientation(points: np.ndarray, k: int = 16, *, workers: int = -1) -> tuple[str, float]:
+    """The rule ``auto`` applies to a cloud: ``"up"`` for an open surface, ``"outward"``
+    for a closed one.
+
+    Normals are estimated and propagated over the whole of ``points`` (give a sample of a
+    large cloud: :func:`estimate_oriented_normals` decides on the rows
+    ``hybrid_mesher.spacing.sample_rows(n, AUTO_SAMPLE)``), and the cloud is open when
+    their :func:`surface_balance` is at least ``OPEN_BALANCE``.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    k : int
+        Neighbours for PCA and the orientation graph.
+    workers : int
+        Threads; -1 uses all cores.
+
+    Returns
+    -------
+    rule : str
+        ``"up"`` or ``"outward"``.
+    balance : float
+        The measured :func:`surface_balance`.
+
+    Raises
+    ------
+    InputError
+        ``points`` is not (n, 3) or has non-finite coordinates.
+    ConfigError
+        ``k`` is not a positive integer.
+    """
+    p = _as_points(points)
+    k = _check_k(k)
+    if len(p) < 3:
+        return "outward", 0.0
+    nb = _Neighbours(p, k, workers)
+    balance = _balance_of(nb, _pca_core(nb, workers), workers)[0]
+    return _rule_of(balance), balance
+
+
+def check_orient(orient: str, viewpoint: np.ndarray | None) -> str:
+    """The rule that ``orient`` and ``viewpoint`` ask for together (``auto`` stays ``auto``).
+
+    Raises
+    ------
+    ConfigError
+        An unknown rule, ``viewpoint`` without a viewpoint, or a viewpoint with ``up`` or
+        ``outward``.
+    """
+    if orient not in ORIENT_RULES:
+        raise ConfigError(f"--orient must be one of {', '.join(ORIENT_RULES)}, got {orient!r}")
+    if viewpoint is not None:
+        if orient not in ("auto", "viewpoint"):
+            raise ConfigError(f"--orient {orient} contradicts --viewpoint (which orients towards the viewpoint)")
+        return "viewpoint"
+    if orient == "viewpoint":
+        raise ConfigError("--orient viewpoint needs --viewpoint X,Y,Z")
+    return orient
+
+
+@dataclass(frozen=True)
+class OrientedNormals:
+    """Output of :func:`estimate_oriented_normals`.
+
+    Attributes
+    ----------
+    normals : (n, 3) float64
+        Unit normals.
+    pieces : (n,) int64
+        A label per point (any integers; equal within a piece): the connected parts of
+        the neighbour graph within which the orientation is consistent (with a
+        viewpoint, each point is its own piece).
+    rule : str
+        The rule applied: ``"up"``, ``"outward"`` or ``"viewpoint"``.
+    balance : float or None
+        The :func:`surface_balance` ``auto`` decided on; None when the rule was given.
+    """
+
+    normals: np.ndarray
+    pieces: np.ndarray
+    rule: str
+    balance: float | None = None
+
+
+def estimate_oriented_normals(
+    points: np.ndarray,
+    k: int = 16,
+    *,
+    orient: str = "auto",
+    viewpoint: np.ndarray | None = None,
+    workers: int = -1,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+) -> OrientedNormals:
+    """Oriented unit normals: PCA, then an orientation rule, and which rule it was.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Point coordinates.
+    k : int
+        Neighbours besides the point itself, for both PCA and the orientation graph.
+    orient : {"auto", "up", "outward", "viewpoint"}
+        ``outward`` and ``up`` propagate one orientation over the neighbour graph (see
+        :func:`orient_normals_mst` and :func:`orient_normals_up`); ``viewpoint`` (implied
+        by ``viewpoint``) faces every normal towards it; ``auto`` is ``up`` for an open
+        surface and ``outward`` for a closed one (:func:`choose_orientation`, on the
+        sampled rows ``hybrid_mesher.spacing.sample_rows(n, AUTO_SAMPLE)`` of a large
+        cloud).
+    viewpoint : (3,) float64, optional
+        Scanner position, in the coordinates of ``points``.
+    workers : int
+        Threads; -1 uses all cores.
+    reference : ((f,) int, (f, 3) float64), optional
+        Rows whose orientation is already decided and a normal giving each one's side;
+        see :func:`orient_normals_mst`. Used by the ``outward`` rule only.
+
+    Returns
+    -------
+    OrientedNormals
+
+    Raises
+    ------
+    InputError
+        ``points`` is not (n, 3) or has non-finite coordinates.
+    ConfigError
+        ``k`` is not a positive integer, ``viewpoint`` is not three finite numbers, or
+        ``orient`` is unknown or contradicts ``viewpoint``.
+    """
+    p = _as_points(points)
+    k = _check_k(k)
+    eye = None if viewpoint is None else _as_viewpoint(viewpoint)
+    rule = check_orient(orient, eye)
+    if len(p) == 0:
+        return OrientedNormals(np.zeros((0, 3)), np.zeros(0, np.int64), "outward" if rule == "auto" else rule)
+    t0 = time.perf_counter()
+    nb = _Neighbours(p, k, workers)  # one neighbour table serves PCA and orientation
+    t1 = time.perf_counter()
+    unoriented = _pca_core(nb, workers)
+    t2 = time.perf_counter()
+    balance = None
+    done = None
+    if rule == "viewpoint":
+        out = orient_normals_towards(p, nb.scatter(unoriented), eye)
+        pieces = np.arange(len(p), dtype=np.int64)
+    else:
+        fixed = None
+        if reference is not None:
+            leaf = np.empty(len(p), np.int64)
+            leaf[nb.perm] = np.arange(len(p))
+            fixed = _prescribed_signs(unoriented, leaf[np.asarray(reference[0], np.int64)], reference[1])
+        if rule == "auto":
+            if len(p) <= AUTO_SAMPLE:
+                # the whole cloud is the sample: its outward orientation is measured, and kept if chosen
+                balance, sign, label = _balance_of(nb, unoriented, workers)
+                done = (sign, label) if fixed is None else None
+            else:
+                from .spacing import sample_rows
+
+                balance = choose_orientation(p[sample_rows(len(p), AUTO_SAMPLE)], k, workers=workers)[1]
+            rule = _rule_of(balance)
+            logger.debug("surface balance %.3f: orientation %s", balance, rule)
+        if rule == "outward" and done is not None:
+            sign, label = done
+        else:
+            sign, label = _orient_core(nb, unoriented, workers, fixed, rule)
+        out = nb.scatter(unoriented * sign[:, None])
+        pieces = nb.scatter(label)
+    logger.debug(
+        "normals of %d points: neighbours %.2f s, PCA %.2f s, orientation (%s) %.2f s",
+        len(p),
+        t1 - t0,
+        t2 - t1,
+        rule,
+        time.perf_counter() - t2,
+    )
+    return OrientedNormals(out, pieces, rule, balance)
+
+
 def estimate_normals(
     points: np.ndarray,
     k: int = 16,
     *,
     viewpoint: np.ndarray | None = None,
+    orient: str = "auto",
     workers: int = -1,
     return_pieces: bool = False,
     reference: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-    """Oriented unit normals: PCA, then orientation towards ``viewpoint`` or by MST.
+    """Oriented unit normals: PCA, then orientation by a rule (see :func:`estimate_oriented_normals`).
 
     Parameters
     ----------
@@ -673,9 +1019,10 @@ def estimate_normals(
     k : int
         Neighbours besides the point itself, for both PCA and the orientation graph.
     viewpoint : (3,) float64, optional
-        Scanner position; when given every normal faces it, otherwise orientation is
-        propagated over the neighbour graph and each piece faces outwards
-        (see :func:`orient_normals_mst`).
+        Scanner position; when given every normal faces it.
+    orient : {"auto", "up", "outward", "viewpoint"}
+        The orientation rule without a viewpoint: ``auto`` faces open surfaces up and
+        closed ones outwards.
     workers : int
         Threads; -1 uses all cores.
     return_pieces : bool
@@ -684,7 +1031,7 @@ def estimate_normals(
         own piece).
     reference : ((f,) int, (f, 3) float64), optional
         Rows whose orientation is already decided and a normal giving each one's side;
-        see :func:`orient_normals_mst`. Ignored with a viewpoint.
+        see :func:`orient_normals_mst`. Used by the ``outward`` rule only.
 
     Returns
     -------
@@ -698,35 +1045,10 @@ def estimate_normals(
     InputError
         ``points`` is not (n, 3) or has non-finite coordinates.
     ConfigError
-        ``k`` is not a positive integer or ``viewpoint`` is not three finite numbers.
+        ``k`` is not a positive integer, ``viewpoint`` is not three finite numbers, or
+        ``orient`` is unknown or contradicts ``viewpoint``.
     """
-    p = _as_points(points)
-    k = _check_k(k)
-    eye = None if viewpoint is None else _as_viewpoint(viewpoint)
-    if len(p) == 0:
-        return (np.zeros((0, 3)), np.zeros(0, np.int64)) if return_pieces else np.zeros((0, 3))
-    t0 = time.perf_counter()
-    nb = _Neighbours(p, k, workers)  # one neighbour table serves PCA and orientation
-    t1 = time.perf_counter()
-    unoriented = _pca_core(nb, workers)
-    t2 = time.perf_counter()
-    if eye is not None:
-        out = orient_normals_towards(p, nb.scatter(unoriented), eye)
-        pieces = np.arange(len(p), dtype=np.int64)
-    else:
-        fixed = None
-        if reference is not None:
-            leaf = np.empty(len(p), np.int64)
-            leaf[nb.perm] = np.arange(len(p))
-            fixed = _prescribed_signs(unoriented, leaf[np.asarray(reference[0], np.int64)], reference[1])
-        sign, label = _orient_core(nb, unoriented, workers, fixed)
-        out = nb.scatter(unoriented * sign[:, None])
-        pieces = nb.scatter(label)
-    logger.debug(
-        "normals of %d points: neighbours %.2f s, PCA %.2f s, orientation %.2f s",
-        len(p),
-        t1 - t0,
-        t2 - t1,
-        time.perf_counter() - t2,
+    result = estimate_oriented_normals(
+        points, k, orient=orient, viewpoint=viewpoint, workers=workers, reference=reference
     )
-    return (out, pieces) if return_pieces else out
+    return (result.normals, result.pieces) if return_pieces else result.normals
