@@ -20,7 +20,7 @@ from collections.abc import Iterator
 import click
 
 from . import __version__, kernels
-from .config import NORMAL_MODES, Settings
+from .config import NORMAL_MODES, ORIENT_MODES, Settings
 from .errors import ConfigError, HybridMesherError
 from .files import check_output_path, mesh_file
 from .io.ply_writer import output_target
@@ -214,7 +214,16 @@ def _one_line(message: str) -> str:
     "--viewpoint",
     type=_Viewpoint(),
     default=None,
-    help="Orient estimated normals towards this scanner position.",
+    help="Orient the normals towards this scanner position (implies --orient viewpoint).",
+)
+@click.option(
+    "--orient",
+    type=click.Choice(ORIENT_MODES),
+    default="auto",
+    show_default=True,
+    help="Which way estimated normals and faces point: up (the sensor side of terrain and scenes scanned from "
+    "above), outward (closed objects), viewpoint (towards --viewpoint); auto: up for an open surface, outward "
+    "for a closed one.",
 )
 @click.option(
     "--max-hole",
@@ -291,6 +300,7 @@ def main(
     max_diameter: float | None,
     normals: str,
     viewpoint: tuple[float, float, float] | None,
+    orient: str,
     max_hole: int,
     no_rotate: bool,
     ascii_out: bool,
@@ -330,6 +340,7 @@ def main(
             max_diameter=max_diameter,
             normals=normals,
             viewpoint=viewpoint,
+            orient=orient,
             max_hole=max_hole,
             rotate_ball=not no_rotate,
         )

@@ -38,6 +38,9 @@ class ReconstructionStats:
     points: int = 0
     points_used: int = 0
     normals_source: str = ""
+    #: which way the normals face: "up", "outward" or "viewpoint" (estimated normals, see
+    #: :mod:`hybrid_mesher.normals`), "input" (given normals, as given)
+    orientation: str = ""
     diameter: float = 0.0
     passes: list[PassStats] = field(default_factory=list)
     holes_found: int = 0
@@ -172,16 +175,23 @@ def _as_float(a: np.ndarray) -> np.ndarray:
     return a if a.dtype == np.float32 or a.dtype == np.float64 else np.asarray(a, dtype=np.float64)
 
 
-def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: Settings) -> tuple[np.ndarray, str]:
-    """The normals to pivot with and where they came from.
+def _prepare_normals(
+    points: np.ndarray, normals: np.ndarray | None, settings: Settings, centre: np.ndarray | None = None
+) -> tuple[np.ndarray, str, str]:
+    """The normals to pivot with, where they came from and which way they face.
 
     Parameters
     ----------
     points : (n, 3) float64
+        The points, less ``centre``.
     normals : (n, 3) float64, optional
         The reconstruction's own copy of the input normals (normalised in place when
         used), or ``None`` to estimate them.
     settings : Settings
+        ``settings.viewpoint`` is in the input's coordinates.
+    centre : (3,) float64, optional
+        What was subtracted from the input's coordinates to make ``points``; the
+        viewpoint is moved alike.
 
     Returns
     -------
@@ -189,30 +199,34 @@ def _prepare_normals(points: np.ndarray, normals: np.ndarray | None, settings: S
         C-contiguous unit normals, not shared with anything outside the reconstruction.
     source : str
         ``"input"`` or ``"estimated"``.
+    orientation : str
+        ``"input"`` (given normals as given), ``"viewpoint"``, ``"up"`` or ``"outward"``.
     """
+    from . import normals as normals_module  # (and scipy.spatial: only when estimating)
+
     if settings.normals == "input" and normals is None:
         raise InputError("--normals input was given but the input has no normals (nx, ny, nz)")
+    eye = None
+    if settings.viewpoint is not None:
+        eye = np.asarray(settings.viewpoint, np.float64)
+        if centre is not None:
+            eye = eye - centre
     use_given = normals is not None and settings.normals in ("auto", "input")
     if use_given:
         length = np.linalg.norm(normals, axis=1)
         good = np.isfinite(length) & (length > 1e-12)
         if good.all():
             normals /= length[:, None]
-            if settings.viewpoint is not None:
-                from . import normals as normals_module
-
-                eye = np.asarray(settings.viewpoint, np.float64)
-                normals = normals_module.orient_normals_towards(points, normals, eye)
-            return normals, "input"
+            if eye is None:
+                return normals, "input", "input"
+            return normals_module.orient_normals_towards(points, normals, eye), "input", "viewpoint"
         logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
-    from . import normals as normals_module  # (and scipy.spatial: only when estimating)
-
-    estimated = normals_module.estimate_normals(
-        points,
-        k=settings.normal_neighbors,
-        viewpoint=None if settings.viewpoint is None else np.asarray(settings.viewpoint, np.float64),
+    estimated = normals_module.estimate_oriented_normals(
+        points, k=settings.normal_neighbors, orient=settings.orient, viewpoint=eye
     )
-    return estimated, "estimated"
+    if estimated.balance is not None:
+        logger.info("normals face %s (surface balance %.2f)", estimated.rule, estimated.balance)
+    return estimated.normals, "estimated", estimated.rule
 
 
 #: with the default ``max_hole``, holes wider than this many radii of the largest ball stay
@@ -344,7 +358,7 @@ def reconstruct(
     given = None
     if normals is not None and settings.normals in ("auto", "input"):
         given = _own_float64(_as_float(normals), rows, copy)  # normalised in place
-    local_normals, stats.normals_source = _prepare_normals(local, given, settings)
+    local_normals, stats.normals_source, stats.orientation = _prepare_normals(local, given, settings, centre)
     del given
     # reordered in place by the pivot: float64 and C-contiguous (already so, then no copy)
     local_normals = np.ascontiguousarray(local_normals, dtype=np.float64)

@@ -389,6 +389,8 @@ def mesh_file(
         stats.points_reached = [int(p.points_reached) for p in getattr(rstats, "passes", [])]
         stats.points_inserted = int(getattr(rstats, "points_inserted", 0))
         stats.holes_filled = int(getattr(rstats, "holes_filled", 0))
+        stats.normals_source = str(getattr(rstats, "normals_source", ""))
+        stats.orientation = str(getattr(rstats, "orientation", ""))
         stats.points_used = int(getattr(rstats, "points_used", stats.points_used))
     logger.info(
         "%s: %d vertices, %d triangles (read %.2f s, reconstruct %.2f s, write %.2f s)",

@@ -61,7 +61,7 @@ from .io.e57 import is_e57, read_e57
 from .io.inputs import read_input
 from .io.ply_reader import COORDINATE_PROPERTIES, NORMAL_PROPERTIES
 from .io.ply_writer import PlyMeshWriter
-from .normals import estimate_normals, orient_normals_towards, pca_normals
+from .normals import estimate_oriented_normals, orient_normals_towards, pca_normals
 from .insertion import insert_points
 from .stats import PeakMemoryMonitor, RunTimer
 
@@ -518,6 +518,10 @@ class ScanReconstructionStats:
     normals_source : str
         ``"scanner"`` (per-scan PCA facing each scanner), ``"input"`` or ``"estimated"``
         (over the merged cloud).
+    orientation : str
+        Which way the normals face: ``"scanner"``, ``"viewpoint"``, ``"input"`` (as
+        given), or the rule applied to normals estimated over the merged cloud (``"up"``
+        or ``"outward"``, see :mod:`hybrid_mesher.normals`).
     points_one_layer : int
         Points kept by :func:`select_best_views` and meshed by ball pivoting.
     points_inserted : int
@@ -534,6 +538,7 @@ class ScanReconstructionStats:
     scans: int = 0
     points: int = 0
     normals_source: str = ""
+    orientation: str = ""
     points_one_layer: int = 0
     points_inserted: int = 0
     not_inserted: dict[str, int] = field(default_factory=dict)
@@ -569,7 +574,9 @@ def _scan_set_normals(
     scan_index: np.ndarray,
     scanners: np.ndarray,
     settings: Settings,
-) -> tuple[np.ndarray, str]:
+) -> tuple[np.ndarray, str, str]:
+    """Normals of a scan set, where they came from and which way they face (see
+    :class:`ScanReconstructionStats`)."""
     if settings.normals == "input" and normals is None:
         raise InputError("--normals input was given but the scans have no normals (nx, ny, nz)")
     if normals is not None and settings.normals in ("auto", "input"):
@@ -577,18 +584,19 @@ def _scan_set_normals(
         length = np.linalg.norm(n, axis=1)
         if (np.isfinite(length) & (length > 1e-12)).all():
             n = n / length[:, None]
-            if settings.viewpoint is not None:
-                n = orient_normals_towards(points, n, np.asarray(settings.viewpoint, np.float64))
-            return n, "input"
+            if settings.viewpoint is None:
+                return n, "input", "input"
+            return orient_normals_towards(points, n, np.asarray(settings.viewpoint, np.float64)), "input", "viewpoint"
         logger.warning("some input normals are zero or not finite; estimating all normals")
     k = settings.normal_neighbors
     if settings.viewpoint is not None:
         # an explicit viewpoint applies to every scan
         eye = np.append(np.asarray(settings.viewpoint, np.float64), 1.0)
-        return scanner_normals(points, scan_index, np.tile(eye, (len(scanners), 1)), k), "estimated"
+        return scanner_normals(points, scan_index, np.tile(eye, (len(scanners), 1)), k), "estimated", "viewpoint"
     if len(scanners) and np.isfinite(scanners).all():
-        return scanner_normals(points, scan_index, scanners, k), "scanner"
-    return estimate_normals(points, k), "estimated"
+        return scanner_normals(points, scan_index, scanners, k), "scanner", "scanner"
+    estimated = estimate_oriented_normals(points, k, orient=settings.orient)
+    return estimated.normals, "estimated", estimated.rule
 
 
 def reconstruct_scans(
@@ -643,7 +651,7 @@ def reconstruct_scans(
         raise InputError(f"too few usable points: {len(p)} (at least 3 are needed)")
 
     t0 = time.perf_counter()
-    nrm, stats.normals_source = _scan_set_normals(p, normals, idx, s, settings)
+    nrm, stats.normals_source, stats.orientation = _scan_set_normals(p, normals, idx, s, settings)
     stats.normals_time_s = time.perf_counter() - t0
     if progress:
         progress("normals", 1, 1)
@@ -661,6 +669,7 @@ def reconstruct_scans(
         settings,
         normals="auto",
         viewpoint=None,
+        orient="auto",
         rotate_ball=settings.rotate_ball and stats.normals_source != "scanner",
     )
     layer = reconstruct(p[kept], nrm[kept], settings=layer_settings, progress=progress)
@@ -833,6 +842,7 @@ def mesh_scans(
     stats.reconstruction = asdict(rstats.reconstruction)
     stats.diameters = [float(p.diameter) for p in rstats.reconstruction.passes]
     stats.holes_filled = int(rstats.reconstruction.holes_filled)
+    stats.normals_source, stats.orientation = rstats.normals_source, rstats.orientation
     logger.info(
         "%s: %d scans, %d vertices, %d triangles (read %.2f s, reconstruct %.2f s, write %.2f s)",
         out_path,

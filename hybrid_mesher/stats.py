@@ -238,6 +238,12 @@ class RunStats:
         Points no ball reached, inserted into the faces they lie on (in core).
     holes_filled : int
         Boundary loops closed by hole filling.
+    normals_source : str
+        ``"input"`` (the input's normals), ``"estimated"``, or ``"scanner"`` (a scan set's
+        normals estimated towards each scan's scanner).
+    orientation : str
+        Which way the normals face: ``"up"``, ``"outward"``, ``"viewpoint"`` or
+        ``"scanner"``, or ``"input"`` for the input's normals as given.
     io_time_s : dict of str to float
         Wall seconds spent reading (``"read"``) and writing (``"write"``).
     cpu_time_s : float
@@ -259,6 +265,8 @@ class RunStats:
     points_reached: list[int] = field(default_factory=list)
     points_inserted: int = 0
     holes_filled: int = 0
+    normals_source: str = ""
+    orientation: str = ""
     io_time_s: dict[str, float] = field(default_factory=lambda: {"read": 0.0, "write": 0.0})
     cpu_time_s: float = 0.0
     wall_time_s: float = 0.0
@@ -329,6 +337,7 @@ class RunStats:
             ("slices", f"{self.slices}"),
             ("diameters", diam),
             ("holes filled", f"{self.holes_filled:,}"),
+            ("normals", _normals_row(self.normals_source, self.orientation)),
             ("I/O time", f"read {io.get('read', 0.0):.2f} s, write {io.get('write', 0.0):.2f} s"),
             ("CPU time", f"{self.cpu_time_s:.2f} s"),
             ("wall time", f"{self.wall_time_s:.2f} s"),
@@ -337,6 +346,22 @@ class RunStats:
         ]
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+#: how the report names each orientation rule
+_ORIENTATION_WORDS = {
+    "up": "facing up",
+    "outward": "facing outwards",
+    "viewpoint": "facing the viewpoint",
+    "scanner": "facing their scanners",
+    "input": "as given",
+}
+
+
+def _normals_row(source: str, orientation: str) -> str:
+    """``estimated, facing up`` and the like; ``-`` when nothing is known."""
+    words = [w for w in (source, _ORIENTATION_WORDS.get(orientation, orientation)) if w]
+    return ", ".join(dict.fromkeys(words)) or "-"
 
 
 #: keys of :meth:`RunStats.summary`, in order

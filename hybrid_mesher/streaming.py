@@ -282,7 +282,7 @@ def mesh_slice(
     """
     from .holes import fill_holes
 
-    given = replace(settings, max_hole=0, normals="auto", viewpoint=None, insert_unreached=False)
+    given = replace(settings, max_hole=0, normals="auto", viewpoint=None, orient="auto", insert_unreached=False)
     result = core.reconstruct(points, normals, settings=given, initial_faces=initial_faces)
     faces = result.faces.astype(np.int64)
     n_init = len(initial_faces)
@@ -355,6 +355,10 @@ class _SliceTask:
     flips: np.ndarray | None = None
     #: the input has no normals: the core points' normals go to the workspace for the output
     add_normals: bool = False
+    #: subtracted from the coordinates (and the viewpoint) for normals and meshing, as the
+    #: in-core run centres large ones: a cloud in projected coordinates is meshed as the
+    #: same cloud near the origin (slice ranges stay in the file's coordinates)
+    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def _path(work: Path, kind: str, i: int, j: int | None = None) -> Path:
@@ -412,10 +416,14 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
     core points it shares (written to the workspace for it), so it is continued across
     every seam, as one spanning tree over the whole cloud would continue it.
 
+    Under the ``up`` rule (``task.settings.orient``) the orientation is decided point by
+    point where normals are clearly not horizontal, which needs no predecessor; the rest
+    is joined across the seams as for ``outward``.
+
     Writes the slice's normals ``(n, 3) float64`` and piece labels ``(n,) int32`` to the
-    workspace. Returns the number of pieces, the highest core points of each piece (for
-    the outward vote) and, for each neighbour, the rows, pieces and normals of the points
-    it shares with it.
+    workspace. Returns the number of pieces, what each piece votes on its side (the
+    highest core points for ``outward``, the sum of the core points' ``n_z`` for ``up``)
+    and, for each neighbour, the rows, pieces and normals of the points it shares with it.
     """
     t0 = time.perf_counter()
     i, plan, k = task.index, task.plan, task.settings.normal_neighbors
@@ -423,6 +431,7 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
 
     data = load_slice(task.file)
     reference = None
+    up = task.settings.orient == "up"
     before = _chain_predecessor(i, plan.n_slices)
     if before is not None:
         path = _path(task.work, "orient", before, i)
@@ -431,7 +440,7 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
                 ref_rows, ref_normals = z["rows"], z["normals"]
         except (OSError, ValueError, KeyError) as e:
             raise OutputError(f"{path}: cannot read slice workspace file: {e}") from None
-        if len(data.global_index):
+        if len(data.global_index) and not up:
             pos = np.minimum(np.searchsorted(data.global_index, ref_rows), len(data.global_index) - 1)
             ok = data.global_index[pos] == ref_rows
             reference = (pos[ok], ref_normals[ok])
@@ -445,7 +454,7 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
         return out
     # the pieces within which the orientation is consistent come with the estimate
     nrm, pieces = normals_module.estimate_normals(
-        pts, k=k, workers=task.threads, return_pieces=True, reference=reference
+        _centred(pts, task), k=k, orient=task.settings.orient, workers=task.threads, return_pieces=True, reference=reference
     )
     labels = np.unique(pieces, return_inverse=True)[1].astype(np.int32)
     del pieces
@@ -462,9 +471,13 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
     # orientation); only core points, so that every point votes in exactly one slice
     m = min(k, len(rows) - 1) + 1
     c = np.flatnonzero(data.in_core)
-    o = c[np.lexsort((rows[c], pts[c, 2], labels[c]))]  # by piece, then height, then row
-    top = o[_below_top(labels[o]) < m]
-    out["top"] = (labels[top], pts[top, 2], rows[top], nrm[top, 2])
+    if up:
+        # (the in-core rule: each piece faces up on balance)
+        out["up"] = np.bincount(labels[c], nrm[c, 2], minlength=out["n_pieces"])
+    else:
+        o = c[np.lexsort((rows[c], pts[c, 2], labels[c]))]  # by piece, then height, then row
+        top = o[_below_top(labels[o]) < m]
+        out["top"] = (labels[top], pts[top, 2], rows[top], nrm[top, 2])
     for j in (i - 1, i + 1):
         if 0 <= j < plan.n_slices:
             lo, hi = plan.extended_range(j)
@@ -505,21 +518,26 @@ def _mesh_task(task: _SliceTask) -> dict[str, Any]:
     new_faces = np.zeros((0, 3), np.int64)
     nrm = None
     if n >= 3:
+        local = _centred(pts, task)
+        viewpoint = None
+        if settings.viewpoint is not None:
+            viewpoint = np.asarray(settings.viewpoint, np.float64) - np.asarray(task.centre, np.float64)
         if task.normals_mode == "file":
             nrm = data.normals.astype(np.float64)
+            if viewpoint is not None:  # as in core: given normals face the viewpoint too
+                nrm = normals_module.orient_normals_towards(local, nrm, viewpoint)
         elif task.normals_mode == "spool":
             nrm = _load_npy(_path(task.work, "normals", i))
             nrm *= task.flips[_load_npy(_path(task.work, "pieces", i))][:, None]
         else:
-            viewpoint = None if settings.viewpoint is None else np.asarray(settings.viewpoint, np.float64)
             nrm = normals_module.estimate_normals(
-                pts, k=settings.normal_neighbors, viewpoint=viewpoint, workers=task.threads
+                local, k=settings.normal_neighbors, viewpoint=viewpoint, orient=settings.orient, workers=task.threads
             )
         initial = np.zeros((0, 3), np.int64)
         if odd:
             initial = _start_from_neighbours(task, rows, pts, nrm, neighbours)
         try:
-            sm = mesh_slice(pts, nrm, initial, settings)
+            sm = mesh_slice(local, nrm, initial, settings)
         except InputError as e:
             # a degenerate slice (collinear or duplicate points) yields no faces; the run
             # fails only when no slice can be meshed
@@ -547,6 +565,12 @@ def _mesh_task(task: _SliceTask) -> dict[str, Any]:
             )
     summary["time_s"] = time.perf_counter() - t0
     return summary
+
+
+def _centred(pts: np.ndarray, task: _SliceTask) -> np.ndarray:
+    """A slice's points less the run's centre (the points themselves when it is 0)."""
+    centre = np.asarray(task.centre, np.float64)
+    return pts - centre if centre.any() else pts
 
 
 def _start_from_neighbours(
@@ -647,14 +671,16 @@ def _seam_votes(a: tuple, b: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def _resolve_orientation(
-    n_pieces: list[int], votes: dict[int, tuple], tops: dict[int, tuple], m: int
+    n_pieces: list[int], votes: dict[int, tuple], tops: dict[int, tuple], m: int,
+    ups: dict[int, np.ndarray] | None = None,
 ) -> list[np.ndarray]:
-    """Signs turning every piece of every slice into one orientation that faces out.
+    """Signs turning every piece of every slice into one orientation that faces out (or up).
 
     Pieces of neighbouring slices that share points are joined along a maximum spanning
     forest of their agreement (strongest seams first), which fixes their relative signs;
     each joined group is then turned so that the normals of its ``m`` highest points
-    face up on balance, as the in-core orientation turns a whole piece.
+    face up on balance, as the in-core orientation turns a whole piece; or, under the
+    ``up`` rule (``ups`` given), so that the sum of its normals' ``n_z`` is not negative.
 
     Parameters
     ----------
@@ -666,6 +692,9 @@ def _resolve_orientation(
         ``i -> (pieces, z, rows, nz)`` of the highest core points of slice ``i``'s pieces.
     m : int
         Points that vote per group.
+    ups : dict, optional
+        ``i -> (pieces,) float64``: the sum of ``n_z`` over the core points of each piece
+        of slice ``i`` (the ``up`` rule; ``tops`` is then not used).
 
     Returns
     -------
@@ -711,6 +740,13 @@ def _resolve_orientation(
     sign = np.empty(n_nodes, np.float64)
     for x in range(n_nodes):
         root[x], sign[x] = find(x)
+    if ups is not None:
+        nz = np.zeros(n_nodes)
+        for i, up in ups.items():
+            nz[offset[i]:offset[i] + len(up)] = up
+        up_sum = np.bincount(root, weights=nz * sign, minlength=n_nodes)
+        flips = sign * np.where(up_sum[root] < 0, -1.0, 1.0)
+        return [flips[offset[i]:offset[i + 1]] for i in range(len(n_pieces))]
     # the group's m highest points (each point votes once: in the slice that owns it)
     node = np.concatenate([offset[i] + tops[i][0] for i in sorted(tops)]) if tops else np.zeros(0, np.int64)
     z = np.concatenate([tops[i][1] for i in sorted(tops)]) if tops else np.zeros(0)
@@ -1034,6 +1070,14 @@ def mesh_file_streaming(
                 "and the cloud is %.4g long along %s", source.name, plan.n_slices, "s" if plan.n_slices > 1 else "",
                 n_slices, MIN_CORE_OVERLAPS * overlap, MIN_CORE_OVERLAPS, length, "xyz"[plan.axis],
             )
+        if use_normals:
+            stats.normals_source = "input"
+            stats.orientation = "input" if settings.viewpoint is None else "viewpoint"
+        else:
+            stats.normals_source = "estimated"
+            stats.orientation = _orientation_rule(source, bounds.n_finite, settings, chunk_points, timer)
+            if stats.orientation in ("up", "outward"):
+                settings = replace(settings, orient=stats.orientation)  # every slice follows it
         normals_mode = (
             "file" if use_normals
             else "spool" if plan.n_slices > 1 and settings.viewpoint is None else "estimate"
@@ -1054,7 +1098,7 @@ def mesh_file_streaming(
                 with timer.phase("read"):
                     files = bucket_points(source, plan, work, chunk_points)
                 base = _SliceTask(0, plan, files[0], work, settings, normals_mode, runner.threads,
-                                  add_normals=not source.has_normals)
+                                  add_normals=not source.has_normals, centre=_run_centre(bounds))
                 comments = [f"generated by hybrid_mesher {__version__}"]
                 if source.has_normals:
                     stats.triangles = _mesh_into_writer(
@@ -1086,6 +1130,47 @@ def mesh_file_streaming(
         stats.slices, stats.peak_memory_mb,
     )
     return stats
+
+
+def _run_centre(bounds) -> tuple[float, float, float]:
+    """The rounded middle of the bounding box for coordinates beyond 1e3 (as the in-core
+    run centres them), else 0."""
+    lo, hi = np.asarray(bounds.lo, np.float64), np.asarray(bounds.hi, np.float64)
+    if max(np.abs(lo).max(), np.abs(hi).max()) <= 1e3:
+        return (0.0, 0.0, 0.0)
+    return tuple(float(c) for c in np.round(0.5 * (lo + hi), 0))
+
+
+def _orientation_rule(
+    source: PlyVertexSource, n_finite: int, settings: Settings, chunk_points: int, timer: RunTimer
+) -> str:
+    """The rule estimated normals follow in every slice: ``settings.orient`` or the viewpoint,
+    or for ``auto`` the rule the in-core run chooses, decided once for the whole cloud on
+    the same rows (``sample_rows(n_finite, AUTO_SAMPLE)`` of the finite points, in file order).
+
+    Returns
+    -------
+    str
+        ``"up"``, ``"outward"`` or ``"viewpoint"``.
+    """
+    from . import normals as normals_module
+
+    rule = normals_module.check_orient(settings.orient, settings.viewpoint)
+    if rule != "auto":
+        return rule
+    chosen = sample_rows(n_finite, normals_module.AUTO_SAMPLE)
+    parts = []
+    rank = 0  # rows counted among the finite ones, as the in-core path numbers them
+    with timer.phase("read"):
+        for _, chunk in source.iter_chunks(chunk_points):
+            pts = xyz(chunk)
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            lo, hi = np.searchsorted(chosen, [rank, rank + len(pts)])
+            parts.append(pts[chosen[lo:hi] - rank])
+            rank += len(pts)
+    rule, balance = normals_module.choose_orientation(np.concatenate(parts), settings.normal_neighbors)
+    logger.info("%s: normals face %s (surface balance %.2f)", source.name, rule, balance)
+    return rule
 
 
 #: bytes of workspace and output per finite point besides the vertex row and slice record
@@ -1261,6 +1346,7 @@ def _mesh_slices(
     bands: dict[int, dict] = {}
     votes: dict[int, tuple] = {}
     tops: dict[int, tuple] = {}
+    ups: dict[int, np.ndarray] = {}
     flips: list[np.ndarray] | None = None if normals_todo else []
     mesh_todo = list(range(s))
     meshed: dict[int, dict] = {}
@@ -1308,6 +1394,8 @@ def _mesh_slices(
                 n_pieces[i] = result["n_pieces"]
                 if "top" in result:
                     tops[i] = result["top"]
+                if "up" in result:
+                    ups[i] = result["up"]
                 bands[i] = result["bands"]
                 for a, b in ((i - 1, i), (i, i + 1)):
                     if a in bands and b in bands:
@@ -1317,7 +1405,9 @@ def _mesh_slices(
                     progress("normals", normals_done, s)
                 if normals_done == s:
                     m = base.settings.normal_neighbors + 1
-                    flips = _resolve_orientation(n_pieces, votes, tops, m)
+                    flips = _resolve_orientation(
+                        n_pieces, votes, tops, m, ups if base.settings.orient == "up" else None
+                    )
                     bands.clear()
                     logger.debug(
                         "orientation: %d pieces in %d slices, %d seam pairs", sum(n_pieces), s,

@@ -34,7 +34,7 @@ reconstruct_module = importlib.import_module("hybrid_mesher.core")
 #: the keys --stats-json promises (README)
 REQUIRED_KEYS = {"points", "triangles", "faces_per_point", "io_time_s", "cpu_time_s", "wall_time_s",
                  "peak_memory_mb", "slices", "version"}
-REPORT_ROWS = ["input", "output", "points", "triangles", "slices", "diameters", "holes filled", "I/O time",
+REPORT_ROWS = ["input", "output", "points", "triangles", "slices", "diameters", "holes filled", "normals", "I/O time",
                "CPU time", "wall time", "peak memory", "version"]
 
 

@@ -100,13 +100,14 @@ def test_run_timer_phases():
 
 def test_run_stats_json_and_report():
     stats = RunStats(points=1000, points_used=990, points_dropped=10, triangles=1980, slices=3,
-                     diameters=[0.048, 0.072], holes_filled=4, io_time_s={"read": 1.25, "write": 0.5},
+                     diameters=[0.048, 0.072], holes_filled=4, normals_source="estimated", orientation="up",
+                     io_time_s={"read": 1.25, "write": 0.5},
                      cpu_time_s=3.0, wall_time_s=2.0, peak_memory_mb=123.45)
     assert stats.version == hybrid_mesher.__version__
     assert stats.faces_per_point == 2.0
     d = json.loads(stats.to_json())
     assert list(d) == ["points", "points_used", "points_dropped", "points_filtered", "triangles", "slices", "diameters",
-                       "points_reached", "points_inserted", "holes_filled", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
+                       "points_reached", "points_inserted", "holes_filled", "normals_source", "orientation", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
                        "faces_per_point"]
     assert d["io_time_s"] == {"read": 1.25, "write": 0.5}
     assert d["faces_per_point"] == 2.0
@@ -117,6 +118,7 @@ def test_run_stats_json_and_report():
         "slices        3",
         "diameters     0.048, 0.072",
         "holes filled  4",
+        "normals       estimated, facing up",
         "I/O time      read 1.25 s, write 0.50 s",
         "CPU time      3.00 s",
         "wall time     2.00 s",
@@ -129,6 +131,7 @@ def test_run_stats_defaults_and_record():
     stats = RunStats()
     assert stats.faces_per_point == 0.0
     assert "diameters     -" in stats.format_report()
+    assert "normals       -" in stats.format_report()
     reached = RunStats(diameters=[0.5, 0.75], points_reached=[1200, 34], points_inserted=5)
     assert "diameters     0.5, 0.75 (points reached 1,200, 34; 5 inserted)" in reached.format_report()
     timer = RunTimer()
