@@ -454,7 +454,8 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
         return out
     # the pieces within which the orientation is consistent come with the estimate
     nrm, pieces = normals_module.estimate_normals(
-        _centred(pts, task), k=k, orient=task.settings.orient, workers=task.threads, return_pieces=True, reference=reference
+        _centred(pts, task), k=k, orient=task.settings.orient, workers=task.threads, return_pieces=True,
+        reference=reference,
     )
     labels = np.unique(pieces, return_inverse=True)[1].astype(np.int32)
     del pieces

@@ -7,15 +7,19 @@ spacing varies by about two to one, as in real scans.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import plyfile
 import pytest
+from click.testing import CliRunner
 from conftest import random_sphere_cloud, vertex_array, write_ply_file
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from hybrid_mesher import normals as normals_module
+from hybrid_mesher.cli import main
 from hybrid_mesher.config import Settings
 from hybrid_mesher.core import reconstruct
 from hybrid_mesher.errors import ConfigError
@@ -267,11 +271,8 @@ def test_streamed_run_follows_the_in_core_rule(tmp_path):
 # --------------------------------------------------------------------------- command line
 
 
-def run_cli(*args):
-    from click.testing import CliRunner
-
-    from hybrid_mesher.cli import main
-
+def run_cli(*args: object):
+    """The command in this process, stderr kept apart."""
     try:  # click < 8.2 mixes stderr into output unless told otherwise
         runner = CliRunner(mix_stderr=False)
     except TypeError:
@@ -287,8 +288,9 @@ def test_command_line_orient_option_and_report(tmp_path):
         result = run_cli(src, "-o", tmp_path / f"{rule}.ply", "--orient", rule, "--stats-json", js)
         assert result.exit_code == 0, result.output
         assert f"normals       estimated, {words}" in result.stderr
-        record = __import__("json").loads(js.read_text())
-        assert (record["normals_source"], record["orientation"]) == ("estimated", "outward" if rule == "outward" else "up")
+        record = json.loads(js.read_text())
+        expected = "outward" if rule == "outward" else "up"
+        assert (record["normals_source"], record["orientation"]) == ("estimated", expected)
     result = run_cli(src, "-o", tmp_path / "bad.ply", "--orient", "up", "--viewpoint", "0,0,5")
     assert result.exit_code == 2 and not (tmp_path / "bad.ply").exists()
     assert "--orient up contradicts --viewpoint" in result.stderr
