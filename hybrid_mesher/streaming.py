@@ -1076,7 +1076,7 @@ def mesh_file_streaming(
             stats.orientation = "input" if settings.viewpoint is None else "viewpoint"
         else:
             stats.normals_source = "estimated"
-            stats.orientation = _orientation_rule(source, bounds.n_finite, settings, chunk_points, timer)
+            stats.orientation = _orientation_rule(source, bounds, settings, chunk_points, timer)
             if stats.orientation in ("up", "outward"):
                 settings = replace(settings, orient=stats.orientation)  # every slice follows it
         normals_mode = (
@@ -1142,9 +1142,7 @@ def _run_centre(bounds) -> tuple[float, float, float]:
     return tuple(float(c) for c in np.round(0.5 * (lo + hi), 0))
 
 
-def _orientation_rule(
-    source: PlyVertexSource, n_finite: int, settings: Settings, chunk_points: int, timer: RunTimer
-) -> str:
+def _orientation_rule(source: PlyVertexSource, bounds, settings: Settings, chunk_points: int, timer: RunTimer) -> str:
     """The rule estimated normals follow in every slice: ``settings.orient`` or the viewpoint,
     or for ``auto`` the rule the in-core run chooses, decided once for the whole cloud on
     the same rows (``sample_rows(n_finite, AUTO_SAMPLE)`` of the finite points, in file order).
@@ -1159,7 +1157,7 @@ def _orientation_rule(
     rule = normals_module.check_orient(settings.orient, settings.viewpoint)
     if rule != "auto":
         return rule
-    chosen = sample_rows(n_finite, normals_module.AUTO_SAMPLE)
+    chosen = sample_rows(bounds.n_finite, normals_module.AUTO_SAMPLE)
     parts = []
     rank = 0  # rows counted among the finite ones, as the in-core path numbers them
     with timer.phase("read"):
@@ -1169,7 +1167,8 @@ def _orientation_rule(
             lo, hi = np.searchsorted(chosen, [rank, rank + len(pts)])
             parts.append(pts[chosen[lo:hi] - rank])
             rank += len(pts)
-    rule, balance = normals_module.choose_orientation(np.concatenate(parts), settings.normal_neighbors)
+    sample = np.concatenate(parts) - np.asarray(_run_centre(bounds), np.float64)  # as the slices are meshed
+    rule, balance = normals_module.choose_orientation(sample, settings.normal_neighbors)
     logger.info("%s: normals face %s (surface balance %.2f)", source.name, rule, balance)
     return rule
 

@@ -330,7 +330,7 @@ def test_signalling_nan_gives_no_floating_point_warnings(tmp_path, streamed):
     result, d, v, faces, report = mesh_ok(tmp_path, src, tmp_path / "mesh.ply", streamed)
     assert d["points_dropped"] == 1
     assert "RuntimeWarning" not in result.stderr
-    assert all(line.startswith("warning: ") for line in result.stderr.splitlines()[:-12])
+    assert all(line.startswith("warning: ") for line in result.stderr.splitlines()[:-13])
 
 
 @PATHS

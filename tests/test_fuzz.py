@@ -133,7 +133,7 @@ def _alarm(signum, frame):
 
 
 #: a line of the report table, e.g. "points        40 read, 40 used, 0 dropped"
-REPORT_ROW = re.compile(r"(input|output|points|triangles|slices|diameters|holes filled|I/O time|CPU time|wall time|"
+REPORT_ROW = re.compile(r"(input|output|points|triangles|slices|diameters|holes filled|normals|I/O time|CPU time|wall time|"
                         r"peak memory|version) +\S.*")
 
 
