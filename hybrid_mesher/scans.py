@@ -593,8 +593,9 @@ def _scan_set_normals(
         # an explicit viewpoint applies to every scan
         eye = np.append(np.asarray(settings.viewpoint, np.float64), 1.0)
         return scanner_normals(points, scan_index, np.tile(eye, (len(scanners), 1)), k), "estimated", "viewpoint"
-    if len(scanners) and np.isfinite(scanners).all():
+    if len(scanners) and np.isfinite(scanners).all() and settings.orient == "auto":
         return scanner_normals(points, scan_index, scanners, k), "scanner", "scanner"
+    # no scanners, or an explicit rule (--orient up or outward) overrides them
     estimated = estimate_oriented_normals(points, k, orient=settings.orient)
     return estimated.normals, "estimated", estimated.rule
 

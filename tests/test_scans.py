@@ -383,6 +383,7 @@ def test_mesh_scans_file_to_file(tmp_path):
     assert st.triangles == len(faces) and st.scans == len(scans) and st.faces_per_point > 1.8
     assert st.scan_files == [str(tmp_path / f"scan{i}.ply") for i in range(len(scans))]
     assert st.scan_reconstruction["normals_source"] == "scanner"
+    assert (st.normals_source, st.orientation) == ("scanner", "scanner")
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
     # same inputs, same bytes
     again = tmp_path / "again.ply"
@@ -395,9 +396,17 @@ def test_mesh_scans_plain_aligned_files(tmp_path):
     paths = [write_ply_file(tmp_path / f"w{i}.ply", vertex_array(p)) for i, (p, _, _) in enumerate(scans)]
     st = mesh_scans(paths, tmp_path / "out.ply", Settings(max_hole=0))
     assert st.scan_reconstruction["normals_source"] == "estimated"
+    assert st.orientation == "outward"  # the merged scans make a closed sphere
     faces = np.vstack(plyfile.PlyData.read(str(tmp_path / "out.ply"))["face"].data["vertex_indices"])
     assert_clean(faces, st.vertices_written)
     assert st.faces_per_point > 1.7
+
+
+def test_an_explicit_orientation_rule_replaces_the_scanners(tmp_path):
+    scans, _ = sphere_scans(n_per_scan=400)
+    conf = write_scan_set(tmp_path, scans)
+    st = mesh_scans(conf, tmp_path / "out.ply", Settings(orient="outward", max_hole=0))
+    assert (st.normals_source, st.orientation) == ("estimated", "outward")
 
 
 def test_mesh_scans_refuses_to_overwrite_a_scan(tmp_path):
