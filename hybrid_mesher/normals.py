@@ -804,12 +804,21 @@ def surface_balance(normals: np.ndarray, pieces: np.ndarray, area: np.ndarray | 
     return float(np.linalg.norm(total, axis=1).sum() / max(w.sum(), 1e-300))
 
 
+#: the area a point stands for is capped at this many times the median: a far outlier
+#: (whose neighbours are the surface, far away) would otherwise outweigh the whole cloud
+AREA_CAP_MEDIANS = 16.0
+
+
 def _point_area(nb: _Neighbours) -> np.ndarray:
     """(n,) float64, leaf order: the squared distance to the farthest of a point's
     neighbours, in proportion to the surface area it stands for (its k neighbours
-    cover a disc of that radius), so that dense parts do not outweigh sparse ones."""
+    cover a disc of that radius), so that dense parts do not outweigh sparse ones;
+    at most ``AREA_CAP_MEDIANS`` times the median."""
     d = nb.points[nb.index[:, -1]] - nb.points
-    return np.einsum("ij,ij->i", d, d)
+    area = np.einsum("ij,ij->i", d, d)
+    if len(area):
+        np.minimum(area, AREA_CAP_MEDIANS * np.median(area), out=area)
+    return area
 
 
 def _balance_of(nb: _Neighbours, unoriented: np.ndarray, workers: int) -> tuple[float, np.ndarray, np.ndarray]:

@@ -128,6 +128,9 @@ def test_open_surfaces_are_told_from_closed_ones(make):
     sphere, _ = random_sphere_cloud(4000, seed=4)
     rule, balance = normals_module.choose_orientation(sphere)
     assert rule == "outward" and balance < 0.05
+    # two far outliers (as LiDAR and merged scans have) do not outweigh the object
+    with_outliers = np.vstack([sphere, [[-1e4, -1e4, -1e4], [1e4, 1e4, 1e4]]])
+    assert normals_module.choose_orientation(with_outliers)[0] == "outward"
 
 
 def test_up_rule_turns_the_ground_up_and_spreads_over_the_wall():
