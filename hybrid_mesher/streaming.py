@@ -1212,6 +1212,8 @@ def _orientation_rule(source: PlyVertexSource, bounds, settings: Settings, chunk
             parts.append(pts[chosen[lo:hi] - rank])
             rank += len(pts)
     sample = np.concatenate(parts) - np.asarray(_run_centre(bounds), np.float64)  # as the slices are meshed
+    # repeated points are meshed once, as in core (copies would make neighbourhoods of one point)
+    sample = sample[core.first_occurrences(sample, np.arange(len(sample)))]
     rule, balance = normals_module.choose_orientation(sample, settings.normal_neighbors)
     logger.info("%s: normals face %s (surface balance %.2f)", source.name, rule, balance)
     return rule
