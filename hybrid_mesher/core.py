@@ -202,8 +202,6 @@ def _prepare_normals(
     orientation : str
         ``"input"`` (given normals as given), ``"viewpoint"``, ``"up"`` or ``"outward"``.
     """
-    from . import normals as normals_module  # (and scipy.spatial: only when estimating)
-
     if settings.normals == "input" and normals is None:
         raise InputError("--normals input was given but the input has no normals (nx, ny, nz)")
     eye = None
@@ -219,8 +217,12 @@ def _prepare_normals(
             normals /= length[:, None]
             if eye is None:
                 return normals, "input", "input"
+            from . import normals as normals_module
+
             return normals_module.orient_normals_towards(points, normals, eye), "input", "viewpoint"
         logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
+    from . import normals as normals_module  # (and scipy.spatial: only when estimating)
+
     estimated = normals_module.estimate_oriented_normals(
         points, k=settings.normal_neighbors, orient=settings.orient, viewpoint=eye
     )
@@ -240,6 +242,8 @@ def hole_width_limit(settings: Settings, largest_diameter: float) -> float:
     ``max_hole``, in proportion for another (a user asking for longer loops asks for wider
     holes too)."""
     return HOLE_WIDTH_BALLS * 0.5 * largest_diameter * settings.max_hole / Settings.max_hole
+
+
 #: unreached points are inserted into the surface when at most this many initial ball
 #: diameters away from it along their normal (about half the spacing of a lattice)
 INSERT_DISTANCE = 0.25
