@@ -201,7 +201,8 @@ def test_estimated_orientation_agrees_across_slices(tmp_path):
     overlap = 0.4
     plan = plan_slices_from_histogram(bounds, n_slices=8, bytes_per_point=1, overlap=overlap, min_core=2 * overlap)
     assert plan.axis == 2 and plan.n_slices == 8
-    settings = Settings(diameter=0.12)
+    # the rule the driver decides once for the whole (closed) cloud and gives every slice
+    settings = Settings(diameter=0.12, orient="outward")
     files = bucket_points(source, plan, tmp_path)
     tasks = [streaming._SliceTask(i, plan, files[i], tmp_path, settings, "spool") for i in range(plan.n_slices)]
     # every slice after its predecessor: the middle one, then outwards
