@@ -39,7 +39,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 from .config import TOLERANCES
 from .errors import ConfigError, InputError
 from .hashing import table_slot
-from .topology import directed_edges, half_edge_twins, open_half_edges
+from .topology import directed_edges, faces_touching, half_edge_twins, open_half_edges, vertex_mask
 
 __all__ = ["HoleFillResult", "fill_holes", "boundary_cycles"]
 
@@ -254,30 +254,17 @@ def _boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = N
     """
     if near is None:
         return _boundary_of(points, faces)
-    rows = np.flatnonzero(_touching(near, faces))
+    rows = np.flatnonzero(faces_touching(near, faces))
     b = _boundary_of(points, faces[rows], near)
     return replace(b, b_face=rows[b.b_face])
-
-
-def _touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) bool: faces with a vertex in ``mask`` ((n,) bool)."""
-    return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
 
 
 def _within_a_ring(near: np.ndarray, faces: np.ndarray, patches: list[np.ndarray]) -> np.ndarray:
     """(m,) bool: the faces with a vertex at most one edge away from ``near`` (through
     ``faces`` or ``patches``). Every face a round of opening up or of flap removal can
     change or must check lies among those and ``patches``."""
-    reach = near | _vertex_mask(len(near), faces[_touching(near, faces)], *patches)
-    return _touching(reach, faces)
-
-
-def _vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
-    """(n,) bool: the vertices appearing in any of the index arrays."""
-    mask = np.zeros(n, bool)
-    for a in arrays:
-        mask[np.asarray(a).ravel()] = True
-    return mask
+    reach = near | vertex_mask(len(near), faces[faces_touching(near, faces)], *patches)
+    return faces_touching(reach, faces)
 
 
 def _boundary_half_edges(faces: np.ndarray, n: int) -> np.ndarray:
@@ -1158,7 +1145,7 @@ def _replacement_keeps_manifold(faces, removed, kept_patches, patches, n: int) -
     vertices can break: those are checked, not the whole mesh."""
     keep = np.ones(len(faces), bool)
     keep[removed] = False
-    touched = _vertex_mask(n, faces[removed], *patches)
+    touched = vertex_mask(n, faces[removed], *patches)
     around = [faces[keep & touched[faces].any(axis=1)]] + [t[touched[t].any(axis=1)] for t in kept_patches]
     around = np.concatenate(around)
     return _is_oriented_manifold(np.concatenate([around] + list(patches)), n)
@@ -1219,7 +1206,7 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     label[v] = lid
     label[v[label[v] != first[v]]] = -2
     # only faces at a loop vertex can be on a ring (all of them lie at ``near`` vertices)
-    rows = np.flatnonzero((label[faces] != -1).any(axis=1)) if near is None else np.flatnonzero(_touching(near, faces))
+    rows = np.flatnonzero((label[faces] != -1).any(axis=1)) if near is None else np.flatnonzero(faces_touching(near, faces))
     corner = label[faces[rows]]
     ring = (corner >= 0).any(axis=1)
     owner = np.where(ring, corner.max(axis=1), -1)
@@ -1248,7 +1235,7 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     rest = faces[keep]
     # the ring's vertices that no face keeps join the unreached points (``faces`` may be
     # only the mesh around the loops: points beyond it are not unused for that)
-    freed = _vertex_mask(n, rf) & ~_vertex_mask(n, rest[_touching(_vertex_mask(n, rf), rest)])
+    freed = vertex_mask(n, rf) & ~vertex_mask(n, rest[faces_touching(vertex_mask(n, rf), rest)])
     unreached2 = freed if unreached is None else (unreached | freed)
     near_rest = None
     if near is not None:
@@ -1379,12 +1366,12 @@ def fill_holes(
             raise InputError(f"removable must have shape ({len(faces)},), got {removable.shape}")
     n = len(points)
     if boundary_vertices is None:
-        near = _vertex_mask(n, _boundary_half_edges(faces, n))
+        near = vertex_mask(n, _boundary_half_edges(faces, n))
     else:
         boundary_vertices = np.asarray(boundary_vertices, np.int64)
         if len(boundary_vertices) and (boundary_vertices.min() < 0 or boundary_vertices.max() >= n):
             raise InputError(f"boundary_vertices must lie in [0, {n})")
-        near = _vertex_mask(n, boundary_vertices)
+        near = vertex_mask(n, boundary_vertices)
     b, patches, joined, failed, points_added, eligible = _fill_round(
         points, normals, faces, unreached, max_hole_edges, insert_later=insert_later, max_width=max_width, near=near
     )
@@ -1404,14 +1391,14 @@ def fill_holes(
     if len(flaps):
         keep = np.ones(len(faces), bool)
         keep[flaps] = False
-        used = _vertex_mask(n, faces[keep], *new)
+        used = vertex_mask(n, faces[keep], *new)
         unreached2 = ~used if unreached is None else (unreached | ~used)
         del used
         nk = np.int64(max(n, 1))
         required = np.unique(flap_a * nk + flap_c)
-        near_first = near | _vertex_mask(n, faces[flaps], *new)
+        near_first = near | vertex_mask(n, faces[flaps], *new)
         # the boundary at ``near_first`` is all this round looks at: the faces touching it
-        first = faces[keep & _touching(near_first, faces)]
+        first = faces[keep & faces_touching(near_first, faces)]
         first = np.concatenate([first] + [t.astype(faces.dtype) for t in new]) if new else first
         b2, patches2, joined2, _, _, _ = _fill_round(
             points, normals, first, unreached2, max_hole_edges, required_edges=required, near=near_first
@@ -1434,7 +1421,7 @@ def fill_holes(
             patch_of = np.repeat(patch_ids, [patches2[i].size for i in patch_ids.tolist()])
             while True:
                 stays = ~np.isin(flap_loop, list(kept))
-                stay_tip = _vertex_mask(n, tips[stays])
+                stay_tip = vertex_mask(n, tips[stays])
                 blocked = set(np.unique(patch_of[stay_tip[patch_vertices]]).tolist()) & kept
                 if not blocked:
                     break
@@ -1456,7 +1443,7 @@ def fill_holes(
                 inserted[tips] = False
                 points_added += int(inserted[np.unique(np.concatenate(new2))].sum()) if new2 else 0
                 filled_count += len(new2)
-                near |= _vertex_mask(n, faces[gone])
+                near |= vertex_mask(n, faces[gone])
                 faces = faces[keep]
             elif len(gone):
                 logger.debug("flap removal dropped: the patches would not form an oriented manifold")
@@ -1465,14 +1452,14 @@ def fill_holes(
         alive[removed] = False
         kept_rows = np.flatnonzero(alive)  # input rows of ``faces``
         del alive
-        near |= _vertex_mask(n, *new)
+        near |= vertex_mask(n, *new)
         # the faces a ring can take or a patch must be checked against: one ring around
         # ``near`` (the patches so far all lie at ``near``)
         local_rows = np.flatnonzero(_within_a_ring(near, faces, new))
         current = np.concatenate([faces[local_rows]] + [t.astype(faces.dtype) for t in new])
         can_go = np.zeros(len(current), bool)
         can_go[: len(local_rows)] = True if removable is None else removable[kept_rows[local_rows]]
-        used = _vertex_mask(n, faces, *new)
+        used = vertex_mask(n, faces, *new)
         unreached3 = ~used if unreached is None else (unreached | ~used)
         gone, gone_label, new3 = _ring_round(
             points, normals, current, can_go, unreached3, max_hole_edges, max_width, near=near
@@ -1481,7 +1468,7 @@ def fill_holes(
         if not len(gone):
             break
         gone = local_rows[gone]  # rows of ``faces``
-        near |= _vertex_mask(n, faces[gone])
+        near |= vertex_mask(n, faces[gone])
         if len(gone):
             used_before = used.copy()
             keep = np.ones(len(faces), bool)

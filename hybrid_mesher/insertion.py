@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import triangle_edges
 from .hashing import hash_slot
-from .topology import half_edge_twins
+from .topology import faces_touching, half_edge_twins, vertex_mask
 
 logger = logging.getLogger(__name__)
 
@@ -129,10 +129,7 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     sample = faces[:: max(1, m // 4096)]
     lengths = np.linalg.norm(points[sample[:, 1]] - points[sample[:, 0]], axis=1)
     typical = float(np.median(lengths)) if len(lengths) else 0.0
-    used = np.zeros(len(points), bool)
-    used[faces.ravel()] = True
-    vertices = np.flatnonzero(used)
-    del used
+    vertices = np.flatnonzero(vertex_mask(len(points), faces))
     lo = points.min(axis=0)
     extent = float((points.max(axis=0) - lo).max())
     # (cells no smaller than a millionth of the extent: the keys below stay within int64)
@@ -148,12 +145,10 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     offsets = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
     wanted = np.unique(keys((target_cells[:, None, :] + offsets[None, :, :]).reshape(-1, 3)))
     inside = _in_cells(points, vertices, lo, float(cell), dims, wanted)
-    rows = np.flatnonzero(inside[faces[:, 0]] | inside[faces[:, 1]] | inside[faces[:, 2]])
+    rows = np.flatnonzero(faces_touching(inside, faces))
     if 2 * len(rows) > m:
         return all_rows, all_rows
-    around = np.zeros(len(points), bool)
-    around[faces[rows].ravel()] = True
-    return rows, np.flatnonzero(around[faces[:, 0]] | around[faces[:, 1]] | around[faces[:, 2]])
+    return rows, np.flatnonzero(faces_touching(vertex_mask(len(points), faces[rows]), faces))
 
 
 @numba.njit(cache=True, nogil=True)

@@ -10,7 +10,8 @@ import numpy as np
 
 from .hashing import table_slot
 
-__all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "boundary_edges", "boundary_loops"]
+__all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
+           "faces_touching", "boundary_edges", "boundary_loops"]
 
 logger = logging.getLogger(__name__)
 
@@ -92,6 +93,19 @@ def open_half_edges(faces, n):
                     break
             open_edge[k * m + f] = not shared
     return open_edge
+
+
+def vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
+    """(n,) bool: the vertices appearing in any of the index arrays (faces, edges, lists)."""
+    mask = np.zeros(n, bool)
+    for a in arrays:
+        mask[np.asarray(a).ravel()] = True
+    return mask
+
+
+def faces_touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: the faces (m, 3) with a vertex in ``mask`` ((n,) bool)."""
+    return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
 
 
 def _edge_keys(edges: np.ndarray, n_vertices: int) -> np.ndarray:

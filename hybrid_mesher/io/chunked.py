@@ -318,15 +318,20 @@ class PlyVertexSource:
             raise InputError(f"{self.name}: truncated data: element 'vertex': row 0: early end-of-file")
         return lengths
 
+    def _list_types(self, prop, byte_order: str) -> tuple[np.dtype, np.dtype]:
+        """The length and value types of a list property; the length must be an integer."""
+        len_t, val_t = (np.dtype(t) for t in prop.list_dtype(byte_order))
+        if len_t.kind not in "iu":
+            raise InputError(f"{self.name}: malformed header: list property {prop.name!r} has a "
+                             f"non-integer length type")
+        return len_t, val_t
+
     def _binary_lengths(self, f, element, byte_order: str) -> dict[str, int] | None:
         """List lengths of the binary row at ``f``'s position; None if the file ends in it."""
         lengths = {}
         for p in element.properties:
             if isinstance(p, plyfile.PlyListProperty):
-                len_t, val_t = (np.dtype(t) for t in p.list_dtype(byte_order))
-                if len_t.kind not in "iu":
-                    raise InputError(f"{self.name}: malformed header: list property {p.name!r} has a "
-                                     f"non-integer length type")
+                len_t, val_t = self._list_types(p, byte_order)
                 raw = f.read(len_t.itemsize)
                 if len(raw) < len_t.itemsize:
                     return None
@@ -371,10 +376,7 @@ class PlyVertexSource:
         const = 0  # bytes of scalars and list lengths since the row's start
         for p in element.properties:
             if isinstance(p, plyfile.PlyListProperty):
-                len_t, val_t = (np.dtype(t) for t in p.list_dtype(byte_order))
-                if len_t.kind not in "iu":
-                    raise InputError(f"{self.name}: malformed header: list property {p.name!r} has a "
-                                     f"non-integer length type")
+                len_t, val_t = self._list_types(p, byte_order)
                 code = {1: "b", 2: "h", 4: "i", 8: "q"}[len_t.itemsize]
                 code = code if len_t.kind == "i" else code.upper()
                 lists.append((fixed, struct.Struct((">" if len_t.str[0] == ">" else "<") + code), val_t.itemsize))
