@@ -659,6 +659,16 @@ def _plane_basis(n: np.ndarray) -> np.ndarray:
     return np.stack([e1, _cross(n, e1)])
 
 
+def _plane_bases(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_plane_basis` of each row of ``n`` (r, 3): the rows e1 (r, 3) and e2 (r, 3)."""
+    a = np.zeros_like(n)
+    x_ok = np.abs(n[:, 0]) < 0.9
+    a[x_ok, 0] = 1.0
+    a[~x_ok, 1] = 1.0
+    e1 = _unit(a - (a * n).sum(axis=1)[:, None] * n)
+    return e1, _cross(n, e1)
+
+
 def _triangle_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     a = points[tris[:, 0]]
     return _cross(points[tris[:, 1]] - a, points[tris[:, 2]] - a)
@@ -942,6 +952,26 @@ def _fill_triangles(points, b: _Boundary, edges: np.ndarray, filler: _Filler) ->
     return ok
 
 
+def _loop_edges(b: _Boundary, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The boundary edges of the cycles ``ids`` (k,), one run per cycle: edge ids (e,), run
+    offsets (k + 1,) and the position in ``ids`` of each edge's cycle (e,)."""
+    starts, sizes = b.cycle_starts[ids], np.diff(b.cycle_starts)[ids]
+    pos = np.repeat(starts - np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes) + np.arange(sizes.sum())
+    return b.cycle_edges[pos], np.concatenate([[0], np.cumsum(sizes)]), np.repeat(np.arange(len(ids)), sizes)
+
+
+def _run_against_faces(points: np.ndarray, b: _Boundary, ids: np.ndarray) -> np.ndarray:
+    """(k,) bool: which cycles ``ids`` run against their faces (a fragment's outer rim, a
+    fold): any patch's area vector is the reversed loop's Newell vector, and it does not
+    face the loop's faces. Cycles whose faces give no normal are not judged here."""
+    edges, offsets, loop_of = _loop_edges(b, ids)
+    pf, pt = points[b.b_from[edges]], points[b.b_to[edges]]
+    centre = np.add.reduceat(pf, offsets[:-1], axis=0) / np.diff(offsets)[:, None]
+    newell = np.add.reduceat(_cross(pf - centre[loop_of], pt - centre[loop_of]), offsets[:-1], axis=0)
+    nref = np.add.reduceat(b.b_area[edges], offsets[:-1], axis=0)
+    return ((newell * nref).sum(axis=1) >= 0) & nref.any(axis=1)
+
+
 def _fill_simple_loops(
     points, b: _Boundary, candidates: np.ndarray, filler: _Filler, insert_later: bool = False
 ) -> tuple[np.ndarray, list]:
@@ -955,12 +985,9 @@ def _fill_simple_loops(
     ids = np.flatnonzero(candidates)
     if len(ids) == 0:
         return ids, []
-    starts, sizes = b.cycle_starts[ids], np.diff(b.cycle_starts)[ids]
-    pos = np.repeat(starts - np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes) + np.arange(sizes.sum())
-    edges = b.cycle_edges[pos]
+    edges, offsets, loop_of = _loop_edges(b, ids)
+    sizes = np.diff(offsets)
     verts = b.b_from[edges]
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
-    loop_of = np.repeat(np.arange(len(ids)), sizes)
     # repeated vertices: a loop touching itself is no polygon
     order = np.lexsort((verts, loop_of))
     same = (verts[order][1:] == verts[order][:-1]) & (loop_of[order][1:] == loop_of[order][:-1])
@@ -973,8 +1000,7 @@ def _fill_simple_loops(
     if filler.tree is not None and not insert_later:
         simple &= filler.tree.query_ball_point(centre, reach, return_length=True) == 0
     if filler.rim_tree is not None:
-        own = np.add.reduceat(np.isin(verts, filler.rim_idx), offsets[:-1])
-        simple &= filler.rim_tree.query_ball_point(centre, reach, return_length=True) <= own
+        simple &= ~_rims_inside(points, filler, verts, offsets, loop_of, centre, radius, reach, b.b_area[edges])
     ids, keep = ids[simple], np.repeat(simple, sizes)
     sizes = sizes[simple]
     if len(ids) == 0:
@@ -998,6 +1024,63 @@ def _fill_simple_loops(
     if accepted:
         filler.accept(np.concatenate(accepted), np.zeros(0, np.int64))
     return ids, out
+
+
+#: rim vertices looked at around a loop of the compiled batch; a loop with more within
+#: reach goes through :meth:`_Filler.fill`
+BATCH_RIM_NEIGHBOURS = 16
+
+
+def _rims_inside(points, filler: _Filler, verts, offsets, loop_of, centre, radius, reach, edge_area) -> np.ndarray:
+    """(l,) bool: which loops (vertices ``verts`` in runs at ``offsets``) may hold surface
+    inside them: a vertex of another loop's outer rim near the loop's plane, facing its
+    way and inside the loop projected along its normal (what :meth:`_Filler.islands`
+    looks for). The others need nothing but their own vertices."""
+    n_loops = len(offsets) - 1
+    own = np.add.reduceat(np.isin(verts, filler.rim_idx), offsets[:-1])
+    maybe = np.flatnonzero(filler.rim_tree.query_ball_point(centre, reach, return_length=True) > own)
+    out = np.zeros(n_loops, bool)
+    if len(maybe) == 0:
+        return out
+    k = min(BATCH_RIM_NEIGHBOURS, len(filler.rim_idx))
+    dist, pos = filler.rim_tree.query(centre[maybe], k=k, distance_upper_bound=float(reach[maybe].max()))
+    dist, pos = dist.reshape(len(maybe), k), pos.reshape(len(maybe), k)
+    within = dist <= reach[maybe][:, None]
+    # more rim vertices within reach than were looked at: left to the general filler
+    out[maybe[within[:, -1]]] = True
+    hit_loop = np.broadcast_to(maybe[:, None], pos.shape)[within]
+    hit_rim = pos[within]
+    hit = filler.rim_idx[hit_rim]
+    nk = np.int64(max(len(points), 1))
+    # a loop's own vertices are not inside it
+    foreign = ~np.isin(hit_loop * nk + hit, loop_of * nk + verts)
+    normal = _unit(np.add.reduceat(edge_area, offsets[:-1], axis=0))
+    x = points[hit] - centre[hit_loop]
+    m = normal[hit_loop]
+    foreign &= np.abs((x * m).sum(axis=1)) <= PLANE_DISTANCE_FACTOR * radius[hit_loop]
+    foreign &= (filler.rim_dir[hit_rim] * m).sum(axis=1) > 0
+    hit_loop, x = hit_loop[foreign], x[foreign]
+    if len(hit_loop) == 0:
+        return out
+    # crossing-number test of each (point, loop) pair against its loop's edges, in the
+    # plane of the loop's normal
+    sizes = np.diff(offsets)
+    pair = np.repeat(np.arange(len(hit_loop)), sizes[hit_loop])
+    lp = hit_loop[pair]
+    corner = np.arange(len(pair)) - np.repeat(np.cumsum(sizes[hit_loop]) - sizes[hit_loop], sizes[hit_loop])
+    a_v = verts[offsets[lp] + corner]
+    b_v = verts[offsets[lp] + (corner + 1) % sizes[lp]]
+    e1, e2 = _plane_bases(normal[lp])
+    qa, qb, qp = points[a_v] - centre[lp], points[b_v] - centre[lp], x[pair]
+    ax, ay = (qa * e1).sum(axis=1), (qa * e2).sum(axis=1)
+    bx, by = (qb * e1).sum(axis=1), (qb * e2).sum(axis=1)
+    px, py = (qp * e1).sum(axis=1), (qp * e2).sum(axis=1)
+    spans = (ay > py) != (by > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cross_x = ax + (py - ay) * (bx - ax) / (by - ay)
+    crossings = np.bincount(pair[spans & (px < cross_x)], minlength=len(hit_loop))
+    out[hit_loop[crossings % 2 == 1]] = True
+    return out
 
 
 def _loops_holding(b: _Boundary, keys: np.ndarray) -> np.ndarray:
@@ -1064,7 +1147,7 @@ def _fill_round(
     handled: set[int] = set()
     if len(tri_ids):
         e3 = b.cycle_edges[starts[tri_ids][:, None] + np.arange(3)]
-        if filler.tree is not None:
+        if filler.tree is not None and not insert_later:
             v = points[b.b_from[e3]]
             c = v.mean(axis=1)
             r = np.linalg.norm(v - c[:, None, :], axis=2).max(axis=1)
@@ -1078,9 +1161,15 @@ def _fill_round(
         for i in tri_ids[~ok].tolist():
             failed[i] = "its triangle faces away or folds back"
         handled = set(tri_ids.tolist())
-    batch_ids, batch_tris = _fill_simple_loops(
-        points, b, eligible & (sizes >= 4) & (sizes <= BATCH_MAX_EDGES), filler, insert_later
-    )
+    # fragments' outer rims (most loops of a scan with many fragments): refused at once
+    longer = np.flatnonzero(eligible & (sizes >= 4))
+    against = longer[_run_against_faces(points, b, longer)] if len(longer) else longer
+    for i in against.tolist():
+        failed[i] = "loop runs against its faces (outer rim or fold)"
+    handled.update(against.tolist())
+    in_batch = eligible & (sizes >= 4) & (sizes <= BATCH_MAX_EDGES)
+    in_batch[against] = False
+    batch_ids, batch_tris = _fill_simple_loops(points, b, in_batch, filler, insert_later)
     for i, tris in zip(batch_ids.tolist(), batch_tris):
         if tris is None:
             failed[i] = "no minimum-area triangulation within the constraints"
