@@ -250,7 +250,8 @@ INSERT_DISTANCE = 0.25
 
 
 def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float) -> tuple[np.ndarray, int]:
-    """Insert the points no face uses into the faces they lie on.
+    """Insert the points no face uses into the faces they lie on, and those of small
+    fragments (:mod:`hybrid_mesher.fragments`) into the surface beside them.
 
     Parameters
     ----------
@@ -265,15 +266,30 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
         ``faces`` with the faces split by the inserted points (two more per point).
     inserted : int
     """
+    from .fragments import fragment_faces
+
+    # fragments are dissolved: their points go into the surface they lie on, if any
+    in_fragment = fragment_faces(faces, len(points))
+    fragments = faces[in_fragment]
+    if len(fragments):
+        faces = faces[~in_fragment]
     used = np.zeros(len(points), bool)
     used[faces.ravel()] = True
     unreached = np.flatnonzero(~used)
-    if len(unreached) == 0:
-        return faces, 0
-    from .insertion import INSERTED, insert_points
+    inserted = 0
+    if len(unreached):
+        from .insertion import INSERTED, insert_points
 
-    result = insert_points(points, normals, faces, unreached, max_distance=max_distance)
-    return result.faces, int(np.count_nonzero(result.status == INSERTED))
+        result = insert_points(points, normals, faces, unreached, max_distance=max_distance)
+        faces, inserted = result.faces, int(np.count_nonzero(result.status == INSERTED))
+    if len(fragments):
+        # a fragment face whose points all stayed out of the surface is kept
+        used = np.zeros(len(points), bool)
+        used[faces.ravel()] = True
+        kept = ~used[fragments].any(axis=1)
+        logger.debug("%d fragment faces dissolved, %d kept", int((~kept).sum()), int(kept.sum()))
+        faces = np.concatenate([faces, fragments[kept].astype(faces.dtype)])
+    return faces, inserted
 
 
 def reconstruct(

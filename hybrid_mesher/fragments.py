@@ -1,0 +1,78 @@
+"""Fragments: pieces of a few faces that a ball left beside the surface.
+
+A ball resting on three points of a random sample can close a small pouch or a lone
+triangle that its front never joins to the rest: the surface then passes over those
+points with larger faces. Such pieces are dissolved into unreached points before point
+insertion, which puts their points into the surface when they lie on it; the faces of a
+piece whose points stay unused are kept.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numba
+import numpy as np
+
+__all__ = ["FRAGMENT_MAX_FACES", "fragment_faces"]
+
+logger = logging.getLogger(__name__)
+
+#: connected pieces of at most this many faces count as fragments ...
+FRAGMENT_MAX_FACES = 8
+#: ... when the mesh holds at least this many times as many faces as the piece
+FRAGMENT_MESH_RATIO = 100
+
+
+@numba.njit(cache=True, nogil=True)
+def _face_roots(faces, n):
+    """Union-find over the vertices joined by the faces' edges: the root vertex of each
+    face's piece, (m,) int64."""
+    parent = np.arange(n)
+    m = faces.shape[0]
+    for f in range(m):
+        for k in range(1, 3):
+            a, b = faces[f, 0], faces[f, k]
+            while parent[a] != a:  # path halving
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+    roots = np.empty(m, np.int64)
+    for f in range(m):
+        a = faces[f, 0]
+        while parent[a] != a:
+            a = parent[a]
+        roots[f] = a
+    return roots
+
+
+def fragment_faces(faces: np.ndarray, n_vertices: int, max_faces: int = FRAGMENT_MAX_FACES) -> np.ndarray:
+    """Which faces belong to a small piece of the mesh, connected to nothing else.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+        Triangles; pieces are joined through shared vertices.
+    n_vertices : int
+        Number of vertices the faces index.
+    max_faces : int
+        Pieces of at most this many faces are fragments, when the mesh holds at least
+        ``FRAGMENT_MESH_RATIO`` times as many faces (a small mesh has none).
+
+    Returns
+    -------
+    (m,) bool
+    """
+    m = len(faces)
+    if m < FRAGMENT_MESH_RATIO * max(max_faces, 1):
+        return np.zeros(m, bool)
+    roots = _face_roots(np.ascontiguousarray(faces, dtype=np.int64), np.int64(n_vertices))
+    size = np.bincount(roots, minlength=n_vertices)
+    return size[roots] <= max_faces

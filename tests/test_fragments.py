@@ -1,0 +1,73 @@
+"""Fragments: small pieces connected to nothing else are dissolved into the surface beside them."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from hybrid_mesher.core import _insert_unreached
+from hybrid_mesher.fragments import FRAGMENT_MAX_FACES, fragment_faces
+from hybrid_mesher.topology import mesh_report
+
+
+def _plane(k: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """A k x k lattice of the unit square at z = 0 and its 2 (k - 1)^2 faces, facing +z."""
+    t = np.linspace(0.0, 1.0, k)
+    x, y = np.meshgrid(t, t, indexing="ij")
+    points = np.column_stack([x.ravel(), y.ravel(), np.zeros(k * k)])
+    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1), indexing="ij")
+    a = (i * k + j).ravel()
+    faces = np.concatenate([np.column_stack([a, a + k, a + k + 1]), np.column_stack([a, a + k + 1, a + 1])])
+    return points, faces
+
+
+def _with_triangle(points, faces, corners):
+    """``points`` and ``faces`` plus one lone triangle on three new points."""
+    n = len(points)
+    return np.vstack([points, corners]), np.vstack([faces, [[n, n + 1, n + 2]]])
+
+
+def test_pieces_of_a_few_faces_are_fragments_and_the_rest_is_not():
+    points, faces = _plane()
+    pts, f = _with_triangle(points, faces, [[2.0, 2.0, 0.0], [2.1, 2.0, 0.0], [2.0, 2.1, 0.0]])
+    # a second piece of just over the limit: a strip of FRAGMENT_MAX_FACES + 1 faces
+    n = len(pts)
+    strip_points = np.array([[3.0 + 0.1 * (i // 2), 0.1 * (i % 2), 0.0] for i in range(FRAGMENT_MAX_FACES + 3)])
+    strip = np.array([[n + i, n + i + 1, n + i + 2] if i % 2 == 0 else [n + i + 1, n + i, n + i + 2]
+                      for i in range(FRAGMENT_MAX_FACES + 1)])
+    pts, f = np.vstack([pts, strip_points]), np.vstack([f, strip])
+    mask = fragment_faces(f, len(pts))
+    assert mask.tolist() == [False] * len(faces) + [True] + [False] * len(strip)
+
+
+def test_a_small_mesh_has_no_fragments():
+    points, faces = _plane(5)
+    pts, f = _with_triangle(points, faces, [[2.0, 2.0, 0.0], [2.1, 2.0, 0.0], [2.0, 2.1, 0.0]])
+    assert not fragment_faces(f, len(pts)).any()
+
+
+def test_a_fragment_on_the_surface_is_dissolved_into_it_and_one_off_it_is_kept():
+    points, faces = _plane()
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    spacing = 1.0 / 29
+    # a lone triangle lying in the plane, inside cells of the lattice
+    on = np.array([[0.31, 0.32, 0.0], [0.31 + 0.4 * spacing, 0.32, 0.0], [0.31, 0.32 + 0.4 * spacing, 0.0]]) + [0.1 * spacing, 0.1 * spacing, 0.0]
+    # and one far above it
+    off = on + [0.3, 0.3, 0.5]
+    pts, f = _with_triangle(points, faces, on)
+    pts, f = _with_triangle(pts, f, off)
+    nrm = np.vstack([normals, np.tile([0.0, 0.0, 1.0], (6, 1))])
+    out, inserted = _insert_unreached(pts, nrm, f, max_distance=0.5 * spacing)
+    n = len(points)
+    report = mesh_report(out, len(pts))
+    assert report.is_clean, report
+    assert inserted == 3
+    # the triangle on the plane is part of the plane now: one piece with it
+    graph = coo_matrix((np.ones(2 * len(out)), (out[:, [0, 0]].ravel(), out[:, [1, 2]].ravel())), shape=(len(pts),) * 2)
+    _, label = connected_components(graph, directed=False)
+    assert label[n] == label[n + 1] == label[n + 2] == label[0]
+    # the one off the surface stays as it was, a piece of its own
+    assert [n + 3, n + 4, n + 5] in out.tolist()
+    assert label[n + 3] != label[0]
+    assert len(out) == len(faces) + 2 * 3 + 1
