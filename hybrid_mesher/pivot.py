@@ -1363,15 +1363,19 @@ def ball_pivot(
         return PivotResult(np.zeros((0, 3), np.int32), [PivotPass(float(d), 0, 0) for d in diameters], 0)
     d0 = float(diameters[0])
     perm, first, P, N = _cell_sorted(points, normals, d0, in_place)
+    held = [first]  # handed over: the grid is freed after the first pass
+    del first
     try:
-        return _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers)
+        return _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers)
     finally:
         if in_place:
             _permute_rows(points, normals, perm, True)
 
 
-def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers):
-    """:func:`ball_pivot` on the cell-sorted cloud; faces are returned in input numbers."""
+def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_neighbors, on_pass, region_points, workers):
+    """:func:`ball_pivot` on the cell-sorted cloud; faces are returned in input numbers.
+    ``held``: a list holding the first ball's grid, emptied here."""
+    first = held.pop()
     n = len(P)
     d0 = float(diameters[0])
     vhead = np.full(n, -1, np.int32)
@@ -1431,6 +1435,8 @@ def _pivot_sorted(P, N, perm, first, diameters, initial_faces, rotate_ball, max_
             added, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, (0, n), MAX_BLOCK_POINTS if i else -1)
             del grid
             logger.debug("pass over all points, diameter %.6g: %.2f s", d, time.perf_counter() - t0)
+        if i == 0:
+            first = None  # the first ball's grid is not held beside the next one
         if i == 0:
             added, seeds = added + region_added, seeds + region_seeds
         reached = int(np.count_nonzero(vhead != -1))
