@@ -27,6 +27,7 @@ from .io.ply_writer import output_target
 from .io.filters import RETURN_MODES, PointFilter
 from .io.inputs import is_scan_set_file
 from .kernels import CompileReport, compile_report
+from .distributed import parse_cluster
 from .slices import parse_size
 from .stats import ProgressLine, RunStats, release_freed_memory_promptly, write_json
 from .streaming import mesh_file_streaming, needs_streaming
@@ -256,6 +257,31 @@ def _one_line(message: str) -> str:
     "threads meshing regions of a large cloud in core; with --slices fixed the output does not depend on it.",
 )
 @click.option(
+    "--scheduler",
+    "scheduler",
+    type=str,
+    default=None,
+    metavar="tcp://HOST:PORT",
+    help="Mesh the slices on the workers of this running Dask scheduler (streamed path; needs "
+    "hybrid-mesher[dask] and a --workspace every worker sees at the same path).",
+)
+@click.option(
+    "--cluster",
+    "cluster",
+    type=str,
+    default=None,
+    metavar="local:N",
+    help="Mesh the slices on a Dask LocalCluster of N single-threaded worker processes started on this machine "
+    "(streamed path; needs hybrid-mesher[dask]).",
+)
+@click.option(
+    "--workspace",
+    "workspace",
+    type=click.Path(file_okay=False, path_type=str),
+    default=None,
+    help="Folder for the slice files of a streamed run [default: the output's folder].",
+)
+@click.option(
     "--stats-json",
     "stats_json",
     type=click.Path(dir_okay=False, path_type=str),
@@ -309,6 +335,9 @@ def main(
     memory_limit: str | None,
     stats_json: str | None,
     workers: int,
+    scheduler: str | None,
+    cluster: str | None,
+    workspace: str | None,
     classes: str | None,
     returns: str,
     verbose: int,
@@ -331,6 +360,11 @@ def main(
     scan_set = len(input_paths) > 1 or is_scan_set_file(input_path)
     if scan_set and n_slices is not None:
         raise click.UsageError("--slices needs a single input cloud; scan sets are meshed in core", ctx)
+    if scheduler is not None and cluster is not None:
+        raise click.UsageError("--scheduler and --cluster exclude each other", ctx)
+    on_dask = "--scheduler" if scheduler is not None else "--cluster" if cluster is not None else None
+    if scan_set and on_dask:
+        raise click.UsageError(f"{on_dask} needs a single input cloud; scan sets are meshed in core", ctx)
     before = _file_identity(output_path)
     try:
         point_filter = PointFilter.from_options(classes, returns)
@@ -346,6 +380,9 @@ def main(
             rotate_ball=not no_rotate,
         )
         limit = parse_size(memory_limit) if memory_limit is not None else None
+        local_workers = parse_cluster(cluster) if cluster is not None else None
+        if scheduler is not None and not scheduler.strip():
+            raise ConfigError("--scheduler needs an address such as tcp://HOST:PORT")
     except ConfigError as e:
         raise click.UsageError(_one_line(e), ctx) from None
 
@@ -368,11 +405,20 @@ def main(
                     from .scans import mesh_scans  # numba kernels of its own: loaded only for scan sets
 
                     stats = mesh_scans(list(input_paths), output_path, settings, ascii=ascii_out, progress=progress)
-                elif n_slices is not None or limit is not None or needs_streaming(input_path):
+                elif on_dask or n_slices is not None or limit is not None or needs_streaming(input_path):
                     streamed = True
+                    executor = None
+                    if on_dask:
+                        from .distributed import DaskSliceExecutor, require_distributed
+
+                        require_distributed(on_dask)
+                        executor = DaskSliceExecutor(
+                            scheduler, local_workers, memory_limit=limit, name=input_path,
+                        )
                     stats = mesh_file_streaming(
                         input_path, output_path, settings, n_slices=n_slices, memory_limit=limit, ascii=ascii_out,
-                        progress=progress, workers=workers, point_filter=point_filter,
+                        progress=progress, workers=workers, point_filter=point_filter, executor=executor,
+                        workspace=workspace,
                     )
                 else:
                     stats = mesh_file(

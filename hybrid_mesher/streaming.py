@@ -375,13 +375,23 @@ def _load_npy(path: Path) -> np.ndarray:
 
 
 def _save(path: Path, array: np.ndarray | None = None, **arrays: np.ndarray) -> None:
-    """Write a workspace file; a full disk or a removed workspace is an :class:`OutputError`."""
+    """Write a workspace file; a full disk or a removed workspace is an :class:`OutputError`.
+
+    The file is written under a temporary name and renamed into place, so a task that
+    dies while writing (and is run again, possibly elsewhere) never leaves half a file
+    for the tasks and the driver that read it.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
-        if array is not None:
-            np.save(path, array, allow_pickle=False)
-        else:
-            np.savez(path, **arrays)
+        with open(tmp, "wb") as f:
+            if array is not None:
+                np.save(f, array, allow_pickle=False)
+            else:
+                np.savez(f, **arrays)
+        os.replace(tmp, path)
     except OSError as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
         raise OutputError(f"{path}: cannot write slice workspace file: {e.strerror or e}") from None
 
 
@@ -787,6 +797,10 @@ def _init_worker(parent: int) -> None:
     threading.Thread(target=_exit_with_parent, args=(parent,), name="hybrid-mesher-parent-watch", daemon=True).start()
 
 
+#: name of the thread on which a Dask worker loads its kernels (see :mod:`~hybrid_mesher.distributed`)
+_WARM_UP_THREAD = "hybrid-mesher-warm-up"
+
+
 def _warm_up() -> None:
     """Load the compiled kernels of a worker (meshes a few points on a sphere)."""
     k = np.arange(64) + 0.5
@@ -823,6 +837,8 @@ class _ListHandler(logging.Handler):
         self.records: list[logging.LogRecord] = []
 
     def emit(self, record: logging.LogRecord) -> None:
+        if record.threadName == _WARM_UP_THREAD:
+            return  # a worker loading its kernels meanwhile: not the task's to report
         record.msg, record.args = record.getMessage(), None  # plain text: picklable
         record.exc_info = record.exc_text = None
         self.records.append(record)
@@ -872,6 +888,11 @@ class SliceExecutor(Protocol):
 
     def __exit__(self, exc_type, exc, tb) -> None: ...
 
+    # Optional: ``slice_memory`` (bytes one task may use: the slices are sized from it
+    # instead of the memory limit), ``prepare(workspace)`` (called once the workspace
+    # exists, before any task: check that the workers can use it) and ``abort()`` (the
+    # run failed: stop the tasks in flight before the workspace is removed).
+
     def submit(self, fn: Callable[[_SliceTask], dict], task: _SliceTask) -> Future:
         """Start ``fn(task)``; the future's result is ``(fn(task), log records)``, the
         records (:class:`logging.LogRecord`) to be emitted here."""
@@ -907,11 +928,17 @@ class ProcessSliceExecutor:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+            return
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+    def abort(self) -> None:
+        """Stop the running tasks (the run failed) instead of waiting for them."""
         pool, self._pool = self._pool, None
         if pool is None:
-            return
-        if exc_type is None:
-            pool.shutdown(wait=True)
             return
         # stop the running tasks instead of waiting for them: Python 3.14 has
         # terminate_workers(); before, only the executor's own table of processes
@@ -962,17 +989,34 @@ def _result(future: Future, name: str) -> dict:
 # --------------------------------------------------------------------------- the run
 
 
-def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int) -> tuple[SlicePlan, int]:
+def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int,
+          slice_memory: int | None = None) -> tuple[SlicePlan, int]:
     """The slice plan and the number of processes to mesh it with.
 
     With a slice count given it is the plan (with cores at least ``MIN_CORE_OVERLAPS``
-    overlaps wide). Otherwise the memory limit is shared by all processes: each
-    worker's baseline, and ``workers`` slices at the same time; when that leaves too
-    little room, fewer workers are used.
+    overlaps wide). With ``slice_memory`` (an executor's workers: bytes one task may
+    use) each slice fits in it besides a worker's baseline. Otherwise the memory limit
+    is shared by all processes: each worker's baseline, and ``workers`` slices at the
+    same time; when that leaves too little room, fewer workers are used.
     """
     common = {"bytes_per_point": BYTES_PER_POINT, "overlap": overlap, "min_core": MIN_CORE_OVERLAPS * overlap}
     if n_slices is not None:
         return plan_slices_from_histogram(bounds, n_slices=n_slices, **common), workers
+    if slice_memory is not None:
+        room = slice_memory - WORKER_BASELINE_BYTES
+        if room <= 0:
+            raise ConfigError(
+                f"the workers' memory limit leaves {slice_memory / 2**20:.0f} MiB per task, less than a worker's "
+                f"own {WORKER_BASELINE_BYTES // 2**20} MiB"
+            )
+        try:
+            return plan_slices_from_histogram(bounds, memory_limit_bytes=room, **common), workers
+        except ConfigError as e:
+            raise ConfigError(str(e).replace(
+                f"--memory-limit of {room} bytes",
+                f"the workers' memory limit ({room} bytes per task after a worker's own "
+                f"{WORKER_BASELINE_BYTES // 2**20} MiB)", 1,
+            )) from None
     if limit <= BASELINE_BYTES:
         raise ConfigError(
             f"--memory-limit of {limit} bytes is too small: the program itself needs about "
@@ -1016,6 +1060,7 @@ def mesh_file_streaming(
     after_slice: Callable[[int], None] | None = None,
     point_filter: PointFilter | None = None,
     executor: SliceExecutor | None = None,
+    workspace: str | Path | None = None,
 ) -> StreamStats:
     """Mesh a point cloud (PLY, LAS or LAZ) into a PLY mesh without holding the whole cloud in memory.
 
@@ -1046,7 +1091,12 @@ def mesh_file_streaming(
         Mesh and write only the points it keeps, as :func:`~hybrid_mesher.files.mesh_file` does.
     executor : SliceExecutor, optional
         Where the slice tasks run (default: a :class:`ProcessSliceExecutor` of ``workers``
-        processes); the output does not depend on it.
+        processes); the output does not depend on it. A given executor is entered
+        before the file is read (a cluster that cannot be reached fails the run at
+        once), and with its ``slice_memory`` it sizes the slices unless ``n_slices`` does.
+    workspace : path, optional
+        Folder in which the slice workspace is made (default: the output's folder); the
+        executor's workers must see it at the same path.
 
     Returns
     -------
@@ -1069,105 +1119,16 @@ def mesh_file_streaming(
         pass
     # before any work, and before the slice workspace is made next to the output
     check_output_path(input_path, output_path)
-    with PeakMemoryMonitor() as monitor:
-        with timer.phase("read"):
-            source = open_source(input_path, point_filter)
-            for name in getattr(source, "list_properties", ()):  # (as read_cloud says it in core)
-                logger.warning("%s: vertex list property '%s' is not carried over to the output", source.name, name)
-            bounds = scan_bounds(source, chunk_points)
-        if settings.normals == "input" and not source.has_normals:
-            raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
-        use_normals = source.has_normals and settings.normals != "estimate"
-        if use_normals and bounds.bad_normals:
-            problem = f"{bounds.bad_normals} input normals are zero or not finite"
-            if settings.normals == "input":
-                raise InputError(f"{source.name}: --normals input was given but {problem}")
-            logger.warning("%s: %s; estimating all normals", source.name, problem)
-            use_normals = False  # as in core: all of them estimated
-        stats.points = bounds.n_points
-        stats.points_filtered = getattr(source, "n_filtered", 0)
-        stats.points_dropped = bounds.n_nonfinite
-        if bounds.n_finite < 3:
-            raise InputError(f"{source.name}: too few usable points: {bounds.n_finite} (at least 3 are needed)")
-        core.check_diameter(settings.diameter, float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo))))
-        if settings.diameter is None:
-            with timer.phase("read"):
-                measured = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
-            settings = settings.with_chosen_diameter(measured.diameter)
-            log_chosen_diameter(measured)
-        diameters = settings.diameters(settings.diameter)
-        stats.diameter = settings.diameter
-        stats.diameters = diameters
-        # the band must hold every point a seam triangle's ball can touch, plus the
-        # neighbourhoods of the normals near the seam
-        overlap = OVERLAP_DIAMETERS * diameters[-1]
-        limit = memory_limit if memory_limit is not None else default_memory_limit()
-        plan, workers = _plan(bounds, overlap, n_slices, limit, int(workers))
-        stats.slices = plan.n_slices
-        if n_slices is not None and plan.n_slices < n_slices:
-            length = float(bounds.hi[plan.axis] - bounds.lo[plan.axis])
-            logger.warning(
-                "%s: %d slice%s instead of %d: slice cores must be at least %.4g wide (%g overlap bands) "
-                "and the cloud is %.4g long along %s", source.name, plan.n_slices, "s" if plan.n_slices > 1 else "",
-                n_slices, MIN_CORE_OVERLAPS * overlap, MIN_CORE_OVERLAPS, length, "xyz"[plan.axis],
-            )
-        if use_normals:
-            stats.normals_source = "input"
-            stats.orientation = "input" if settings.viewpoint is None else "viewpoint"
-        else:
-            stats.normals_source = "estimated"
-            stats.orientation = _orientation_rule(source, bounds, settings, chunk_points, timer)
-            if stats.orientation in ("up", "outward"):
-                settings = replace(settings, orient=stats.orientation)  # every slice follows it
-        normals_mode = (
-            "file" if use_normals
-            else "spool" if plan.n_slices > 1 and settings.viewpoint is None else "estimate"
+    with contextlib.ExitStack() as stack:
+        if executor is not None:
+            # before the passes over the file: a cluster that cannot be reached is said at once
+            executor = stack.enter_context(executor)
+        monitor = stack.enter_context(PeakMemoryMonitor())
+        settings = _run_streaming(
+            in_path, out_path, output_path, input_path, settings, stats, timer, n_slices=n_slices,
+            memory_limit=memory_limit, workers=workers, ascii=ascii, chunk_points=chunk_points, progress=progress,
+            after_slice=after_slice, point_filter=point_filter, executor=executor, workspace=workspace,
         )
-        # no more processes than slices can run at once: every slice in the normals pass,
-        # otherwise the even slices
-        concurrent = plan.n_slices if normals_mode == "spool" else (plan.n_slices + 1) // 2
-        stats.workers = max(1, min(workers, concurrent))
-        logger.info(
-            "%d slices along %s, overlap %.6g, %d worker process%s", plan.n_slices, "xyz"[plan.axis], overlap,
-            stats.workers, "es" if stats.workers > 1 else "",
-        )
-        # next to the file written (the target of a symbolic link), on the same disk
-        target = Path(output_target(out_path))
-        _check_free_space(output_path, target.parent, source, bounds)
-        try:
-            if executor is None:
-                executor = ProcessSliceExecutor(stats.workers, source.name)
-            else:
-                stats.workers = executor.capacity
-            with slice_workspace(target.parent if str(target.parent) else None) as work, executor as runner:
-                with timer.phase("read"):
-                    files = bucket_points(source, plan, work, chunk_points)
-                base = _SliceTask(0, plan, files[0], work, settings, normals_mode, runner.threads,
-                                  add_normals=not source.has_normals, centre=_run_centre(bounds))
-                comments = [f"generated by hybrid_mesher {__version__}"]
-                if source.has_normals:
-                    stats.triangles = _mesh_into_writer(
-                        source, bounds, out_path, base, files, runner, stats, timer, progress, after_slice, ascii,
-                        comments, chunk_points,
-                    )
-                else:
-                    # the vertices carry normals only known once the slices are meshed: the
-                    # faces wait in the workspace, and the vertices are written first at the end
-                    spool = _FaceSpool(work / "faces_out.bin")
-                    try:
-                        _mesh_slices(source.name, base, files, runner, spool, np.zeros(0, np.int64), stats, timer,
-                                     progress, after_slice)
-                    finally:
-                        spool.close()
-                    if spool.faces_written == 0:
-                        raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
-                    with timer.phase("write"):
-                        stats.triangles = _write_with_normals(
-                            source, bounds, out_path, work, plan.n_slices, spool, ascii, comments, chunk_points
-                        )
-        except OutputError as e:
-            # a slice workspace file that cannot be written: the output cannot be
-            raise _workspace_error(e, output_path) from None
     stats.points += stats.points_filtered  # (the rows above were numbered after filtering)
     stats.record(timer, monitor)
     logger.info(
@@ -1175,6 +1136,134 @@ def mesh_file_streaming(
         stats.slices, stats.peak_memory_mb,
     )
     return stats
+
+
+def _run_streaming(in_path: Path, out_path: Path, output_path, input_path, settings: Settings, stats: StreamStats,
+                   timer: RunTimer, *, n_slices, memory_limit, workers, ascii, chunk_points, progress, after_slice,
+                   point_filter, executor: SliceExecutor | None, workspace) -> Settings:
+    """The body of :func:`mesh_file_streaming` (its executor, if given, entered); fills ``stats``."""
+    with timer.phase("read"):
+        source = open_source(input_path, point_filter)
+        for name in getattr(source, "list_properties", ()):  # (as read_cloud says it in core)
+            logger.warning("%s: vertex list property '%s' is not carried over to the output", source.name, name)
+        bounds = scan_bounds(source, chunk_points)
+    if settings.normals == "input" and not source.has_normals:
+        raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
+    use_normals = source.has_normals and settings.normals != "estimate"
+    if use_normals and bounds.bad_normals:
+        problem = f"{bounds.bad_normals} input normals are zero or not finite"
+        if settings.normals == "input":
+            raise InputError(f"{source.name}: --normals input was given but {problem}")
+        logger.warning("%s: %s; estimating all normals", source.name, problem)
+        use_normals = False  # as in core: all of them estimated
+    stats.points = bounds.n_points
+    stats.points_filtered = getattr(source, "n_filtered", 0)
+    stats.points_dropped = bounds.n_nonfinite
+    if bounds.n_finite < 3:
+        raise InputError(f"{source.name}: too few usable points: {bounds.n_finite} (at least 3 are needed)")
+    core.check_diameter(settings.diameter, float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo))))
+    if settings.diameter is None:
+        with timer.phase("read"):
+            measured = estimate_spacing_streaming(source, bounds.n_finite, chunk_points)
+        settings = settings.with_chosen_diameter(measured.diameter)
+        log_chosen_diameter(measured)
+    diameters = settings.diameters(settings.diameter)
+    stats.diameter = settings.diameter
+    stats.diameters = diameters
+    # the band must hold every point a seam triangle's ball can touch, plus the
+    # neighbourhoods of the normals near the seam
+    overlap = OVERLAP_DIAMETERS * diameters[-1]
+    limit = memory_limit if memory_limit is not None else default_memory_limit()
+    plan, workers = _plan(bounds, overlap, n_slices, limit, int(workers),
+                          getattr(executor, "slice_memory", None) if executor is not None else None)
+    stats.slices = plan.n_slices
+    if n_slices is not None and plan.n_slices < n_slices:
+        length = float(bounds.hi[plan.axis] - bounds.lo[plan.axis])
+        logger.warning(
+            "%s: %d slice%s instead of %d: slice cores must be at least %.4g wide (%g overlap bands) "
+            "and the cloud is %.4g long along %s", source.name, plan.n_slices, "s" if plan.n_slices > 1 else "",
+            n_slices, MIN_CORE_OVERLAPS * overlap, MIN_CORE_OVERLAPS, length, "xyz"[plan.axis],
+        )
+    if use_normals:
+        stats.normals_source = "input"
+        stats.orientation = "input" if settings.viewpoint is None else "viewpoint"
+    else:
+        stats.normals_source = "estimated"
+        stats.orientation = _orientation_rule(source, bounds, settings, chunk_points, timer)
+        if stats.orientation in ("up", "outward"):
+            settings = replace(settings, orient=stats.orientation)  # every slice follows it
+    normals_mode = (
+        "file" if use_normals
+        else "spool" if plan.n_slices > 1 and settings.viewpoint is None else "estimate"
+    )
+    # no more processes than slices can run at once: every slice in the normals pass,
+    # otherwise the even slices
+    concurrent = plan.n_slices if normals_mode == "spool" else (plan.n_slices + 1) // 2
+    stats.workers = max(1, min(workers, concurrent))
+    logger.info(
+        "%d slices along %s, overlap %.6g, %d worker process%s", plan.n_slices, "xyz"[plan.axis], overlap,
+        stats.workers, "es" if stats.workers > 1 else "",
+    )
+    # next to the file written (the target of a symbolic link), on the same disk
+    target = Path(output_target(out_path))
+    folder = Path(workspace) if workspace is not None else target.parent
+    if workspace is not None and not folder.is_dir():
+        raise OutputError(f"{workspace}: cannot make the slice workspace: no such folder")
+    _check_free_space(output_path, folder, source, bounds)
+    try:
+        own = executor is None
+        if own:
+            executor = ProcessSliceExecutor(stats.workers, source.name)
+        else:
+            stats.workers = executor.capacity
+        with slice_workspace(folder if str(folder) else None) as work, \
+                (executor if own else contextlib.nullcontext(executor)) as runner, \
+                _aborting(runner):
+            prepare = getattr(runner, "prepare", None)
+            if prepare is not None:
+                prepare(work)
+            with timer.phase("read"):
+                files = bucket_points(source, plan, work, chunk_points)
+            base = _SliceTask(0, plan, files[0], work, settings, normals_mode, runner.threads,
+                              add_normals=not source.has_normals, centre=_run_centre(bounds))
+            comments = [f"generated by hybrid_mesher {__version__}"]
+            if source.has_normals:
+                stats.triangles = _mesh_into_writer(
+                    source, bounds, out_path, base, files, runner, stats, timer, progress, after_slice, ascii,
+                    comments, chunk_points,
+                )
+            else:
+                # the vertices carry normals only known once the slices are meshed: the
+                # faces wait in the workspace, and the vertices are written first at the end
+                spool = _FaceSpool(work / "faces_out.bin")
+                try:
+                    _mesh_slices(source.name, base, files, runner, spool, np.zeros(0, np.int64), stats, timer,
+                                 progress, after_slice)
+                finally:
+                    spool.close()
+                if spool.faces_written == 0:
+                    raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
+                with timer.phase("write"):
+                    stats.triangles = _write_with_normals(
+                        source, bounds, out_path, work, plan.n_slices, spool, ascii, comments, chunk_points
+                    )
+    except OutputError as e:
+        # a slice workspace file that cannot be written: the output cannot be
+        raise _workspace_error(e, output_path) from None
+    return settings
+
+
+@contextlib.contextmanager
+def _aborting(runner: SliceExecutor) -> Iterator[None]:
+    """On an error, stop the executor's tasks (its ``abort()``) before the workspace goes."""
+    try:
+        yield
+    except BaseException:
+        abort = getattr(runner, "abort", None)
+        if abort is not None:
+            with contextlib.suppress(Exception):
+                abort()
+        raise
 
 
 def _run_centre(bounds) -> tuple[float, float, float]:
