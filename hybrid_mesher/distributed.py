@@ -312,7 +312,8 @@ class DaskSliceExecutor:
             path.unlink(missing_ok=True)
         for address, problem in sorted(answers.items()):
             if problem:
-                raise OutputError(f"{workspace}: Dask worker {address} {problem}")
+                # named by the folder the user gave (the run's own folder is inside it)
+                raise OutputError(f"{Path(workspace).parent}: Dask worker {address} {problem}")
 
     def submit(self, fn: Callable, task) -> Future:
         """Start ``fn(task)`` on a worker; the future's result is ``(fn(task), log records)``."""

@@ -23,10 +23,11 @@ Every written face was decided together with every written face it can touch, so
 union is edge-manifold and consistently oriented.
 
 Normals. Given normals are used as they are. Estimated normals are computed per slice
-in a first pass (PCA and minimum-spanning-tree propagation within the slice, see
-:mod:`~hybrid_mesher.normals`); each connected neighbourhood component ("piece") of
-each slice is then turned as a whole so that the pieces of all slices agree on the
-points they share, and each group of pieces so joined faces up at its top, which is the
+in a first pass, every slice at once and independently of the others (PCA and
+minimum-spanning-tree propagation within the slice, see :mod:`~hybrid_mesher.normals`);
+the driver then turns each connected neighbourhood component ("piece") of each slice as
+a whole so that the pieces of all slices agree on the points they share (a maximum
+spanning forest over the pieces, whose edges are the seams), and each group of pieces so joined faces up at its top, which is the
 rule the in-core run applies to a whole piece. Odd slices take their even neighbours'
 normals exactly where those wrote faces (behind the odd core and at the vertices of the
 initial faces), so pivoting continues from those faces with the normals they were made
@@ -408,29 +409,19 @@ def _ownership_window(plan: SlicePlan, i: int) -> tuple[float, float]:
     return lo, hi
 
 
-def _chain_predecessor(i: int, n_slices: int) -> int | None:
-    """The slice whose orientation slice ``i`` continues: towards the middle one."""
-    middle = n_slices // 2
-    return None if i == middle else (i - 1 if i > middle else i + 1)
-
-
-def _chain_successors(i: int, n_slices: int) -> list[int]:
-    """The slices that continue slice ``i``'s orientation (away from the middle one)."""
-    middle = n_slices // 2
-    return [j for j in ((i - 1,) if i < middle else (i + 1,) if i > middle else (i - 1, i + 1)) if 0 <= j < n_slices]
-
-
 def _normals_task(task: _SliceTask) -> dict[str, Any]:
     """First pass of a slice with estimated normals: normals, pieces, and what the seams compare.
 
-    The orientation starts in the middle slice and spreads outwards slice by slice: each
-    other slice orients its normals starting from its predecessor's on the predecessor's
-    core points it shares (written to the workspace for it), so it is continued across
-    every seam, as one spanning tree over the whole cloud would continue it.
+    Every slice orients its own normals, independently of the others (so all slices of
+    this pass run at once, however many there are): within each connected piece of its
+    neighbourhood graph the orientation is propagated along a spanning tree, as in core.
+    The driver then decides one sign per piece from what the pieces of neighbouring
+    slices share (:func:`_resolve_orientation`), which joins the pieces of all slices
+    as a spanning tree over the whole cloud would.
 
     Under the ``up`` rule (``task.settings.orient``) the orientation is decided point by
-    point where normals are clearly not horizontal, which needs no predecessor; the rest
-    is joined across the seams as for ``outward``.
+    point where normals are clearly not horizontal; the rest is joined across the seams
+    as for ``outward``.
 
     Writes the slice's normals ``(n, 3) float64`` and piece labels ``(n,) int32`` to the
     workspace. Returns the number of pieces, what each piece votes on its side (the
@@ -442,32 +433,15 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
     from . import normals as normals_module
 
     data = load_slice(task.file)
-    reference = None
     up = task.settings.orient == "up"
-    before = _chain_predecessor(i, plan.n_slices)
-    if before is not None:
-        path = _path(task.work, "orient", before, i)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                ref_rows, ref_normals = z["rows"], z["normals"]
-        except (OSError, ValueError, KeyError) as e:
-            raise OutputError(f"{path}: cannot read slice workspace file: {e}") from None
-        if len(data.global_index) and not up:
-            pos = np.minimum(np.searchsorted(data.global_index, ref_rows), len(data.global_index) - 1)
-            ok = data.global_index[pos] == ref_rows
-            reference = (pos[ok], ref_normals[ok])
     read_s = time.perf_counter() - t0
     rows, pts = data.global_index, data.points
     out: dict[str, Any] = {"index": i, "n_pieces": 0, "read_s": read_s, "bands": {}}
-    after = _chain_successors(i, plan.n_slices)
     if len(rows) < 3:
-        for j in after:
-            _save(_path(task.work, "orient", i, j), rows=np.zeros(0, np.int64), normals=np.zeros((0, 3)))
         return out
     # the pieces within which the orientation is consistent come with the estimate
     nrm, pieces = normals_module.estimate_normals(
         _centred(pts, task), k=k, orient=task.settings.orient, workers=task.threads, return_pieces=True,
-        reference=reference,
     )
     labels = np.unique(pieces, return_inverse=True)[1].astype(np.int32)
     del pieces
@@ -475,11 +449,6 @@ def _normals_task(task: _SliceTask) -> dict[str, Any]:
     _save(_path(task.work, "pieces", i), labels)
     out["n_pieces"] = int(labels.max()) + 1
     axis_c = pts[:, plan.axis]
-    for j in after:
-        # only core points: their neighbourhoods are whole, their normals final
-        lo, hi = plan.extended_range(j)
-        band = data.in_core & (axis_c >= lo) & (axis_c <= hi)
-        _save(_path(task.work, "orient", i, j), rows=rows[band], normals=nrm[band])
     # the m highest core points of each piece vote on which way is out (as in the in-core
     # orientation); only core points, so that every point votes in exactly one slice
     m = min(k, len(rows) - 1) + 1
@@ -1492,21 +1461,12 @@ def _mesh_slices(
             return False
         return i % 2 == 0 or all(j in meshed for j in (i - 1, i + 1) if j < s)
 
-    normals_finished: set[int] = set()
-
-    def normals_ready(i: int) -> bool:
-        before = _chain_predecessor(i, s)
-        return before is None or before in normals_finished
-
     while True:
         while len(in_flight) < runner.capacity:
-            i = next((i for i in normals_todo if normals_ready(i)), None)
-            if i is not None:
-                normals_todo.remove(i)
+            if normals_todo:  # (no slice's normals wait for another's)
+                i = normals_todo.pop(0)
                 in_flight[runner.submit(_normals_task, task(i))] = ("normals", i)
                 continue
-            if normals_todo:
-                break  # the next normals wait for their predecessor's
             i = next((i for i in mesh_todo if ready(i)), None)
             if i is None:
                 break
@@ -1522,10 +1482,6 @@ def _mesh_slices(
             timer.add("read", result["read_s"])
             if kind == "normals":
                 normals_done += 1
-                normals_finished.add(i)
-                before = _chain_predecessor(i, s)
-                if before is not None:
-                    _path(work, "orient", before, i).unlink(missing_ok=True)
                 n_pieces[i] = result["n_pieces"]
                 if "top" in result:
                     tops[i] = result["top"]

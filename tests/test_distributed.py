@@ -197,6 +197,23 @@ def _children() -> set[int]:
 
 
 @needs_dask
+def test_workers_of_another_version_are_refused_before_the_run(cluster, wide_torus, tmp_path, monkeypatch):
+    import hybrid_mesher
+    from hybrid_mesher import distributed as dask_module
+
+    monkeypatch.setattr(dask_module, "__version__", "0.0.0-driver")
+    out = tmp_path / "wide.ply"
+    with pytest.raises(OutputError) as info:
+        mesh_file_streaming(wide_torus, out, Settings(), n_slices=N_SLICES,
+                            executor=DaskSliceExecutor(cluster.scheduler_address), workspace=tmp_path)
+    assert re.fullmatch(
+        rf"{re.escape(str(tmp_path))}: Dask worker tcp://127\.0\.0\.1:\d+ runs hybrid_mesher "
+        rf"{re.escape(hybrid_mesher.__version__)}, the driver 0\.0\.0-driver", str(info.value),
+    ), str(info.value)
+    assert not out.exists() and _workspaces(tmp_path) == []
+
+
+@needs_dask
 @pytest.mark.parametrize("cloud", ["long", "wide"])  # estimated normals, given normals
 def test_cli_cluster_gives_the_in_process_bytes_and_leaves_nothing(cloud, long_torus, wide_torus, reference,
                                                                     tmp_path):

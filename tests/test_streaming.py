@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import sphere_cloud, torus_cloud, vertex_array, write_ply_file
+from conftest import plane_grid_cloud, sphere_cloud, torus_cloud, vertex_array, write_ply_file
 from plyfile import PlyData
 
 from hybrid_mesher import Settings
@@ -285,3 +285,63 @@ def test_plan_cores_have_the_smallest_width(tmp_path):
     with pytest.raises(ConfigError, match="too small: the narrowest slice"):
         plan_slices_from_histogram(bounds, memory_limit_bytes=20_000, bytes_per_point=1, overlap=overlap,
                                    min_core=width)
+
+
+class _RoundExecutor:
+    """Runs the tasks in flight in rounds: whenever the driver waits, every task it has
+    submitted by then runs. With room for every task at once, the number of rounds is
+    the longest chain of tasks that depend on each other (the task graph's depth)."""
+
+    capacity = 10**6
+    threads = 1
+
+    def __init__(self) -> None:
+        self.pending: list = []
+        self.rounds: list[list[str]] = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def submit(self, fn, task):
+        from concurrent.futures import Future
+
+        future = Future()
+        self.pending.append((fn, task, future))
+        return future
+
+    def wait(self, futures, return_when=None):
+        batch, self.pending = self.pending, []
+        self.rounds.append([f"{fn.__name__}:{task.index}" for fn, task, _ in batch])
+        for fn, task, future in batch:
+            future.set_result((fn(task), []))
+        return set(futures), set()
+
+
+@pytest.fixture(scope="module")
+def strip_file(tmp_path_factory) -> Path:
+    # a long strip (normals estimated): cores of two overlaps fit 64 times along x
+    points, _ = plane_grid_cloud(640, 4)
+    return write_ply_file(tmp_path_factory.mktemp("strip") / "strip.ply", vertex_array(points))
+
+
+def test_estimated_normals_task_graph_depth_does_not_grow_with_the_slices(strip_file, tmp_path, monkeypatch):
+    settings = Settings(diameter=1.5, max_diameter=1.5)
+    depths = {}
+    for n_slices in (4, 16, 64):
+        executor = _RoundExecutor()
+        monkeypatch.setattr(streaming, "wait", executor.wait)
+        out = tmp_path / f"s{n_slices}.ply"
+        stats = mesh_file_streaming(strip_file, out, settings, n_slices=n_slices, executor=executor)
+        assert stats.slices == n_slices
+        depths[n_slices] = len(executor.rounds)
+        # every slice's normals at once, then the even slices, then the odd ones
+        assert sorted(executor.rounds[0]) == sorted(f"_normals_task:{i}" for i in range(n_slices))
+        assert sorted(executor.rounds[1]) == sorted(f"_mesh_task:{i}" for i in range(0, n_slices, 2))
+        assert sorted(executor.rounds[2]) == sorted(f"_mesh_task:{i}" for i in range(1, n_slices, 2))
+        n, faces = _faces(out)
+        report = mesh_report(faces, n)
+        assert report.is_clean and stats.points_used == n
+    assert depths == {4: 3, 16: 3, 64: 3}
