@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import signal
 import threading
 import uuid
 from concurrent.futures import CancelledError, Future
@@ -126,18 +127,32 @@ def _warm_up_in_background() -> None:
     threading.Thread(target=_warm_up, name=_WARM_UP_THREAD, daemon=True).start()
 
 
-def _warm_up_plugin():
+def _ignore_sigint() -> None:
+    """In a worker of this run's own LocalCluster: Ctrl-C is the driver's to handle (it
+    closes the cluster); the workers, in the same process group, would each print a
+    traceback."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _warm_up_plugin(local: bool):
     """A worker plugin that loads the compiled kernels on every worker, also on workers
-    that join (or are restarted) later."""
+    that join (or are restarted) later; on the workers of a LocalCluster, it also leaves
+    Ctrl-C to the driver."""
     from distributed.diagnostics.plugin import WorkerPlugin
 
     class KernelWarmUp(WorkerPlugin):
         name = "hybrid-mesher-warm-up"
 
+        def __init__(self, local: bool) -> None:
+            self.local = local
+
         def setup(self, worker) -> None:
+            if self.local:
+                _ignore_sigint()
             _warm_up_in_background()
 
-    return KernelWarmUp()
+    return KernelWarmUp(local)
 
 
 class DaskSliceExecutor:
@@ -207,7 +222,7 @@ class DaskSliceExecutor:
             self.threads = max(1, min((cores.get(a) or 1) // max(1, int(w["nthreads"])) for a, w in info.items()))
             limits = [int(w.get("memory_limit") or 0) // max(1, int(w["nthreads"])) for w in info.values()]
             self.slice_memory = min(limits) if all(limits) else None
-            self._client.register_plugin(_warm_up_plugin())
+            self._client.register_plugin(_warm_up_plugin(self._cluster is not None))
             # no retries of a task that raised (the library's own errors do not even raise,
             # see _TaskFailed): a second run would fail the same way; a task whose worker
             # died is rerun by the scheduler regardless (up to its allowed failures)
@@ -238,17 +253,21 @@ class DaskSliceExecutor:
                 raise ReconstructionError(f"{self.scheduler}: cannot reach the Dask scheduler: {problem}") from None
             return
         per_worker: Any = "auto" if self.memory_limit is None else max(1, self.memory_limit // self.local_workers)
+        from .streaming import _sigint_ignored
+
         try:
-            self._cluster = LocalCluster(
-                n_workers=self.local_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None, memory_limit=per_worker,
-                # the workers' own logs (a worker restarted after it died) only with -vv: the
-                # run reports what matters in its own words
-                silence_logs=logging.WARNING if logger.isEnabledFor(logging.DEBUG) else logging.CRITICAL,
-                death_timeout=LOCAL_START_TIMEOUT_S,
-            )
-            self._client = Client(self._cluster, set_as_default=False)
-            self._client.wait_for_workers(self.local_workers, timeout=LOCAL_START_TIMEOUT_S)
+            # started with Ctrl-C ignored, which the worker processes inherit
+            with _sigint_ignored():
+                self._cluster = LocalCluster(
+                    n_workers=self.local_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                    dashboard_address=None, memory_limit=per_worker,
+                    # the workers' own logs (a worker restarted after it died) only with -vv: the
+                    # run reports what matters in its own words
+                    silence_logs=logging.WARNING if logger.isEnabledFor(logging.DEBUG) else logging.CRITICAL,
+                    death_timeout=LOCAL_START_TIMEOUT_S,
+                )
+                self._client = Client(self._cluster, set_as_default=False)
+                self._client.wait_for_workers(self.local_workers, timeout=LOCAL_START_TIMEOUT_S)
         except (OSError, RuntimeError, TimeoutError) as e:
             # e.g. a script without the ``if __name__ == "__main__":`` guard spawned workers import
             problem = " ".join(str(e).split()) or type(e).__name__
