@@ -40,6 +40,10 @@ CONNECT_TIMEOUT_S = 10.0
 #: seconds to wait for a LocalCluster's workers to start
 LOCAL_START_TIMEOUT_S = 120.0
 
+#: share of a worker's memory limit (per thread) a slice is sized for: Dask pauses a
+#: worker at 80 % of its limit and restarts it at 95 %
+MEMORY_FRACTION = 0.7
+
 _CLUSTER = re.compile(r"local:([0-9]+)")
 
 
@@ -181,8 +185,8 @@ class DaskSliceExecutor:
     threads : int
         Threads per task (the cores of the smallest worker machine per worker thread).
     slice_memory : int or None
-        Bytes one task may use: the smallest worker memory limit per worker thread
-        (None when the workers have no limit).
+        Bytes one task may use: ``MEMORY_FRACTION`` of the smallest worker memory limit
+        per worker thread (None when the workers have no limit).
     """
 
     def __init__(self, scheduler: str | None = None, local_workers: int | None = None, *,
@@ -221,7 +225,7 @@ class DaskSliceExecutor:
             self.capacity = sum(int(w["nthreads"]) for w in info.values())
             self.threads = max(1, min((cores.get(a) or 1) // max(1, int(w["nthreads"])) for a, w in info.items()))
             limits = [int(w.get("memory_limit") or 0) // max(1, int(w["nthreads"])) for w in info.values()]
-            self.slice_memory = min(limits) if all(limits) else None
+            self.slice_memory = int(MEMORY_FRACTION * min(limits)) if all(limits) else None
             self._client.register_plugin(_warm_up_plugin(self._cluster is not None))
             # no retries of a task that raised (the library's own errors do not even raise,
             # see _TaskFailed): a second run would fail the same way; a task whose worker
