@@ -226,6 +226,14 @@ def _one_line(message: str) -> str:
     "for a closed one.",
 )
 @click.option(
+    "--height-field",
+    type=click.Choice(("auto", "on", "off")),
+    default="auto",
+    show_default=True,
+    help="Mesh the cloud as a height field seen from above (every face facing up); auto: under the up rule, "
+    "when it is much wider than high and few of its normals are steep (aerial tiles).",
+)
+@click.option(
     "--max-hole",
     type=int,
     default=Settings.max_hole,
@@ -301,6 +309,7 @@ def main(
     normals: str,
     viewpoint: tuple[float, float, float] | None,
     orient: str,
+    height_field: str,
     max_hole: int,
     no_rotate: bool,
     ascii_out: bool,
@@ -342,6 +351,7 @@ def main(
             normals=normals,
             viewpoint=viewpoint,
             orient=orient,
+            height_field={"auto": None, "on": True, "off": False}[height_field],
             max_hole=max_hole,
             rotate_ball=not no_rotate,
         )

@@ -53,6 +53,11 @@ class Settings:
         from above: terrain, open scenes), ``outward`` (closed objects), ``viewpoint``
         (towards ``viewpoint``, which it needs and which implies it), ``auto`` (up for an
         open surface, outward for a closed one).
+    height_field : bool or None
+        Mesh the cloud as a height field seen from above (every face facing up): True
+        always, False never, ``None`` under the ``up`` rule when the cloud's shape says
+        so (much wider than high, few steep normals: see
+        :func:`hybrid_mesher.normals.is_height_field`).
     normal_neighbors : int
         Neighbours used for PCA normal estimation.
     max_hole : int
@@ -79,6 +84,7 @@ class Settings:
     normals: str = "auto"
     viewpoint: tuple[float, float, float] | None = None
     orient: str = "auto"
+    height_field: bool | None = None
     normal_neighbors: int = 16
     max_hole: int = 24
     rotate_ball: bool = True

@@ -41,6 +41,9 @@ class ReconstructionStats:
     #: which way the normals face: "up", "outward" or "viewpoint" (estimated normals, see
     #: :mod:`hybrid_mesher.normals`), "input" (given normals, as given)
     orientation: str = ""
+    #: meshed as a height field (every face facing up): an open cloud much wider than
+    #: high, see :func:`hybrid_mesher.normals.is_height_field`
+    height_field: bool = False
     diameter: float = 0.0
     passes: list[PassStats] = field(default_factory=list)
     holes_found: int = 0
@@ -276,6 +279,20 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
     return result.faces, int(np.count_nonzero(result.status == INSERTED))
 
 
+def faces_up(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) bool: the faces (m, 3) whose normal has z > 0."""
+    f = np.asarray(faces, np.int64)
+    a, b, c = points[f[:, 0]], points[f[:, 1]], points[f[:, 2]]
+    return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) > 0
+
+
+def _facing_up(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The faces (m, 3) whose normal has z > 0: a hole patch's triangles face the average of
+    the faces around the hole, and a few of them may still face down."""
+    up = faces_up(points, faces)
+    return faces if up.all() else faces[up]
+
+
 def reconstruct(
     points: np.ndarray,
     normals: np.ndarray | None = None,
@@ -369,6 +386,21 @@ def reconstruct(
     stats.normals_time_s = time.perf_counter() - t0
     if progress:
         progress("normals", 1, 1)
+    # The normals the ball, the hole filler and the insertion agree with. A height field
+    # is meshed as seen from above: with every normal +z, a triangle is made only where its
+    # normal has z > 0 (the ball rests on top of the surface), a point is located straight
+    # below or above its face, and canopies become sheets over the ground rather than
+    # closed blobs half of which face down. (Asked for, or decided under the up rule; a
+    # streamed slice is told.)
+    pivot_normals = local_normals
+    if settings.height_field or (settings.height_field is None and stats.orientation == "up"):
+        from . import normals as normals_module
+
+        stats.height_field = settings.height_field or normals_module.is_height_field(local, settings.normal_neighbors)
+        if stats.height_field:
+            pivot_normals = np.zeros_like(local_normals)
+            pivot_normals[:, 2] = 1.0
+            logger.info("meshed as a height field seen from above (every face facing up)")
 
     if settings.diameter is None:
         from .spacing import estimate_spacing_profile, log_chosen_diameter
@@ -398,7 +430,7 @@ def reconstruct(
     on_pass = (lambda done, total: progress("pivot", done, total)) if progress else None
     pivoted = ball_pivot(
         local,
-        local_normals,
+        pivot_normals,
         diameters,
         initial_faces=init_local,
         rotate_ball=settings.rotate_ball,
@@ -424,11 +456,13 @@ def reconstruct(
         # points no ball reached are inserted afterwards anyway: small loops need not take them
         # (which keeps nearly every loop on the compiled path)
         filled = fill_holes(
-            local, local_normals, faces_local, max_hole_edges=settings.max_hole, unreached=unreached,
+            local, pivot_normals, faces_local, max_hole_edges=settings.max_hole, unreached=unreached,
             insert_later=settings.insert_unreached, max_width=hole_width_limit(settings, diameters[-1]),
             boundary_vertices=boundary_vertices,
         )
         faces_local = np.asarray(filled.faces)
+        if stats.height_field:
+            faces_local = _facing_up(local, faces_local)
         stats.holes_found = filled.holes_found
         stats.holes_filled = filled.holes_filled
         stats.points_added_by_filling = filled.points_added
@@ -436,7 +470,7 @@ def reconstruct(
     if progress:
         progress("holes", 1, 1)
     if settings.insert_unreached and len(faces_local):
-        faces_local, stats.points_inserted = _insert_unreached(local, local_normals, faces_local, INSERT_DISTANCE * d0)
+        faces_local, stats.points_inserted = _insert_unreached(local, pivot_normals, faces_local, INSERT_DISTANCE * d0)
     del local
 
     if every:

@@ -404,6 +404,7 @@ def mesh_file(
         stats.holes_filled = int(getattr(rstats, "holes_filled", 0))
         stats.normals_source = str(getattr(rstats, "normals_source", ""))
         stats.orientation = str(getattr(rstats, "orientation", ""))
+        stats.height_field = bool(getattr(rstats, "height_field", False))
         stats.points_used = int(getattr(rstats, "points_used", stats.points_used))
     logger.info(
         "%s: %d vertices, %d triangles (read %.2f s, reconstruct %.2f s, write %.2f s)",

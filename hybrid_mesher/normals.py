@@ -43,6 +43,9 @@ __all__ = [
     "orient_normals_towards",
     "surface_balance",
     "choose_orientation",
+    "height_ratio",
+    "steep_share",
+    "is_height_field",
     "check_orient",
     "estimate_normals",
     "estimate_oriented_normals",
@@ -869,6 +872,76 @@ def choose_orientation(points: np.ndarray, k: int = 16, *, workers: int = -1) ->
     nb = _Neighbours(p, k, workers)
     balance = _balance_of(nb, _pca_core(nb, workers), workers)[0]
     return _rule_of(balance), balance
+
+
+#: an open cloud (the ``up`` rule) is meshed as a height field seen from above when its
+#: height range is at most this fraction of its horizontal extent (aerial tiles measure
+#: 0.06-0.1, a terrestrial forest plot 0.44; single range maps and scans of an object 0.65
+#: or more: they are open, but seen from the side rather than from above) ...
+HEIGHT_FIELD_RATIO = 0.5
+#: ... and at most this share of its points have a steep normal (``|n_z|`` below
+#: ``STEEP_NZ``, within about 17 degrees of horizontal): surfaces seen from the side, as
+#: walls indoors or the trunks and crowns of a terrestrial forest scan (41 % of its points),
+#: against 0.4-3.3 % for aerial tiles (facades, the edges of roofs and crowns)
+HEIGHT_FIELD_STEEP_SHARE = 0.15
+STEEP_NZ = 0.3
+#: the horizontal extent is measured between these quantiles of x and y, so that a few
+#: outliers do not widen it; the height range is the whole one (outliers in z only make
+#: a cloud less of a height field)
+_EXTENT_QUANTILES = (0.005, 0.995)
+
+
+def _decision_sample(points: np.ndarray) -> np.ndarray:
+    from .spacing import sample_rows
+
+    p = np.asarray(points)
+    return p[sample_rows(len(p), AUTO_SAMPLE)] if len(p) > AUTO_SAMPLE else p
+
+
+def height_ratio(points: np.ndarray) -> float:
+    """Height range over horizontal extent: ``(z range) / max(x range, y range)``, the
+    horizontal ranges between the ``_EXTENT_QUANTILES`` of x and y, measured on the rows
+    ``hybrid_mesher.spacing.sample_rows(n, AUTO_SAMPLE)`` (as ``auto`` decides).
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+
+    Returns
+    -------
+    float
+        ``inf`` for a cloud without horizontal extent.
+    """
+    p = _decision_sample(points)
+    if len(p) == 0:
+        return float("inf")
+    lo, hi = np.quantile(p[:, :2], _EXTENT_QUANTILES, axis=0)
+    horizontal = float(max(hi[0] - lo[0], hi[1] - lo[1]))
+    height = float(p[:, 2].max() - p[:, 2].min())
+    return height / horizontal if horizontal > 0 else float("inf")
+
+
+def steep_share(points: np.ndarray, k: int = 16, *, workers: int = -1) -> float:
+    """Share of the points whose PCA normal is steep (``|n_z| < STEEP_NZ``), on the rows
+    ``hybrid_mesher.spacing.sample_rows(n, AUTO_SAMPLE)`` (their own neighbourhoods)."""
+    p = _decision_sample(points)
+    if len(p) < 3:
+        return 1.0
+    return float(np.mean(np.abs(pca_normals(p, min(k, len(p) - 1), workers=workers)[:, 2]) < STEEP_NZ))
+
+
+def is_height_field(points: np.ndarray, k: int = 16, *, workers: int = -1) -> bool:
+    """Whether an open cloud is meshed as a height field seen from above: its
+    :func:`height_ratio` is at most ``HEIGHT_FIELD_RATIO`` and its :func:`steep_share` at
+    most ``HEIGHT_FIELD_STEEP_SHARE`` (both measured on the same fixed sample of rows, so
+    that an in-core and a streamed run decide alike)."""
+    ratio = height_ratio(points)
+    if ratio > HEIGHT_FIELD_RATIO:
+        logger.debug("height over width %.3f: not a height field", ratio)
+        return False
+    steep = steep_share(points, k, workers=workers)
+    logger.debug("height over width %.3f, steep normals %.3f", ratio, steep)
+    return steep <= HEIGHT_FIELD_STEEP_SHARE
 
 
 def check_orient(orient: str, viewpoint: np.ndarray | None) -> str:

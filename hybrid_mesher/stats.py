@@ -267,6 +267,8 @@ class RunStats:
     orientation : str
         Which way the normals face: ``"up"``, ``"outward"``, ``"viewpoint"`` or
         ``"scanner"``, or ``"input"`` for the input's normals as given.
+    height_field : bool
+        The cloud was meshed as a height field seen from above (every face facing up).
     io_time_s : dict of str to float
         Wall seconds spent reading (``"read"``) and writing (``"write"``).
     cpu_time_s : float
@@ -290,6 +292,7 @@ class RunStats:
     holes_filled: int = 0
     normals_source: str = ""
     orientation: str = ""
+    height_field: bool = False
     io_time_s: dict[str, float] = field(default_factory=lambda: {"read": 0.0, "write": 0.0})
     cpu_time_s: float = 0.0
     wall_time_s: float = 0.0
@@ -360,7 +363,7 @@ class RunStats:
             ("slices", f"{self.slices}"),
             ("diameters", diam),
             ("holes filled", f"{self.holes_filled:,}"),
-            ("normals", _normals_row(self.normals_source, self.orientation)),
+            ("normals", _normals_row(self.normals_source, self.orientation) + (", height field" if self.height_field else "")),
             ("I/O time", f"read {io.get('read', 0.0):.2f} s, write {io.get('write', 0.0):.2f} s"),
             ("CPU time", f"{self.cpu_time_s:.2f} s"),
             ("wall time", f"{self.wall_time_s:.2f} s"),

@@ -296,15 +296,23 @@ def mesh_slice(
         return SliceMesh(faces[n_init:], empty, none, none, none)
     used = np.zeros(len(points), bool)
     used[faces.ravel()] = True
+    along = result.normals
+    if result.stats.height_field:  # (as in core: the hole filler agrees with +z)
+        along = np.zeros_like(along)
+        along[:, 2] = 1.0
     filled = fill_holes(
-        points, result.normals, faces, max_hole_edges=settings.max_hole, unreached=~used,
+        points, along, faces, max_hole_edges=settings.max_hole, unreached=~used,
         removable=np.arange(len(faces)) >= n_init,
         max_width=core.hole_width_limit(settings, settings.diameters(settings.diameter)[-1]),
     )
     kept = len(faces) - len(filled.faces_removed)
     patches = np.asarray(filled.faces[kept:], np.int64)
+    labels = np.asarray(filled.patch_labels, np.int64)
+    if result.stats.height_field and len(patches):
+        up = core.faces_up(points, patches)
+        patches, labels = patches[up], labels[up]
     return SliceMesh(
-        faces[n_init:], patches, np.asarray(filled.patch_labels, np.int64),
+        faces[n_init:], patches, labels,
         np.asarray(filled.faces_removed, np.int64) - n_init, np.asarray(filled.removed_patch, np.int64),
     )
 
@@ -1116,9 +1124,11 @@ def mesh_file_streaming(
             stats.orientation = "input" if settings.viewpoint is None else "viewpoint"
         else:
             stats.normals_source = "estimated"
-            stats.orientation = _orientation_rule(source, bounds, settings, chunk_points, timer)
+            stats.orientation, height_field = _orientation_rule(source, bounds, settings, chunk_points, timer)
             if stats.orientation in ("up", "outward"):
-                settings = replace(settings, orient=stats.orientation)  # every slice follows it
+                # every slice follows the rule, and the height-field decision, of the whole cloud
+                settings = replace(settings, orient=stats.orientation, height_field=height_field)
+        stats.height_field = bool(settings.height_field)  # (slices told so mesh it so)
         normals_mode = (
             "file" if use_normals
             else "spool" if plan.n_slices > 1 and settings.viewpoint is None else "estimate"
@@ -1186,21 +1196,27 @@ def _run_centre(bounds) -> tuple[float, float, float]:
     return tuple(float(c) for c in np.round(0.5 * (lo + hi), 0))
 
 
-def _orientation_rule(source: PlyVertexSource, bounds, settings: Settings, chunk_points: int, timer: RunTimer) -> str:
+def _orientation_rule(
+    source: PlyVertexSource, bounds, settings: Settings, chunk_points: int, timer: RunTimer
+) -> tuple[str, bool | None]:
     """The rule estimated normals follow in every slice: ``settings.orient`` or the viewpoint,
     or for ``auto`` the rule the in-core run chooses, decided once for the whole cloud on
-    the same rows (``sample_rows(n_finite, AUTO_SAMPLE)`` of the finite points, in file order).
+    the same rows (``sample_rows(n_finite, AUTO_SAMPLE)`` of the finite points, in file order);
+    under the ``up`` rule, whether the cloud is meshed as a height field, decided alike.
 
     Returns
     -------
-    str
+    rule : str
         ``"up"``, ``"outward"`` or ``"viewpoint"``.
+    height_field : bool or None
+        ``settings.height_field`` when given or when the rule is not ``up``, else
+        :func:`~hybrid_mesher.normals.is_height_field` of the sample.
     """
     from . import normals as normals_module
 
     rule = normals_module.check_orient(settings.orient, settings.viewpoint)
-    if rule != "auto":
-        return rule
+    if rule not in ("auto", "up") or (rule == "up" and settings.height_field is not None):
+        return rule, settings.height_field
     chosen = sample_rows(bounds.n_finite, normals_module.AUTO_SAMPLE)
     parts = []
     rank = 0  # rows counted among the finite ones, as the in-core path numbers them
@@ -1214,9 +1230,13 @@ def _orientation_rule(source: PlyVertexSource, bounds, settings: Settings, chunk
     sample = np.concatenate(parts) - np.asarray(_run_centre(bounds), np.float64)  # as the slices are meshed
     # repeated points are meshed once, as in core (copies would make neighbourhoods of one point)
     sample = sample[core.first_occurrences(sample, np.arange(len(sample)))]
-    rule, balance = normals_module.choose_orientation(sample, settings.normal_neighbors)
-    logger.info("%s: normals face %s (surface balance %.2f)", source.name, rule, balance)
-    return rule
+    if rule == "auto":
+        rule, balance = normals_module.choose_orientation(sample, settings.normal_neighbors)
+        logger.info("%s: normals face %s (surface balance %.2f)", source.name, rule, balance)
+    height_field = settings.height_field
+    if rule == "up" and height_field is None:
+        height_field = normals_module.is_height_field(sample, settings.normal_neighbors)
+    return rule, height_field
 
 
 #: bytes of workspace and output per finite point besides the vertex row and slice record

@@ -94,6 +94,44 @@ def plane_with_hole(seed: int = 3) -> tuple[np.ndarray, float]:
     return np.column_stack([xy, 0.2 * xy[:, 0] - 0.1 * xy[:, 1]]), spacing
 
 
+def lumpy_blob(rng: np.random.Generator, centre: np.ndarray, radius: float, spacing: float) -> np.ndarray:
+    """Random points about ``spacing`` apart on a lumpy closed blob (a tree crown): a sphere
+    swollen by up to a quarter of its radius towards five random directions."""
+    d = rng.normal(size=(int(2.5 * 4 * np.pi * radius**2 / spacing**2), 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    lobes = rng.normal(size=(5, 3))
+    lobes /= np.linalg.norm(lobes, axis=1)[:, None]
+    p = centre + d * (radius * (1 + 0.25 * np.maximum(d @ lobes.T, 0).max(axis=1) ** 3))[:, None]
+    pairs = cKDTree(p).query_pairs(0.8 * spacing, output_type="ndarray")
+    keep = np.ones(len(p), bool)
+    keep[pairs.max(axis=1)] = False
+    return p[keep]
+
+
+def terrain_with_crowns(seed: int = 11, crowns: int = 7, seen_from_above: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Rolling ground over 8 x 8 and ``crowns`` lumpy blobs 0.4-0.6 across floating 1.2-1.8
+    above it, apart from each other: an aerial tile with trees. ``seen_from_above`` keeps
+    only the part of each crown above its lowest fifth (as an aerial scanner sees it),
+    else the whole closed blob. Returns the points and each point's part (0: the ground,
+    1...: the crowns)."""
+    spacing = 0.06
+    rng = np.random.default_rng(seed)
+    xy = random_disc_sample(8.0, spacing, seed)
+    parts = [np.column_stack([xy, terrain(xy)])]
+    centres: list[np.ndarray] = []
+    while len(centres) < crowns:
+        c = rng.uniform(1.0, 7.0, 2)
+        if all(np.linalg.norm(c - o) >= 1.6 for o in centres):
+            centres.append(c)
+    for c in centres:
+        r = rng.uniform(0.4, 0.6)
+        z = terrain(c[None])[0] + rng.uniform(1.2, 1.8)
+        blob = lumpy_blob(rng, np.array([c[0], c[1], z]), r, spacing)
+        parts.append(blob[blob[:, 2] > z - 0.2 * r] if seen_from_above else blob)
+    part = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+    return np.concatenate(parts), part
+
+
 def face_normals(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (m, 3) and areas (m,) of the faces."""
     f = np.asarray(faces, np.int64)
@@ -210,6 +248,62 @@ def test_outward_rule_is_still_available_and_differs():
     assert np.array_equal(np.abs(up), np.abs(outward))
 
 
+# --------------------------------------------------------------------------- height fields
+
+
+@pytest.mark.parametrize("seen_from_above", [True, False])
+def test_terrain_with_crowns_is_meshed_as_a_height_field_facing_up(seen_from_above):
+    points, part = terrain_with_crowns(seen_from_above=seen_from_above)
+    result = reconstruct(points)
+    assert result.stats.orientation == "up" and result.stats.height_field
+    n, _ = face_normals(points, result.faces)
+    assert np.all(n[:, 2] > 0)  # the crowns too: sheets, not closed blobs half facing down
+    # one piece for the ground and one for each crown, none of them joined
+    f = np.asarray(result.faces, np.int64)
+    assert np.all(part[f] == part[f[:, :1]])
+    count, _ = components(result.faces, len(points))
+    assert count == part.max() + 1
+    for i in range(part.max() + 1):
+        assert components(f[part[f[:, 0]] == i], len(points))[0] == 1, i
+    # not as a height field (the rule of a cloud with steep parts), crowns keep their undersides
+    blobs = reconstruct(points, settings=Settings(height_field=False))
+    assert not blobs.stats.height_field
+    if not seen_from_above:
+        assert np.mean(face_normals(points, blobs.faces)[0][:, 2] <= 0) > 0.02
+
+
+def test_which_clouds_are_height_fields():
+    flat, _ = height_field_with_gaps()
+    assert normals_module.is_height_field(flat)
+    # a tall cloud (a range map, an object) is not, even if open and facing up
+    assert not normals_module.is_height_field(flat * [0.2, 0.2, 1.0])
+    # nor one with many steep normals (a wall, trunks, a room)
+    walled, _ = ground_with_wall()
+    assert normals_module.height_ratio(walled) <= normals_module.HEIGHT_FIELD_RATIO
+    assert normals_module.steep_share(walled) > normals_module.HEIGHT_FIELD_STEEP_SHARE
+    assert not normals_module.is_height_field(walled)
+    assert not reconstruct(walled).stats.height_field
+    # a far outlier above does not make a tile a height field; one to the side does not widen it
+    assert not normals_module.is_height_field(np.vstack([flat, [[3.0, 3.0, 100.0]]]))
+    assert normals_module.height_ratio(np.vstack([flat, [[1e4, 3.0, 0.0]]])) == pytest.approx(
+        normals_module.height_ratio(flat), rel=0.01
+    )
+    sphere, _ = random_sphere_cloud(3000, seed=5)
+    assert not reconstruct(sphere).stats.height_field  # outward: never a height field
+
+
+def test_streamed_height_field_decides_once_and_faces_up(tmp_path):
+    points, _ = terrain_with_crowns(seed=12)
+    src = write_ply_file(tmp_path / "in.ply", vertex_array(points))
+    core_stats = mesh_file(src, tmp_path / "core.ply")
+    stream_stats = mesh_file_streaming(src, tmp_path / "stream.ply", Settings(), n_slices=3)
+    assert core_stats.height_field and stream_stats.height_field and stream_stats.slices == 3
+    for name in ("core", "stream"):
+        ply = plyfile.PlyData.read(str(tmp_path / f"{name}.ply"))
+        faces = np.vstack(ply["face"].data["vertex_indices"]).astype(np.int64)
+        assert np.all(face_normals(points, faces)[0][:, 2] > 0), name
+
+
 # --------------------------------------------------------------------------- viewpoint in projected coordinates
 
 
@@ -286,7 +380,7 @@ def run_cli(*args: object):
 def test_command_line_orient_option_and_report(tmp_path):
     points, _ = plane_with_hole()
     src = write_ply_file(tmp_path / "in.ply", vertex_array(points))
-    for rule, words in (("auto", "facing up"), ("outward", "facing outwards")):
+    for rule, words in (("auto", "facing up, height field"), ("outward", "facing outwards")):
         js = tmp_path / f"{rule}.json"
         result = run_cli(src, "-o", tmp_path / f"{rule}.ply", "--orient", rule, "--stats-json", js)
         assert result.exit_code == 0, result.output
@@ -294,6 +388,11 @@ def test_command_line_orient_option_and_report(tmp_path):
         record = json.loads(js.read_text())
         expected = "outward" if rule == "outward" else "up"
         assert (record["normals_source"], record["orientation"]) == ("estimated", expected)
+        assert record["height_field"] is (rule == "auto")
+    js = tmp_path / "hf.json"
+    result = run_cli(src, "-o", tmp_path / "hf.ply", "--height-field", "off", "--stats-json", js)
+    assert result.exit_code == 0 and "normals       estimated, facing up\n" in result.stderr
+    assert json.loads(js.read_text())["height_field"] is False
     result = run_cli(src, "-o", tmp_path / "bad.ply", "--orient", "up", "--viewpoint", "0,0,5")
     assert result.exit_code == 2 and not (tmp_path / "bad.ply").exists()
     assert "--orient up contradicts --viewpoint" in result.stderr

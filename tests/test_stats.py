@@ -107,7 +107,7 @@ def test_run_stats_json_and_report():
     assert stats.faces_per_point == 2.0
     d = json.loads(stats.to_json())
     assert list(d) == ["points", "points_used", "points_dropped", "points_filtered", "triangles", "slices", "diameters",
-                       "points_reached", "points_inserted", "holes_filled", "normals_source", "orientation", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
+                       "points_reached", "points_inserted", "holes_filled", "normals_source", "orientation", "height_field", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
                        "faces_per_point"]
     assert d["io_time_s"] == {"read": 1.25, "write": 0.5}
     assert d["faces_per_point"] == 2.0
