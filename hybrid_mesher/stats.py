@@ -363,7 +363,7 @@ class RunStats:
             ("slices", f"{self.slices}"),
             ("diameters", diam),
             ("holes filled", f"{self.holes_filled:,}"),
-            ("normals", _normals_row(self.normals_source, self.orientation) + (", height field" if self.height_field else "")),
+            ("normals", _normals_row(self.normals_source, self.orientation) + (", height field" * self.height_field)),
             ("I/O time", f"read {io.get('read', 0.0):.2f} s, write {io.get('write', 0.0):.2f} s"),
             ("CPU time", f"{self.cpu_time_s:.2f} s"),
             ("wall time", f"{self.wall_time_s:.2f} s"),
