@@ -17,7 +17,7 @@ __all__ = ["HASH_MULTIPLIER", "hash_slot", "table_slot"]
 HASH_MULTIPLIER = np.uint64(11400714819323198485)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def hash_slot(key, mask):
     """First slot of ``key`` in a table of ``mask + 1`` slots (a power of two)."""
     return np.int64(((np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)) & np.uint64(mask))

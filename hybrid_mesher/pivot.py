@@ -111,7 +111,7 @@ def _fill_hash(table, cell_keys):
         table[h, 1] = c
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _hash_find(table, key):
     """Cell number of an occupied cell's key, or -1."""
     mask = table.shape[0] - 1
@@ -267,7 +267,7 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
 # --------------------------------------------------------------------------- kernel helpers
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _cell_of(x, y, z, origin, cell):
     return (
         np.int64(math.floor((x - origin[0]) / cell)),
@@ -276,7 +276,7 @@ def _cell_of(x, y, z, origin, cell):
     )
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _cell_number(i, j, k, dims, keys):
     """Number of the occupied cell (i, j, k), or -1 when it is empty or out of bounds."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
@@ -284,7 +284,7 @@ def _cell_number(i, j, k, dims, keys):
     return _hash_find(keys, i * dims[3] + j * dims[4] + k * dims[5])
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _cell_range(i, j, k, dims, keys, starts):
     """Range in ``order`` of the points in cell (i, j, k); empty when out of bounds."""
     c = _cell_number(i, j, k, dims, keys)
@@ -293,7 +293,7 @@ def _cell_range(i, j, k, dims, keys, starts):
     return starts[c], starts[c + 1]
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     """Range in ``order`` of block ``r`` of the 27 cells around cell (ci, cj, ck).
 
@@ -316,7 +316,7 @@ def _block_points(here, ci, cj, ck, dims, keys, starts, rows):
     return total
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
     ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(i), np.int64(j), np.int64(k))
@@ -336,7 +336,7 @@ def _circumcenter(P, i, j, k):
     return True, P[i, 0] + cx, P[i, 1] + cy, P[i, 2] + cz, r2, nx, ny, nz
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _ball_center(P, i, j, k, radius, side):
     """Center of the ball of ``radius`` through points i, j, k on the ``side`` (+1/-1) of
     the oriented normal (pj-pi)x(pk-pi). Returns ok, center, unit normal."""
@@ -354,7 +354,7 @@ def _ball_center(P, i, j, k, radius, side):
     return True, cx + h * nx, cy + h * ny, cz + h * nz, nx, ny, nz
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _find_edge(vhead, ev, enext, a, b):
     e = vhead[a]
     while e >= 0:
@@ -369,7 +369,7 @@ def _find_edge(vhead, ev, enext, a, b):
     return -1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _on_front(vhead, ev, enext, enf, v):
     """True when vertex v has an incident edge used by only one face."""
     e = vhead[v]
@@ -413,7 +413,7 @@ def _push(queue, inq, counters, e):
     inq[e] = True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _unlink(v, e, ev, enext, vhead):
     """Take edge e out of vertex v's list (v is closed: an empty list becomes -2)."""
     prev = -1
@@ -482,7 +482,7 @@ def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queu
                 _release_vertex(u, ev, enf, enext, vhead, counters, inq)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _inside_wedge(P, v, p, q, dx, dy, dz):
     """Does direction d from v point into triangle (v, p, q) (strictly, near its plane)?"""
     ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(v), np.int64(p), np.int64(q))
@@ -608,7 +608,7 @@ def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     return True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _turn(y, x, eps):
     """How far the ball turns to reach direction (x, y), as a number in [0, 4) growing with
     the angle over [0, 2 pi) (a "diamond angle": a division instead of an arc tangent; only
@@ -882,7 +882,7 @@ def _find_seed(
     return -1, -1, -1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _room(ev, counters):
     """Edge slots left: never used, or released."""
     return ev.shape[0] - counters[1] + counters[7]

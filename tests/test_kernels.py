@@ -113,10 +113,13 @@ def test_first_run_compiles_neither_normals_nor_hole_filling(first_run):
     # unreached: inserting those is a stage of every in-core run)
 
 
-def test_first_run_compiles_each_pivot_kernel_once(first_run):
+def test_first_run_compiles_each_kernel_once(first_run):
     _, _, compiled, _ = first_run
-    ours = {name: n for name, n in compiled.items() if name.startswith("hybrid_mesher.pivot.")}
-    assert len(ours) >= 20  # (the pivot's kernels and helpers)
+    pivot = {name: n for name, n in compiled.items() if name.startswith("hybrid_mesher.pivot.")}
+    assert len(pivot) >= 20  # (the pivot's kernels and helpers)
+    # one specialisation per kernel and helper, in every module (pivot, geometry, hashing,
+    # insertion): call sites agree on their integer types
+    ours = {name: n for name, n in compiled.items() if name.startswith("hybrid_mesher.")}
     assert {name: n for name, n in ours.items() if n != 1} == {}
 
 
