@@ -87,11 +87,19 @@ def release_freed_memory_promptly() -> bool:
         return False
 
 
+#: seconds between two searches for the process's children while sampling: a search
+#: reads every process of the system (about 3 ms of CPU, against 0.02 ms for one RSS),
+#: which at every sample would cost a sixth of a core for the whole run; children that
+#: live less than this are still counted through ``RUSAGE_CHILDREN``
+CHILDREN_SEARCH_INTERVAL = 0.5
+
+
 class PeakMemoryMonitor:
     """Peak resident memory of this process and its children while the block runs.
 
     A background thread sums the RSS of the process and all its descendants every
-    ``interval`` seconds. On exit ``getrusage`` is read as well: ``RUSAGE_SELF``
+    ``interval`` seconds (looking for new descendants every ``CHILDREN_SEARCH_INTERVAL``
+    seconds; :meth:`sample` looks at once). On exit ``getrusage`` is read as well: ``RUSAGE_SELF``
     gives this process's lifetime peak and ``RUSAGE_CHILDREN`` the peak of the largest
     child that has exited and been waited for, which catches short-lived children the
     sampler missed. Each counts only if it grew while the block ran: a lifetime peak
@@ -131,6 +139,8 @@ class PeakMemoryMonitor:
         self.maxrss_children_bytes = 0
         self.samples = 0
         self._process = psutil.Process(os.getpid())
+        self._children: list[psutil.Process] = []
+        self._next_search = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -146,8 +156,26 @@ class PeakMemoryMonitor:
         return self.peak_bytes / _MIB
 
     def sample(self) -> int:
-        """Take one sample now; returns the current tree RSS in bytes."""
-        rss = tree_rss_bytes(self._process)
+        """Take one sample now (the children searched for again); returns the current tree
+        RSS in bytes."""
+        return self._sample(search_children=True)
+
+    def _sample(self, search_children: bool) -> int:
+        if search_children:
+            try:
+                self._children = self._process.children(recursive=True)
+            except psutil.Error:
+                self._children = []
+            self._next_search = time.monotonic() + CHILDREN_SEARCH_INTERVAL
+        try:
+            rss = self._process.memory_info().rss
+        except psutil.Error:
+            rss = 0
+        for child in self._children:
+            try:
+                rss += child.memory_info().rss
+            except psutil.Error:  # exited since the search
+                pass
         with self._lock:
             self.samples += 1
             if rss > self.sampled_peak_bytes:
@@ -156,7 +184,7 @@ class PeakMemoryMonitor:
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval):
-            self.sample()
+            self._sample(search_children=time.monotonic() >= self._next_search)
 
     def __enter__(self) -> PeakMemoryMonitor:
         if resource is not None:
