@@ -67,11 +67,13 @@ _warm_up_thread: threading.Thread | None = None
 def _warm_up_pivot() -> None:
     """Load the pivot's compiled kernels (and numba); any failure is left to the real call."""
     try:
+        from .fragments import warm_up as warm_up_fragments
         from .kernels import quiet_thread
         from .pivot import warm_up
 
         with quiet_thread():  # its tiny passes are not the run's
             warm_up()
+            warm_up_fragments()
     except Exception:  # the pivot loads its kernels itself when called, and reports its own errors
         logger.debug("pivot warm-up failed", exc_info=True)
 

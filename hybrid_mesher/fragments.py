@@ -14,7 +14,7 @@ import logging
 import numba
 import numpy as np
 
-__all__ = ["FRAGMENT_MAX_FACES", "fragment_faces"]
+__all__ = ["FRAGMENT_MAX_FACES", "fragment_faces", "warm_up"]
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +73,15 @@ def fragment_faces(faces: np.ndarray, n_vertices: int, max_faces: int = FRAGMENT
     m = len(faces)
     if m < FRAGMENT_MESH_RATIO * max(max_faces, 1):
         return np.zeros(m, bool)
-    roots = _face_roots(np.ascontiguousarray(faces, dtype=np.int64), np.int64(n_vertices))
+    faces = np.asarray(faces)
+    if faces.dtype not in (np.int32, np.int64):
+        faces = faces.astype(np.int64)
+    # (int32 faces, as a mesher makes them, are not copied)
+    roots = _face_roots(np.ascontiguousarray(faces), np.int64(n_vertices))
     size = np.bincount(roots, minlength=n_vertices)
     return size[roots] <= max_faces
+
+
+def warm_up() -> None:
+    """Load the compiled kernel (for the int32 faces of a reconstruction) ahead of use."""
+    _face_roots(np.array([[0, 1, 2]], np.int32), np.int64(3))
