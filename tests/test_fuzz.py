@@ -147,8 +147,10 @@ def check_case(result, out_dir: Path, out: Path) -> str | None:
     if "Traceback" in stderr:
         return "traceback on stderr"
     lines = stderr.splitlines()
+    # (the one-line notice of a first run that compiles a kernel is expected output too)
     odd = [ln for ln in lines if not (ln.startswith("warning: ") or ln.startswith("Error: ") or REPORT_ROW.fullmatch(ln)
-                                      or ln.startswith("Usage: ") or ln.startswith("Try ") or ln == "")]
+                                      or ln.startswith("Usage: ") or ln.startswith("Try ") or ln == ""
+                                      or ln.startswith("compiling the numba kernels, once"))]
     if odd:
         return f"unexpected stderr line {odd[0]!r}"
     if result.exit_code == 0:

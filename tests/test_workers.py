@@ -187,11 +187,12 @@ def test_estimated_normals_replace_the_file_normals(tmp_path):
 
 
 def test_estimated_orientation_agrees_across_slices(tmp_path):
-    """Slices oriented in a chain from the middle agree with each other and face out.
+    """Slices oriented each on its own agree with each other and face out once the
+    driver has turned their pieces.
 
     A capsule standing along z is cut across its height: the highest points of a slab of
     its side lie on the cut, with normals across the axis, so a slab cannot tell out from
-    in by itself; each slab continues its predecessor's orientation instead, and the
+    in by itself; the seams' votes carry the orientation from slab to slab, and the
     whole is turned by its top.
     """
     points, normals = capsule_cloud(jitter=0.01)
@@ -205,22 +206,21 @@ def test_estimated_orientation_agrees_across_slices(tmp_path):
     settings = Settings(diameter=0.12, orient="outward")
     files = bucket_points(source, plan, tmp_path)
     tasks = [streaming._SliceTask(i, plan, files[i], tmp_path, settings, "spool") for i in range(plan.n_slices)]
-    # every slice after its predecessor: the middle one, then outwards
-    results: list = [None] * plan.n_slices
-    for i in sorted(range(plan.n_slices), key=lambda i: abs(i - plan.n_slices // 2)):
-        results[i] = streaming._normals_task(tasks[i])
-    # before any piece is turned, neighbours agree on the points they share
-    for i in range(plan.n_slices - 1):
-        (ra, _, na), (rb, _, nb) = results[i]["bands"][i + 1], results[i + 1]["bands"][i]
-        _, ia, ib = np.intersect1d(ra, rb, return_indices=True)
-        agree = np.einsum("ij,ij->i", na[ia], nb[ib]) > 0
-        assert len(ia) > 100 and agree.mean() > 0.99, f"seam {i}: {agree.mean():.3f} agree"
+    results = [streaming._normals_task(task) for task in reversed(tasks)][::-1]  # in any order
     votes = {
         i: streaming._seam_votes(results[i]["bands"][i + 1], results[i + 1]["bands"][i])
         for i in range(plan.n_slices - 1)
     }
     tops = {i: r["top"] for i, r in enumerate(results)}
     flips = streaming._resolve_orientation([r["n_pieces"] for r in results], votes, tops, 17)
+    # once every piece is turned, neighbours agree on the points they share
+    for i in range(plan.n_slices - 1):
+        (ra, pa, na), (rb, pb, nb) = results[i]["bands"][i + 1], results[i + 1]["bands"][i]
+        _, ia, ib = np.intersect1d(ra, rb, return_indices=True)
+        turned_a = na[ia] * flips[i][pa[ia]][:, None]
+        turned_b = nb[ib] * flips[i + 1][pb[ib]][:, None]
+        agree = np.einsum("ij,ij->i", turned_a, turned_b) > 0
+        assert len(ia) > 100 and agree.mean() > 0.99, f"seam {i}: {agree.mean():.3f} agree"
     for i, f in enumerate(files):
         rows = load_slice(f).global_index
         nrm = np.load(tmp_path / f"normals_{i:05d}.npy") * flips[i][np.load(tmp_path / f"pieces_{i:05d}.npy")][:, None]
