@@ -270,15 +270,14 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
     inserted : int
     """
     from .fragments import fragment_faces
+    from .topology import faces_touching, vertex_mask
 
     # fragments are dissolved: their points go into the surface they lie on, if any
     in_fragment = fragment_faces(faces, len(points))
     fragments = faces[in_fragment]
     if len(fragments):
         faces = faces[~in_fragment]
-    used = np.zeros(len(points), bool)
-    used[faces.ravel()] = True
-    unreached = np.flatnonzero(~used)
+    unreached = np.flatnonzero(~vertex_mask(len(points), faces))
     inserted = 0
     if len(unreached):
         from .insertion import INSERTED, insert_points
@@ -287,9 +286,7 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
         faces, inserted = result.faces, int(np.count_nonzero(result.status == INSERTED))
     if len(fragments):
         # a fragment face whose points all stayed out of the surface is kept
-        used = np.zeros(len(points), bool)
-        used[faces.ravel()] = True
-        kept = ~used[fragments].any(axis=1)
+        kept = ~faces_touching(vertex_mask(len(points), faces), fragments)
         logger.debug("%d fragment faces dissolved, %d kept", int((~kept).sum()), int(kept.sum()))
         faces = np.concatenate([faces, fragments[kept].astype(faces.dtype)])
     return faces, inserted

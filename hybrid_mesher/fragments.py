@@ -27,7 +27,8 @@ FRAGMENT_MESH_RATIO = 100
 @numba.njit(cache=True, nogil=True)
 def _face_roots(faces, n):
     """Union-find over the vertices joined by the faces' edges: the root vertex of each
-    face's piece, (m,) int64."""
+    face's piece, (m,) int64. (scipy's ``connected_components`` over the same graph
+    takes five times as long on a 2 M-face mesh, most of it building the sparse matrix.)"""
     parent = np.arange(n)
     m = faces.shape[0]
     for f in range(m):

@@ -654,13 +654,13 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _plane_basis(n: np.ndarray) -> np.ndarray:
     """(2, 3) orthonormal rows e1, e2 with e1 x e2 = n (CCW in the plane = facing n)."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = _unit(a - (a @ n) * n)
-    return np.stack([e1, _cross(n, e1)])
+    e1, e2 = _plane_bases(n[None, :])
+    return np.concatenate([e1, e2])
 
 
 def _plane_bases(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_plane_basis` of each row of ``n`` (r, 3): the rows e1 (r, 3) and e2 (r, 3)."""
+    """The plane basis of each unit row of ``n`` (r, 3): rows e1 (r, 3) and e2 (r, 3) with
+    e1 x e2 = n, e1 in the plane of n and the x axis (the y axis where n is near x)."""
     a = np.zeros_like(n)
     x_ok = np.abs(n[:, 0]) < 0.9
     a[x_ok, 0] = 1.0
