@@ -791,6 +791,24 @@ def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, sta
     return True
 
 
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+def _holds_one_of(P, cx, cy, cz, radius, near, n_near, u, w, margin):
+    """Whether the ball (centre c, ``radius``) holds one of ``near[:n_near]`` other than u, w.
+    A ball resting on a vertex holds its nearest neighbours first: testing them before the
+    whole grid block settles most blocked seed balls in a few steps."""
+    lim = (radius * (1.0 - margin)) ** 2
+    for t in range(n_near):
+        q = near[t]
+        if q == u or q == w:
+            continue
+        dx = P[q, 0] - cx
+        dy = P[q, 1] - cy
+        dz = P[q, 2] - cz
+        if dx * dx + dy * dy + dz * dz < lim:
+            return True
+    return False
+
+
 #: passes after the first pivot an edge (or seed at a vertex) only where the 3 x 3 x 3 grid
 #: cells around it hold at most this many points. On a surface those cells hold about
 #: 8-14 (r / s)^2 points for a ball of radius r and spacing s, so this bounds r / s at about
@@ -806,13 +824,26 @@ SEED_NEIGHBOURS = 16
 
 @numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _find_seed(
-    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, own_lo, own_hi,
-    max_block,
+    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, near, own_lo, own_hi,
+    max_block, seed_blocked,
 ):
     """A seed triangle at unused vertex v: two unused neighbours in the owned range
     [own_lo, own_hi), normals agreeing, an empty ball on the normal side (all points count).
-    Returns (v, u, w) counter-clockwise or (-1, -1, -1)."""
+    Returns (v, u, w) counter-clockwise or (-1, -1, -1).
+
+    Where a ball of this radius fits on v and two neighbours but holds other points
+    whichever pair it rests on, ``seed_blocked[v]`` is set and v is not tried again, by
+    this ball or a larger one: the points there are crowded, not sparse (a larger ball
+    through the same three points holds all that the smaller one holds on its side), so
+    only a need for a larger ball (no pair it fits) brings a vertex back to a later pass."""
+    if seed_blocked[v]:
+        return -1, -1, -1
     reach2 = 4.0 * radius * radius
+    r2 = radius * radius
+    # the points within one radius of v: the first to test whether a ball on v is empty
+    n_near = 0
+    fits = False
+    foreign = False
     ci, cj, ck = _cell_of(P[v, 0], P[v, 1], P[v, 2], origin, cell)
     count = 0
     # the neighbourhood's normals must agree with the seed on average (not only its three
@@ -838,8 +869,14 @@ def _find_seed(
             ry += N[q, 1]
             rz += N[q, 2]
             n_ref += 1
+            if d2 <= r2 and q != v and n_near < near.shape[0]:
+                near[n_near] = q
+                n_near += 1
             # (another region's vertices are not looked at: their state belongs to its thread)
-            if q == v or q < own_lo or q >= own_hi or vhead[q] != -1 or d2 == 0.0:
+            if q < own_lo or q >= own_hi:
+                foreign = True
+                continue
+            if q == v or vhead[q] != -1 or d2 == 0.0:
                 continue
             if count < nb.shape[0]:
                 # insertion into the distance-sorted neighbour list (ties by index)
@@ -864,6 +901,7 @@ def _find_seed(
             ok, cx, cy, cz, nx, ny, nz = _ball_center(P, v, np.int32(u), np.int32(w), radius, 1.0)
             if not ok:
                 continue
+            fits = True
             sx = N[v, 0] + N[u, 0] + N[w, 0]
             sy = N[v, 1] + N[u, 1] + N[w, 1]
             sz = N[v, 2] + N[u, 2] + N[w, 2]
@@ -877,8 +915,12 @@ def _find_seed(
                 or nx * N[w, 0] + ny * N[w, 1] + nz * N[w, 2] <= 0.0
             ):
                 continue
+            if _holds_one_of(P, cx, cy, cz, radius, near, n_near, u, w, margin):
+                continue  # (the same answer as the full test below, found sooner)
             if _ball_is_empty(P, cx, cy, cz, radius, v, u, w, origin, cell, dims, keys, starts, rows, order, margin):
                 return v, u, w
+    if fits and not foreign:
+        seed_blocked[v] = 1
     return -1, -1, -1
 
 
@@ -920,6 +962,7 @@ def _run_pass(
     margin,
     max_neighbors,
     max_block,
+    seed_blocked,
 ):
     """One pass at one ball radius: pivot every front edge, then seed new components.
 
@@ -933,6 +976,7 @@ def _run_pass(
     n_seeds = 0
     nb = np.empty(max_neighbors, dtype=np.int64)
     nbd = np.empty(max_neighbors, dtype=np.float64)
+    near = np.empty(max_neighbors, dtype=np.int64)
     if not resume:
         # every current front edge gets another chance with this ball, oldest first
         m = 0
@@ -985,8 +1029,8 @@ def _run_pass(
             v = order[counters[5]]
             if own_lo <= v < own_hi and vhead[v] == -1:
                 s0, s1, s2 = _find_seed(
-                    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd, own_lo, own_hi,
-                    max_block,
+                    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd, near, own_lo, own_hi,
+                    max_block, seed_blocked,
                 )
                 if s0 >= 0:
                     if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 3:
@@ -1045,7 +1089,7 @@ class _Front:
     stamps count creations, so that front edges are revisited oldest first whatever slot
     they took."""
 
-    def __init__(self, vhead: np.ndarray, faces: np.ndarray, edge_cap: int) -> None:
+    def __init__(self, vhead: np.ndarray, seed_blocked: np.ndarray, faces: np.ndarray, edge_cap: int) -> None:
         self.faces = faces  # (cap, 3) int32, usually a part of the cloud's output buffer
         self.ev = np.empty((edge_cap, 2), np.int32)
         self.eopp = np.empty(edge_cap, np.int32)
@@ -1053,6 +1097,7 @@ class _Front:
         self.enf = np.zeros(edge_cap, np.int8)
         self.enext = np.empty((edge_cap, 2), np.int32)
         self.vhead = vhead
+        self.seed_blocked = seed_blocked
         self.counters = np.zeros(8, np.int64)
         self.counters[4] = -1
         self.queue = np.empty(edge_cap, np.int32)
@@ -1132,6 +1177,7 @@ def _pass(
             TOLERANCES.empty_ball_margin,
             max_neighbors,
             np.int64(max_block),
+            front.seed_blocked,
         )
         added, seeds = added + int(a), seeds + int(s)
         if not status:
@@ -1178,10 +1224,11 @@ def _edge_capacity(n_points: int) -> int:
 
 
 def _pivot_region(
-    P, N, grid: _Grid, vhead: np.ndarray, faces: np.ndarray, own: tuple[int, int], radius: float, rotate_ball: bool, max_neighbors: int
+    P, N, grid: _Grid, vhead: np.ndarray, seed_blocked: np.ndarray, faces: np.ndarray, own: tuple[int, int], radius: float,
+    rotate_ball: bool, max_neighbors: int,
 ):
     """First pass on one region's points, against the whole cloud; returns (front, seeds)."""
-    front = _Front(vhead, faces, _edge_capacity(own[1] - own[0]))
+    front = _Front(vhead, seed_blocked, faces, _edge_capacity(own[1] - own[0]))
     _, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, own)
     return front, seeds
 
@@ -1195,7 +1242,7 @@ def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np
         ids = np.flatnonzero(f.enf[:ne] != 0)
         live.append(ids[np.argsort(f.stamp[ids], kind="stable")])
     total = sum(len(ids) for ids in live)
-    merged = _Front(vhead, faces, 2 * total + 1024)
+    merged = _Front(vhead, fronts[0].seed_blocked, faces, 2 * total + 1024)
     merged.grow(total)  # (when the capacity given is too small)
     o = 0
     for f, ids, (lo, hi) in zip(fronts, live, ranges):
@@ -1379,6 +1426,7 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
     n = len(P)
     d0 = float(diameters[0])
     vhead = np.full(n, -1, np.int32)
+    seed_blocked = np.zeros(n, np.int8)
     n_regions = 1
     if region_points > 0 and (initial_faces is None or len(initial_faces) == 0):
         n_regions = min(MAX_REGIONS, n // region_points)
@@ -1393,7 +1441,7 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
         offsets = np.concatenate([[0], np.cumsum(caps)])
         with ThreadPoolExecutor(max(1, min(int(workers), len(ranges)))) as pool:
             runs = [
-                pool.submit(_pivot_region, P, N, first, vhead, buffer[o : o + c], own, 0.5 * d0, rotate_ball, max_neighbors)
+                pool.submit(_pivot_region, P, N, first, vhead, seed_blocked, buffer[o : o + c], own, 0.5 * d0, rotate_ball, max_neighbors)
                 for own, o, c in zip(ranges, offsets, caps)
             ]
             results = [run.result() for run in runs]
@@ -1413,7 +1461,7 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
     else:
         parts = []
         buffer = np.empty((_face_capacity(n), 3), np.int32)
-        front = _Front(vhead, buffer, _edge_capacity(n))
+        front = _Front(vhead, seed_blocked, buffer, _edge_capacity(n))
         if initial_faces is not None and len(initial_faces):
             rank_of = np.empty(n, np.int32)
             rank_of[perm] = np.arange(n, dtype=np.int32)
@@ -1448,7 +1496,7 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
     boundary = front.boundary_edges()
     boundary_vertices = perm[front.boundary_vertices()]
     parts.append(front.faces[: front.n_faces])
-    del front, vhead, first  # only the faces are needed from here on
+    del front, vhead, seed_blocked, first  # only the faces are needed from here on
     o = 0
     for part in parts:
         if len(part) and part.ctypes.data != buffer[o:].ctypes.data:

@@ -208,8 +208,8 @@ def test_fronts_grown_from_tiny_capacities_give_the_same_faces(monkeypatch, case
     front_init = pivot._Front.__init__
     grown = []
 
-    def tiny(self, vhead, faces, edge_cap):
-        front_init(self, vhead, faces[:4], 4)
+    def tiny(self, vhead, seed_blocked, faces, edge_cap):
+        front_init(self, vhead, seed_blocked, faces[:4], 4)
         grown.append(self)
 
     monkeypatch.setattr(pivot._Front, "__init__", tiny)
