@@ -260,6 +260,7 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
     ----------
     points, normals : (n, 3) float64
     faces : (m, 3) int
+        Overwritten (the caller's own array: a large mesh is not copied to drop a few rows).
     max_distance : float
         Largest distance from a point to its face along the point's normal.
 
@@ -270,13 +271,14 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
     inserted : int
     """
     from .fragments import fragment_faces
-    from .topology import faces_touching, vertex_mask
+    from .topology import faces_touching, keep_rows_in_place, vertex_mask
 
     # fragments are dissolved: their points go into the surface they lie on, if any
     in_fragment = fragment_faces(faces, len(points))
     fragments = faces[in_fragment]
     if len(fragments):
-        faces = faces[~in_fragment]
+        faces = keep_rows_in_place(faces, ~in_fragment)
+    del in_fragment
     unreached = np.flatnonzero(~vertex_mask(len(points), faces))
     inserted = 0
     if len(unreached):
@@ -288,7 +290,8 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
         # a fragment face whose points all stayed out of the surface is kept
         kept = ~faces_touching(vertex_mask(len(points), faces), fragments)
         logger.debug("%d fragment faces dissolved, %d kept", int((~kept).sum()), int(kept.sum()))
-        faces = np.concatenate([faces, fragments[kept].astype(faces.dtype)])
+        if kept.any():
+            faces = np.concatenate([faces, fragments[kept].astype(faces.dtype)])
     return faces, inserted
 
 

@@ -1449,6 +1449,7 @@ def fill_holes(
     if max_hole_edges < 0:
         raise ConfigError(f"max_hole_edges must be 0 or more, got {max_hole_edges}")
     points, normals, faces, unreached = _check_inputs(points, normals, faces, unreached)
+    given = faces  # (rows removed below are numbered in it)
     if removable is not None:
         removable = np.asarray(removable, dtype=bool)
         if removable.shape != (len(faces),):
@@ -1570,7 +1571,19 @@ def fill_holes(
             inserted = np.zeros(n, bool)
             inserted[np.concatenate(new3).ravel()] = True
             points_added += int((inserted & ~used_before).sum())
-    out = np.concatenate([faces] + [t.astype(faces.dtype) for t in new]) if new else faces.copy()
+    # the output in one array, written from the input rows that stay: no third copy of a
+    # large mesh beside the input and the output
+    del faces
+    stays = np.ones(len(given), bool)
+    stays[removed] = False
+    n_stay = int(np.count_nonzero(stays))
+    out = np.empty((n_stay + sum(len(t) for t in new), 3), given.dtype)
+    np.compress(stays, given, axis=0, out=out[:n_stay])
+    del stays
+    o = n_stay
+    for t in new:
+        out[o : o + len(t)] = t
+        o += len(t)
     labels = np.repeat(np.arange(len(new), dtype=np.int64), [len(t) for t in new])
     faces_added = len(labels)
     too_large = closed & (sizes > max_hole_edges)

@@ -11,7 +11,7 @@ import numpy as np
 from .hashing import table_slot
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
-           "faces_touching", "boundary_edges", "boundary_loops"]
+           "faces_touching", "keep_rows_in_place", "boundary_edges", "boundary_loops"]
 
 logger = logging.getLogger(__name__)
 
@@ -106,6 +106,27 @@ def vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
 def faces_touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m,) bool: the faces (m, 3) with a vertex in ``mask`` ((n,) bool)."""
     return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
+
+
+#: rows moved at a time by :func:`keep_rows_in_place` (its only temporary)
+_COMPACT_ROWS = 1 << 16
+
+
+def keep_rows_in_place(rows: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The rows of ``rows`` where ``keep`` holds, moved to its start in order; returns that
+    leading view. Unlike ``rows[keep]`` it holds no second copy of a large mesh: rows go
+    forward a block at a time, and a kept row never moves behind one not yet moved.
+
+    Parameters
+    ----------
+    rows : (m, k) array, overwritten
+    keep : (m,) bool
+    """
+    kept = np.flatnonzero(keep)
+    for lo in range(0, len(kept), _COMPACT_ROWS):
+        block = kept[lo : lo + _COMPACT_ROWS]
+        rows[lo : lo + len(block)] = rows[block]  # (kept[i] >= i: the sources lie at or after)
+    return rows[: len(kept)]
 
 
 def _edge_keys(edges: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -71,3 +72,18 @@ def test_a_fragment_on_the_surface_is_dissolved_into_it_and_one_off_it_is_kept()
     assert [n + 3, n + 4, n + 5] in out.tolist()
     assert label[n + 3] != label[0]
     assert len(out) == len(faces) + 2 * 3 + 1
+
+
+@pytest.mark.parametrize("block", [1, 3, 7, 1 << 16])
+def test_rows_kept_in_place_are_those_of_a_mask_in_order(monkeypatch, block):
+    import hybrid_mesher.topology as topology
+
+    monkeypatch.setattr(topology, "_COMPACT_ROWS", block)
+    rng = np.random.default_rng(4)
+    rows = rng.integers(0, 1000, size=(50, 3)).astype(np.int32)
+    for keep in (rng.random(50) < 0.7, np.ones(50, bool), np.zeros(50, bool), np.arange(50) >= 45):
+        expected = rows[keep]
+        work = rows.copy()
+        kept = topology.keep_rows_in_place(work, keep)
+        np.testing.assert_array_equal(kept, expected)
+        assert len(kept) == 0 or np.shares_memory(kept, work)  # no copy of the rows
