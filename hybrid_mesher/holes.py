@@ -39,7 +39,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 from .config import TOLERANCES
 from .errors import ConfigError, InputError
 from .hashing import table_slot
-from .topology import directed_edges, faces_touching, half_edge_twins, open_half_edges, vertex_mask
+from .topology import directed_edges, faces_touching, half_edge_twins, keep_rows_in_place, open_half_edges, vertex_mask
 
 __all__ = ["HoleFillResult", "fill_holes", "boundary_cycles"]
 
@@ -1534,7 +1534,7 @@ def fill_holes(
                 points_added += int(inserted[np.unique(np.concatenate(new2))].sum()) if new2 else 0
                 filled_count += len(new2)
                 near |= vertex_mask(n, faces[gone])
-                faces = faces[keep]
+                faces = faces[keep]  # (the caller's faces are left as they are)
             elif len(gone):
                 logger.debug("flap removal dropped: the patches would not form an oriented manifold")
     for _ in range(RING_ROUNDS if failed else 0):
@@ -1565,7 +1565,8 @@ def fill_holes(
             keep[gone] = False
             removed = np.concatenate([removed, kept_rows[gone]])
             removed_label = np.concatenate([removed_label, len(new) + gone_label])
-            faces = faces[keep]
+            # (compacted in place once it is this function's own copy)
+            faces = faces[keep] if faces is given else keep_rows_in_place(faces, keep)
             new = new + new3
             filled_count += len(new3)
             inserted = np.zeros(n, bool)
