@@ -1120,7 +1120,8 @@ class _Front:
             faces[:nf] = self.faces[:nf]
             self.faces = faces
         if len(self.ev) - ne + int(c[7]) < edges_needed:
-            cap = max(2 * len(self.ev) + 1024, ne + edges_needed)
+            # (by half: the old and the new arrays are held at once while copying)
+            cap = max(len(self.ev) + len(self.ev) // 2 + 1024, ne + edges_needed)
             for name, fill in (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None)):
                 old = getattr(self, name)
                 new = np.empty((cap,) + old.shape[1:], old.dtype) if fill is None else np.full((cap,) + old.shape[1:], fill, old.dtype)
@@ -1242,7 +1243,8 @@ def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np
         ids = np.flatnonzero(f.enf[:ne] != 0)
         live.append(ids[np.argsort(f.stamp[ids], kind="stable")])
     total = sum(len(ids) for ids in live)
-    merged = _Front(vhead, fronts[0].seed_blocked, faces, 2 * total + 1024)
+    # the pass over all points that follows adds few edges beyond the live ones
+    merged = _Front(vhead, fronts[0].seed_blocked, faces, total + total // 8 + 1024)
     merged.grow(total)  # (when the capacity given is too small)
     o = 0
     for f, ids, (lo, hi) in zip(fronts, live, ranges):
