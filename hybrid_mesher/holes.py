@@ -1491,7 +1491,8 @@ def fill_holes(
         first = faces[keep & faces_touching(near_first, faces)]
         first = np.concatenate([first] + [t.astype(faces.dtype) for t in new]) if new else first
         b2, patches2, joined2, _, _, _ = _fill_round(
-            points, normals, first, unreached2, max_hole_edges, required_edges=required, near=near_first
+            points, normals, first, unreached2, max_hole_edges, required_edges=required, near=near_first,
+            insert_later=insert_later,
         )
         if patches2:
             # a flap goes when the loop along its third edge was filled
