@@ -963,6 +963,8 @@ def _run_pass(
     max_neighbors,
     max_block,
     seed_blocked,
+    deferred,
+    only_deferred,
 ):
     """One pass at one ball radius: pivot every front edge, then seed new components.
 
@@ -978,15 +980,17 @@ def _run_pass(
     nbd = np.empty(max_neighbors, dtype=np.float64)
     near = np.empty(max_neighbors, dtype=np.int64)
     if not resume:
-        # every current front edge gets another chance with this ball, oldest first
+        # every current front edge gets another chance with this ball, oldest first (with
+        # ``only_deferred``, those a region left to the pass over all points: the others
+        # failed for reasons of their own, and the next ball tries them)
         m = 0
         for e in range(counters[1]):
-            if enf[e] == 1:
+            if enf[e] == 1 and (deferred[e] or not only_deferred):
                 m += 1
         front = np.empty(m, np.int64)
         m = 0
         for e in range(counters[1]):
-            if enf[e] == 1:
+            if enf[e] == 1 and (deferred[e] or not only_deferred):
                 front[m] = e
                 m += 1
         for e in front[np.argsort(stamp[front])]:
@@ -1010,10 +1014,12 @@ def _run_pass(
             b = ev[e, 1]
             k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, np.int64(3), fold_cos, eps, max_block)
             if k >= 0 and (k < own_lo or k >= own_hi):
+                deferred[e] = 1
                 continue  # another region's point: the pass over all points decides
             if k < 0 and rotate:
                 k = _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, np.int64(2), fold_cos, eps, max_block)
                 if k >= 0 and (k < own_lo or k >= own_hi):
+                    deferred[e] = 1
                     continue
             if k < 0 or not _face_allowed(P, N, np.int64(b), np.int64(a), np.int64(k), vhead, ev, eopp, eopp2, enext, enf):
                 k = _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos)
@@ -1103,6 +1109,8 @@ class _Front:
         self.queue = np.empty(edge_cap, np.int32)
         self.inq = np.zeros(edge_cap, np.bool_)
         self.stamp = np.empty(edge_cap, np.int64)
+        # 1 for an edge whose ball touched another region's point first
+        self.deferred = np.zeros(edge_cap, np.int8)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         return (self.faces, self.ev, self.eopp, self.eopp2, self.enf, self.enext, self.vhead, self.counters, self.queue, self.inq, self.stamp)
@@ -1122,7 +1130,8 @@ class _Front:
         if len(self.ev) - ne + int(c[7]) < edges_needed:
             # (by half: the old and the new arrays are held at once while copying)
             cap = max(len(self.ev) + len(self.ev) // 2 + 1024, ne + edges_needed)
-            for name, fill in (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None)):
+            for name, fill in (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None),
+                               ("deferred", 0)):
                 old = getattr(self, name)
                 new = np.empty((cap,) + old.shape[1:], old.dtype) if fill is None else np.full((cap,) + old.shape[1:], fill, old.dtype)
                 new[:ne] = old[:ne]
@@ -1145,13 +1154,15 @@ class _Front:
 
 def _pass(
     P, N, radius: float, grid: _Grid, front: _Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int],
-    max_block: int = -1,
+    max_block: int = -1, only_deferred: bool = False,
 ):
     """One pivoting pass on a front, growing it as needed; returns (triangles added, seeds).
 
     With ``max_block`` >= 0, an edge or seed whose 3 x 3 x 3 grid cells hold more points is
     left alone: there the spacing is much finer than this ball needs (or the points are
-    volume clutter rather than a surface)."""
+    volume clutter rather than a surface). With ``only_deferred``, only the front edges
+    whose ball first touched another region's point are pivoted again (the pass over all
+    points that follows the regions)."""
     if max_block < 0:
         max_block = _NO_BLOCK_LIMIT
     added = seeds = 0
@@ -1179,6 +1190,8 @@ def _pass(
             max_neighbors,
             np.int64(max_block),
             front.seed_blocked,
+            front.deferred,
+            only_deferred,
         )
         added, seeds = added + int(a), seeds + int(s)
         if not status:
@@ -1258,6 +1271,7 @@ def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np
         nxt = f.enext[ids]
         merged.enext[dst] = np.where(nxt >= 0, new_id[np.maximum(nxt, 0)], -1)
         merged.stamp[dst] = np.arange(o, o + len(ids))
+        merged.deferred[dst] = f.deferred[ids]
         head = vhead[lo:hi]
         vhead[lo:hi] = np.where(head >= 0, new_id[np.maximum(head, 0)], head)
         o += len(ids)
@@ -1482,7 +1496,10 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
             t0 = time.perf_counter()
             grid = first if i == 0 else _build_grid(P, 2.0 * radius)
             # the larger balls of later passes only go where the spacing calls for them
-            added, seeds = _pass(P, N, radius, grid, front, rotate_ball, max_neighbors, (0, n), MAX_BLOCK_POINTS if i else -1)
+            added, seeds = _pass(
+                P, N, radius, grid, front, rotate_ball, max_neighbors, (0, n), MAX_BLOCK_POINTS if i else -1,
+                only_deferred=(i == 0 and n_regions > 1),
+            )
             del grid
             logger.debug("pass over all points, diameter %.6g: %.2f s", d, time.perf_counter() - t0)
         if i == 0:
