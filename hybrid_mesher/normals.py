@@ -41,6 +41,7 @@ __all__ = [
     "orient_normals_mst",
     "orient_normals_up",
     "orient_normals_towards",
+    "continue_orientation",
     "surface_balance",
     "choose_orientation",
     "height_ratio",
@@ -578,6 +579,93 @@ def _orient_core(
         joined = label == label[first]
         flips[joined] = float(fixed[first] * sign[first])
     return sign * flips, label
+
+
+def _continue_core(nb: _Neighbours, normals: np.ndarray, kept: np.ndarray, workers: int) -> np.ndarray:
+    """Signs (+1/-1, leaf order) spreading the orientation of the ``kept`` normals over
+    the pieces they lie in; a piece with none keeps its orientation."""
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+    unit = normals / np.where(length > 0, length, 1.0)[:, None]
+    n, kk = nb.index.shape
+    key = np.empty((n, kk), dtype=np.uint16)
+    agree = np.empty((n, kk), dtype=np.int8)
+    keep = np.empty((n, kk), dtype=np.bool_)
+    _run_blocks(
+        lambda s, e: _edge_keys(nb.points, unit, nb.index, _WEIGHT_LEVELS, s, e, key, agree, keep), n, workers
+    )
+    like = np.empty(0, np.int32 if n * kk < 2**31 else np.int64)
+    order = _sorted_edges(key, keep, like)
+    del key, keep
+    label, sign = _kruskal_signs(order, nb.index, agree, kept.astype(np.int8))
+    del order
+    # the kept rows are one piece whose signs are relative to its root: each of them keeps its own
+    first = int(np.flatnonzero(kept)[0])
+    joined = label == label[first]
+    # (elsewhere the spanning forest is the one the normals were oriented along: the
+    # piece's majority is its orientation)
+    vote = np.bincount(label, sign.astype(np.float64), minlength=n)
+    flips = np.where(vote[label] < 0, -1.0, 1.0)
+    flips[joined] = float(sign[first])
+    return sign * flips
+
+
+def continue_orientation(
+    points: np.ndarray, normals: np.ndarray, kept: np.ndarray, k: int = 16, *, rule: str = "outward",
+    workers: int = -1,
+) -> np.ndarray:
+    """Orient normals again from the rows whose sign is decided, as one spanning tree would.
+
+    The ``kept`` normals keep their sign (those a neighbouring part of the cloud was
+    meshed with, say); the orientation spreads from them over the rest of the pieces
+    they lie in along the minimum spanning forest of the neighbour graph (see
+    :func:`orient_normals_mst`), so that it continues theirs without a sign change where
+    the kept rows end. Under ``rule="up"`` the normals with ``|n_z| >= UP_NZ`` keep their
+    sign too, as :func:`orient_normals_up` prescribes them. A piece with no kept row
+    keeps the orientation it has (normals oriented over the same graph are unchanged
+    there).
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Point coordinates.
+    normals : (n, 3) float64
+        Oriented normals (need not be unit length).
+    kept : (n,) bool
+        Rows whose sign is decided.
+    k : int
+        Neighbours per point in the graph.
+    rule : {"outward", "up"}
+        The rule the normals were oriented by.
+    workers : int
+        Threads; -1 uses all cores.
+
+    Returns
+    -------
+    (n, 3) float64
+        ``normals`` with some rows negated; lengths are unchanged.
+
+    Raises
+    ------
+    InputError
+        ``points`` or ``normals`` have the wrong shape or non-finite values.
+    ConfigError
+        ``k`` is not a positive integer.
+    """
+    p = _as_points(points)
+    v = _as_normals(normals, len(p))
+    k = _check_k(k)
+    kept = np.asarray(kept, bool)
+    if rule == "up":
+        length = np.sqrt(np.einsum("ij,ij->i", v, v))
+        kept = kept | (np.abs(v[:, 2]) >= UP_NZ * length) & (length > 0)
+    if len(p) == 0 or not kept.any():
+        return v.copy()
+    t0 = time.perf_counter()
+    nb = _Neighbours(p, k, workers)
+    sign = nb.scatter(_continue_core(nb, v[nb.perm], kept[nb.perm], workers))
+    logger.debug("orientation of %d normals continued from %d in %.2f s", len(p), int(kept.sum()),
+                 time.perf_counter() - t0)
+    return v * sign[:, None]
 
 
 def pca_normals(points: np.ndarray, k: int = 16, *, workers: int = -1) -> np.ndarray:

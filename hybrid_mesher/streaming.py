@@ -31,9 +31,11 @@ spanning forest over the pieces, whose edges are the seams), and each group of p
 rule the in-core run applies to a whole piece. Odd slices take their even neighbours'
 normals exactly where those wrote faces (behind the odd core and at the vertices of the
 initial faces), so pivoting continues from those faces with the normals they were made
-with, and turn their own normals to agree with the neighbours' on the rest of the
-shared bands: on noisy scans the propagated orientation differs between two slices in
-places within a piece, and a sign change right at a seam would leave a crack there.
+with, and orient the rest of their points again from those rows, along their own
+spanning forest (under the ``up`` rule the normals it prescribes keep their sign too):
+on scans the propagated orientation differs between two slices in places within a piece
+(a wall reached from the ground through another edge), and a sign change where the
+neighbour's decided rows end would leave a crack across the wall there.
 """
 
 from __future__ import annotations
@@ -569,9 +571,13 @@ def _start_from_neighbours(
     """Faces the even neighbours wrote in this odd slice's range, as local rows; adjusts ``nrm``.
 
     Where a neighbour wrote faces (its core, behind this slice's, and the vertices of
-    those faces) this slice pivots with exactly the neighbour's normals; on the other
-    points it shares with a neighbour its own normals are turned to agree with the
-    neighbour's, point by point.
+    those faces) this slice pivots with exactly the neighbour's normals. With normals
+    estimated in the first pass (``spool``), the orientation of the rest of the slice
+    then continues from those rows along the slice's own spanning forest
+    (:func:`~hybrid_mesher.normals.continue_orientation`), so a sheet keeps the side
+    its neighbours meshed it with however far it reaches into this slice; with normals
+    oriented towards a viewpoint, the other points a neighbour shares are turned to
+    agree with its normals, point by point.
     """
     plan = task.plan
     lo, hi = plan.core_range(task.index)
@@ -589,21 +595,38 @@ def _start_from_neighbours(
         initial = loc[(rows[loc] == faces).all(axis=1)]
     else:
         initial = np.zeros((0, 3), np.int64)
+    kept = None
     if task.normals_mode != "file":
         vertex = np.zeros(len(rows), bool)
         vertex[initial.ravel()] = True
+        # normals oriented over this slice's neighbour graph (not towards a viewpoint)
+        kept = np.zeros(len(rows), bool) if task.normals_mode == "spool" else None
         for _, srows, snormals in seams:
             pos = np.minimum(np.searchsorted(rows, srows), max(len(rows) - 1, 0))
             ok = rows[pos] == srows
             p = pos[ok]
             c = pts[p, plan.axis]
-            # where the neighbour wrote faces: its normals exactly; elsewhere in the band this
-            # slice's own (its neighbourhoods are whole there) turned to agree with it, so
-            # that the orientation does not change sign at the seam
+            # where the neighbour wrote faces: its normals exactly; elsewhere this slice's own
+            # (its neighbourhoods are whole there), continued from those or turned to agree
+            # with the neighbour's, so that the orientation does not change sign at the seam
             take = (c < lo) | (c >= hi) | vertex[p]
             nrm[p[take]] = snormals[ok][take]
+            if kept is not None:
+                kept[p[take]] = True
+                continue
             turn = ~take & (np.einsum("ij,ij->i", nrm[p], snormals[ok]) < 0)
             nrm[p[turn]] *= -1.0
+    if kept is not None and kept.any():
+        # the rest continues the neighbours' orientation along this slice's own spanning
+        # forest, from the rows they decided (and, under the up rule, the rows it prescribes):
+        # a sheet crossing the seam keeps one side however far it reaches into the slice,
+        # as a spanning tree over the whole cloud would orient it
+        from . import normals as normals_module
+
+        nrm[:] = normals_module.continue_orientation(
+            _centred(pts, task), nrm, kept, task.settings.normal_neighbors, rule=task.settings.orient,
+            workers=task.threads,
+        )
     return initial
 
 

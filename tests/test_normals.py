@@ -12,6 +12,7 @@ from hybrid_mesher.normals import (
     _kruskal_signs,
     _Neighbours,
     _pca_core,
+    continue_orientation,
     estimate_normals,
     orient_normals_mst,
     orient_normals_towards,
@@ -206,6 +207,45 @@ def test_orient_mst_continues_a_reference_orientation(sphere):
     # a reference that gives no side (at right angles, or zero) leaves the points free
     out = orient_normals_mst(p, inward, reference=(rows, np.zeros((len(rows), 3))))
     assert outward_fraction(out, truth) >= 0.995
+
+
+def _wall(x0: float, x1: float, y: float = 0.0, h: float = 0.05) -> np.ndarray:
+    """A vertical lattice strip in the plane ``y``, ``x0 <= x < x1``, ``0 <= z < 1``."""
+    x, z = np.meshgrid(np.arange(x0, x1, h), np.arange(0.0, 1.0, h), indexing="ij")
+    return np.column_stack([x.ravel(), np.full(x.size, y), z.ravel()])
+
+
+def test_continued_orientation_spreads_from_the_kept_rows_over_their_piece():
+    # a wall facing -y, except a band at one end that another part of the cloud decided
+    # faces +y; and a second wall far away that nothing decides
+    a, b = _wall(0.0, 4.0), _wall(0.0, 4.0, y=50.0)
+    p = np.concatenate([a, b])
+    given = np.tile([0.0, -1.0, 0.0], (len(p), 1)) * np.linspace(0.5, 2.0, len(p))[:, None]
+    kept = np.zeros(len(p), bool)
+    kept[:len(a)] = a[:, 0] < 0.5
+    given[kept] *= -1.0
+    out = continue_orientation(p, given, kept, k=8)
+    np.testing.assert_array_equal(np.abs(out), np.abs(given))  # only signs change
+    # the whole first wall takes the side of its kept band, the second keeps its own
+    assert np.all(out[:len(a), 1] > 0) and np.all(out[len(a):, 1] < 0)
+    # nothing kept: nothing changes
+    np.testing.assert_array_equal(continue_orientation(p, given, np.zeros(len(p), bool), k=8), given)
+
+
+def test_continued_orientation_under_the_up_rule_keeps_what_the_rule_prescribes():
+    # a floor facing down (as a piece the driver turned over would) and a wall apart from
+    # it: under "up" the floor's normals keep the sign they have (they are not prescribed
+    # up again, against the driver), and the wall continues its kept band
+    floor = plane_grid(20, 0.05) + np.array([5.0, 5.0, 0.0])
+    wall = _wall(0.0, 2.0)
+    p = np.concatenate([floor, wall])
+    given = np.concatenate([np.tile([0.0, 0.0, -1.0], (len(floor), 1)), np.tile([0.0, -1.0, 0.0], (len(wall), 1))])
+    kept = np.zeros(len(p), bool)
+    kept[len(floor):] = wall[:, 0] < 0.3
+    given[kept] *= -1.0
+    out = continue_orientation(p, given, kept, k=8, rule="up")
+    assert np.all(out[:len(floor), 2] == -1.0)
+    assert np.all(out[len(floor):, 1] == 1.0)
 
 
 def test_orient_mst_repairs_random_signs_and_keeps_lengths(ring):

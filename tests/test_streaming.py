@@ -345,3 +345,28 @@ def test_estimated_normals_task_graph_depth_does_not_grow_with_the_slices(strip_
         report = mesh_report(faces, n)
         assert report.is_clean and stats.points_used == n
     assert depths == {4: 3, 16: 3, 64: 3}
+
+
+@pytest.mark.parametrize("orient", ["up", "outward"])
+def test_an_odd_slice_continues_its_neighbours_orientation_through_its_core(tmp_path, orient):
+    # a wall along the slicing axis that the odd slice oriented the other way round from
+    # both even neighbours: not only the bands it shares with them, its whole core turns,
+    # so the wall keeps one side across both seams (a sign change would crack it open)
+    from hybrid_mesher.slices import SlicePlan
+
+    plan = SlicePlan(axis=0, edges=np.array([0.0, 4.0, 8.0, 12.0]), overlap=1.0)
+    x, z = np.meshgrid(np.arange(3.0, 9.0001, 0.05), np.arange(0.0, 1.0, 0.05), indexing="ij")
+    pts = np.column_stack([x.ravel(), np.zeros(x.size), z.ravel()])
+    rows = np.arange(len(pts), dtype=np.int64)
+    for j in (0, 2):
+        lo, hi = plan.extended_range(j)
+        shared = (pts[:, 0] >= lo) & (pts[:, 0] <= hi)
+        streaming._save(
+            streaming._path(tmp_path, "seam", j, 1), faces=np.zeros((0, 3), np.int64), rows=rows[shared],
+            normals=np.tile([0.0, 1.0, 0.0], (int(shared.sum()), 1)),
+        )
+    task = streaming._SliceTask(1, plan, None, tmp_path, Settings(orient=orient), "spool")
+    nrm = np.tile([0.0, -1.0, 0.0], (len(pts), 1))
+    initial = streaming._start_from_neighbours(task, rows, pts, nrm, [0, 2])
+    assert len(initial) == 0
+    assert np.all(nrm[:, 1] == 1.0)
