@@ -98,6 +98,26 @@ def _worker_check(folder: str, probe: str, version: str) -> str | None:
     return None
 
 
+def _threads_per_task(info: dict[str, dict], cores: dict[str, int | None]) -> int:
+    """Threads one task may use: the cores of a worker's machine divided by the worker
+    threads of every worker there (the smallest share over the cluster).
+
+    Parameters
+    ----------
+    info : dict
+        ``address -> worker info`` (``host``, ``nthreads``) as the scheduler reports it.
+    cores : dict
+        ``address -> os.cpu_count()`` of each worker.
+    """
+    on_host: dict[str, int] = {}
+    for address, w in info.items():
+        host = str(w.get("host") or address)
+        on_host[host] = on_host.get(host, 0) + max(1, int(w["nthreads"]))
+    return max(1, min(
+        (cores.get(address) or 1) // on_host[str(w.get("host") or address)] for address, w in info.items()
+    ))
+
+
 class _TaskFailed:
     """What a task that raised one of the library's errors returns instead of its result.
 
@@ -183,7 +203,7 @@ class DaskSliceExecutor:
     capacity : int
         Worker threads of the cluster when it was joined: the tasks kept in flight.
     threads : int
-        Threads per task (the cores of the smallest worker machine per worker thread).
+        Threads per task: a machine's cores divided by the worker threads on it (the smallest share).
     slice_memory : int or None
         Bytes one task may use: ``MEMORY_FRACTION`` of the smallest worker memory limit
         per worker thread (None when the workers have no limit).
@@ -223,7 +243,7 @@ class DaskSliceExecutor:
             self.worker_pids = self._client.run(os.getpid)
             cores = self._client.run(os.cpu_count)
             self.capacity = sum(int(w["nthreads"]) for w in info.values())
-            self.threads = max(1, min((cores.get(a) or 1) // max(1, int(w["nthreads"])) for a, w in info.items()))
+            self.threads = _threads_per_task(info, cores)
             limits = [int(w.get("memory_limit") or 0) // max(1, int(w["nthreads"])) for w in info.values()]
             self.slice_memory = int(MEMORY_FRACTION * min(limits)) if all(limits) else None
             self._client.register_plugin(_warm_up_plugin(self._cluster is not None))

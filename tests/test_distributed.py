@@ -24,7 +24,7 @@ from click.testing import CliRunner
 from conftest import torus_cloud, vertex_array, write_ply_file
 from hybrid_mesher import cli, streaming
 from hybrid_mesher.config import Settings
-from hybrid_mesher.distributed import DaskSliceExecutor
+from hybrid_mesher.distributed import DaskSliceExecutor, _threads_per_task
 from hybrid_mesher.errors import OutputError
 from hybrid_mesher.streaming import mesh_file_streaming
 
@@ -145,6 +145,8 @@ def test_tasks_run_in_the_workers_and_give_the_in_process_bytes(cluster, wide_to
     stats = mesh_file_streaming(wide_torus, out, Settings(), n_slices=N_SLICES, executor=executor,
                                 workspace=tmp_path)
     assert stats.slices == N_SLICES and stats.workers == 2
+    # the two workers share this machine's cores, as the two processes of --workers 2 do
+    assert inner.threads == max(1, (os.cpu_count() or 1) // 2)
     assert out.read_bytes() == reference["wide"]
     attempts = _attempts(log)
     # given normals: one mesh task per slice, each run once, in the worker processes
@@ -153,6 +155,16 @@ def test_tasks_run_in_the_workers_and_give_the_in_process_bytes(cluster, wide_to
     pids = {pid for runs in attempts.values() for pid in runs}
     assert os.getpid() not in pids and pids <= set(inner.worker_pids.values())
     assert _workspaces(tmp_path) == []
+
+
+def test_a_task_gets_its_share_of_the_cores_of_its_machine():
+    two_here = {f"tcp://10.0.0.1:{port}": {"host": "10.0.0.1", "nthreads": 1} for port in (1, 2)}
+    assert _threads_per_task(two_here, {"tcp://10.0.0.1:1": 8, "tcp://10.0.0.1:2": 8}) == 4
+    # the smallest share over the machines; never less than one thread
+    other = {"tcp://10.0.0.2:1": {"host": "10.0.0.2", "nthreads": 2}}
+    assert _threads_per_task({**two_here, **other}, {"tcp://10.0.0.1:1": 8, "tcp://10.0.0.1:2": 8,
+                                                     "tcp://10.0.0.2:1": 2}) == 1
+    assert _threads_per_task(two_here, {"tcp://10.0.0.1:1": 1, "tcp://10.0.0.1:2": None}) == 1
 
 
 @needs_dask
