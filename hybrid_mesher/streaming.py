@@ -990,14 +990,15 @@ def _result(future: Future, name: str) -> dict:
 
 
 def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int,
-          slice_memory: int | None = None) -> tuple[SlicePlan, int]:
+          slice_memory: int | None = None, min_slices: int = 1) -> tuple[SlicePlan, int]:
     """The slice plan and the number of processes to mesh it with.
 
     With a slice count given it is the plan (with cores at least ``MIN_CORE_OVERLAPS``
     overlaps wide). With ``slice_memory`` (an executor's workers: bytes one task may
-    use) each slice fits in it besides a worker's baseline. Otherwise the memory limit
-    is shared by all processes: each worker's baseline, and ``workers`` slices at the
-    same time; when that leaves too little room, fewer workers are used.
+    use) each slice fits in it besides a worker's baseline, and there are at least
+    ``min_slices`` when the cloud is long enough. Otherwise the memory limit is shared
+    by all processes: each worker's baseline, and ``workers`` slices at the same time;
+    when that leaves too little room, fewer workers are used.
     """
     common = {"bytes_per_point": BYTES_PER_POINT, "overlap": overlap, "min_core": MIN_CORE_OVERLAPS * overlap}
     if n_slices is not None:
@@ -1010,13 +1011,19 @@ def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int
                 f"own {WORKER_BASELINE_BYTES // 2**20} MiB"
             )
         try:
-            return plan_slices_from_histogram(bounds, memory_limit_bytes=room, **common), workers
+            plan = plan_slices_from_histogram(bounds, memory_limit_bytes=room, **common)
         except ConfigError as e:
             raise ConfigError(str(e).replace(
                 f"--memory-limit of {room} bytes",
                 f"the workers' memory limit ({room} bytes per task after a worker's own "
                 f"{WORKER_BASELINE_BYTES // 2**20} MiB)", 1,
             )) from None
+        if plan.n_slices < min_slices:
+            # a worker's memory may hold the whole cloud: smaller slices, so that every
+            # worker has one in each round (the even slices, then the odd ones)
+            plan = max(plan, plan_slices_from_histogram(bounds, n_slices=min_slices, **common),
+                       key=lambda p: p.n_slices)
+        return plan, workers
     if limit <= BASELINE_BYTES:
         raise ConfigError(
             f"--memory-limit of {limit} bytes is too small: the program itself needs about "
@@ -1175,7 +1182,8 @@ def _run_streaming(in_path: Path, out_path: Path, output_path, input_path, setti
     overlap = OVERLAP_DIAMETERS * diameters[-1]
     limit = memory_limit if memory_limit is not None else default_memory_limit()
     plan, workers = _plan(bounds, overlap, n_slices, limit, int(workers),
-                          getattr(executor, "slice_memory", None) if executor is not None else None)
+                          getattr(executor, "slice_memory", None) if executor is not None else None,
+                          2 * int(getattr(executor, "capacity", 1) or 1))
     stats.slices = plan.n_slices
     if n_slices is not None and plan.n_slices < n_slices:
         length = float(bounds.hi[plan.axis] - bounds.lo[plan.axis])

@@ -157,6 +157,17 @@ def test_tasks_run_in_the_workers_and_give_the_in_process_bytes(cluster, wide_to
     assert _workspaces(tmp_path) == []
 
 
+@needs_dask
+def test_without_a_slice_count_every_worker_gets_a_slice_in_each_round(cluster, wide_torus, reference, tmp_path):
+    # the workers' memory would hold the whole torus: two workers get four slices (two even,
+    # two odd), the plan of --slices 4, and so its bytes
+    out = tmp_path / "wide.ply"
+    stats = mesh_file_streaming(wide_torus, out, Settings(), executor=DaskSliceExecutor(cluster.scheduler_address),
+                                workspace=tmp_path)
+    assert stats.slices == 2 * 2 == N_SLICES
+    assert out.read_bytes() == reference["wide"]
+
+
 def test_a_task_gets_its_share_of_the_cores_of_its_machine():
     two_here = {f"tcp://10.0.0.1:{port}": {"host": "10.0.0.1", "nthreads": 1} for port in (1, 2)}
     assert _threads_per_task(two_here, {"tcp://10.0.0.1:1": 8, "tcp://10.0.0.1:2": 8}) == 4

@@ -286,6 +286,22 @@ def test_memory_limit_is_shared_by_the_workers(tmp_path):
     assert streaming._plan(bounds, overlap, None, small, 2)[1] == 1
 
 
+def test_workers_with_room_for_the_whole_cloud_still_get_a_slice_each_round(tmp_path):
+    points, _ = torus_cloud(290, 48, major=3.0, minor=0.5)
+    path = write_ply_file(tmp_path / "t.ply", vertex_array(points))
+    bounds = scan_bounds(PlyVertexSource(path))
+    overlap = 0.2
+    roomy = streaming.WORKER_BASELINE_BYTES + 100 * len(points) * streaming.BYTES_PER_POINT
+    # one slice would fit a worker; three workers need six slices (three even, three odd)
+    assert streaming._plan(bounds, overlap, None, 0, 1, roomy)[0].n_slices == 1
+    assert streaming._plan(bounds, overlap, None, 0, 1, roomy, min_slices=6)[0].n_slices == 6
+    # a cloud too short for that many cores of two overlaps gets as many as fit
+    short = streaming._plan(bounds, overlap, None, 0, 1, roomy, min_slices=1000)[0]
+    assert short.n_slices == int((bounds.hi[short.axis] - bounds.lo[short.axis]) // (2 * overlap))
+    # a given slice count is kept
+    assert streaming._plan(bounds, overlap, 3, 0, 1, roomy, min_slices=6)[0].n_slices == 3
+
+
 def test_interrupt_stops_the_workers_and_leaves_nothing(tmp_path):
     src, out_dir = _torus_job(tmp_path)
     before = _pool_children()
