@@ -31,9 +31,11 @@ spanning forest over the pieces, whose edges are the seams), and each group of p
 rule the in-core run applies to a whole piece. Odd slices take their even neighbours'
 normals exactly where those wrote faces (behind the odd core and at the vertices of the
 initial faces), so pivoting continues from those faces with the normals they were made
-with, and turn their own normals to agree with the neighbours' on the rest of the
-shared bands: on noisy scans the propagated orientation differs between two slices in
-places within a piece, and a sign change right at a seam would leave a crack there.
+with, and orient the rest of their points again from those rows, along their own
+spanning forest (under the ``up`` rule the normals it prescribes keep their sign too):
+on scans the propagated orientation differs between two slices in places within a piece
+(a wall reached from the ground through another edge), and a sign change where the
+neighbour's decided rows end would leave a crack across the wall there.
 """
 
 from __future__ import annotations
@@ -569,9 +571,13 @@ def _start_from_neighbours(
     """Faces the even neighbours wrote in this odd slice's range, as local rows; adjusts ``nrm``.
 
     Where a neighbour wrote faces (its core, behind this slice's, and the vertices of
-    those faces) this slice pivots with exactly the neighbour's normals; on the other
-    points it shares with a neighbour its own normals are turned to agree with the
-    neighbour's, point by point.
+    those faces) this slice pivots with exactly the neighbour's normals. With normals
+    estimated in the first pass (``spool``), the orientation of the rest of the slice
+    then continues from those rows along the slice's own spanning forest
+    (:func:`~hybrid_mesher.normals.continue_orientation`), so a sheet keeps the side
+    its neighbours meshed it with however far it reaches into this slice; with normals
+    oriented towards a viewpoint, the other points a neighbour shares are turned to
+    agree with its normals, point by point.
     """
     plan = task.plan
     lo, hi = plan.core_range(task.index)
@@ -589,21 +595,38 @@ def _start_from_neighbours(
         initial = loc[(rows[loc] == faces).all(axis=1)]
     else:
         initial = np.zeros((0, 3), np.int64)
+    kept = None
     if task.normals_mode != "file":
         vertex = np.zeros(len(rows), bool)
         vertex[initial.ravel()] = True
+        # normals oriented over this slice's neighbour graph (not towards a viewpoint)
+        kept = np.zeros(len(rows), bool) if task.normals_mode == "spool" else None
         for _, srows, snormals in seams:
             pos = np.minimum(np.searchsorted(rows, srows), max(len(rows) - 1, 0))
             ok = rows[pos] == srows
             p = pos[ok]
             c = pts[p, plan.axis]
-            # where the neighbour wrote faces: its normals exactly; elsewhere in the band this
-            # slice's own (its neighbourhoods are whole there) turned to agree with it, so
-            # that the orientation does not change sign at the seam
+            # where the neighbour wrote faces: its normals exactly; elsewhere this slice's own
+            # (its neighbourhoods are whole there), continued from those or turned to agree
+            # with the neighbour's, so that the orientation does not change sign at the seam
             take = (c < lo) | (c >= hi) | vertex[p]
             nrm[p[take]] = snormals[ok][take]
+            if kept is not None:
+                kept[p[take]] = True
+                continue
             turn = ~take & (np.einsum("ij,ij->i", nrm[p], snormals[ok]) < 0)
             nrm[p[turn]] *= -1.0
+    if kept is not None and kept.any():
+        # the rest continues the neighbours' orientation along this slice's own spanning
+        # forest, from the rows they decided (and, under the up rule, the rows it prescribes):
+        # a sheet crossing the seam keeps one side however far it reaches into the slice,
+        # as a spanning tree over the whole cloud would orient it
+        from . import normals as normals_module
+
+        nrm[:] = normals_module.continue_orientation(
+            _centred(pts, task), nrm, kept, task.settings.normal_neighbors, rule=task.settings.orient,
+            workers=task.threads,
+        )
     return initial
 
 
@@ -967,14 +990,15 @@ def _result(future: Future, name: str) -> dict:
 
 
 def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int,
-          slice_memory: int | None = None) -> tuple[SlicePlan, int]:
+          slice_memory: int | None = None, min_slices: int = 1) -> tuple[SlicePlan, int]:
     """The slice plan and the number of processes to mesh it with.
 
     With a slice count given it is the plan (with cores at least ``MIN_CORE_OVERLAPS``
     overlaps wide). With ``slice_memory`` (an executor's workers: bytes one task may
-    use) each slice fits in it besides a worker's baseline. Otherwise the memory limit
-    is shared by all processes: each worker's baseline, and ``workers`` slices at the
-    same time; when that leaves too little room, fewer workers are used.
+    use) each slice fits in it besides a worker's baseline, and there are at least
+    ``min_slices`` when the cloud is long enough. Otherwise the memory limit is shared
+    by all processes: each worker's baseline, and ``workers`` slices at the same time;
+    when that leaves too little room, fewer workers are used.
     """
     common = {"bytes_per_point": BYTES_PER_POINT, "overlap": overlap, "min_core": MIN_CORE_OVERLAPS * overlap}
     if n_slices is not None:
@@ -987,13 +1011,19 @@ def _plan(bounds, overlap: float, n_slices: int | None, limit: int, workers: int
                 f"own {WORKER_BASELINE_BYTES // 2**20} MiB"
             )
         try:
-            return plan_slices_from_histogram(bounds, memory_limit_bytes=room, **common), workers
+            plan = plan_slices_from_histogram(bounds, memory_limit_bytes=room, **common)
         except ConfigError as e:
             raise ConfigError(str(e).replace(
                 f"--memory-limit of {room} bytes",
                 f"the workers' memory limit ({room} bytes per task after a worker's own "
                 f"{WORKER_BASELINE_BYTES // 2**20} MiB)", 1,
             )) from None
+        if plan.n_slices < min_slices:
+            # a worker's memory may hold the whole cloud: smaller slices, so that every
+            # worker has one in each round (the even slices, then the odd ones)
+            plan = max(plan, plan_slices_from_histogram(bounds, n_slices=min_slices, **common),
+                       key=lambda p: p.n_slices)
+        return plan, workers
     if limit <= BASELINE_BYTES:
         raise ConfigError(
             f"--memory-limit of {limit} bytes is too small: the program itself needs about "
@@ -1152,7 +1182,8 @@ def _run_streaming(in_path: Path, out_path: Path, output_path, input_path, setti
     overlap = OVERLAP_DIAMETERS * diameters[-1]
     limit = memory_limit if memory_limit is not None else default_memory_limit()
     plan, workers = _plan(bounds, overlap, n_slices, limit, int(workers),
-                          getattr(executor, "slice_memory", None) if executor is not None else None)
+                          getattr(executor, "slice_memory", None) if executor is not None else None,
+                          2 * int(getattr(executor, "capacity", 1) or 1))
     stats.slices = plan.n_slices
     if n_slices is not None and plan.n_slices < n_slices:
         length = float(bounds.hi[plan.axis] - bounds.lo[plan.axis])
