@@ -14,6 +14,8 @@ import logging
 import numba
 import numpy as np
 
+from .kernels import JIT_KERNEL
+
 __all__ = ["FRAGMENT_MAX_FACES", "fragment_faces", "warm_up"]
 
 logger = logging.getLogger(__name__)
@@ -24,7 +26,7 @@ FRAGMENT_MAX_FACES = 8
 FRAGMENT_MESH_RATIO = 100
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _face_roots(faces, n):
     """Union-find over the vertices joined by the faces' edges: the root vertex of each
     face's piece, (m,) int64. (scipy's ``connected_components`` over the same graph

@@ -1,4 +1,4 @@
-"""Open-addressing hash tables over int64 keys, for the compiled kernels.
+"""Open-addressing hash tables over int64 keys, and a sorted-key lookup, for the compiled kernels.
 
 One hash function serves every table of the package (the pivot's grid cells and edge
 lookups, the hole filler's added edges, the insertion's edge set, the half-edge twins):
@@ -11,19 +11,21 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["HASH_MULTIPLIER", "hash_slot", "table_slot"]
+from .kernels import JIT_HELPER
+
+__all__ = ["HASH_MULTIPLIER", "hash_slot", "key_in_sorted", "table_slot"]
 
 #: Fibonacci hashing multiplier (2^64 / golden ratio)
 HASH_MULTIPLIER = np.uint64(11400714819323198485)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def hash_slot(key, mask):
     """First slot of ``key`` in a table of ``mask + 1`` slots (a power of two)."""
     return np.int64(((np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)) & np.uint64(mask))
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def table_slot(table, key):
     """Slot of ``key`` (>= 0) in the table (-1 = empty), or the empty slot where it would go
     (linear probing)."""
@@ -32,3 +34,18 @@ def table_slot(table, key):
     while table[h] != -1 and table[h] != key:
         h = (h + 1) & mask
     return h
+
+
+@numba.njit(**JIT_HELPER)
+def key_in_sorted(keys, key):
+    """Whether ``key`` is in the sorted array ``keys`` (binary search; the kernels' own,
+    cheaper to compile than ``np.searchsorted``)."""
+    lo = 0
+    hi = keys.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo < keys.shape[0] and keys[lo] == key

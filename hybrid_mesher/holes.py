@@ -38,7 +38,8 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from .config import TOLERANCES
 from .errors import ConfigError, InputError
-from .hashing import table_slot
+from .hashing import key_in_sorted, table_slot
+from .kernels import JIT_HELPER, JIT_KERNEL
 from .topology import directed_edges, faces_touching, half_edge_twins, open_half_edges, vertex_mask
 
 __all__ = ["HoleFillResult", "fill_holes", "boundary_cycles"]
@@ -122,7 +123,7 @@ class _Boundary:
     cycle_closed: np.ndarray  # (n_cycles,) bool False for chains the walk could not close
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
     """Boundary edge leaving the end vertex of ``cur`` in the same face fan (-1 if none)."""
     h = he_next[b_he[cur]]
@@ -137,7 +138,7 @@ def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
     return -1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_area):
     """Unused boundary edge leaving the end of ``cur`` with the smallest clockwise turn from
     the reversed incoming edge, in the tangent plane of the incoming edge's face (-1 if none)."""
@@ -168,7 +169,7 @@ def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_are
     return best
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _walk_cycles(start_order, b_from, b_to, b_he, he_next, he_twin, he_bid, out_ptr, out_ids, vpos, b_area):
     """Chain boundary half-edges into cycles and split each at repeated vertices.
 
@@ -389,7 +390,7 @@ def boundary_cycles(points: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _segments_touch(ax, ay, bx, by, cx, cy, dx, dy, tol):
     """Do the closed segments a-b and c-d share a point? (orientations below ``tol`` count as 0)"""
     if max(ax, bx) < min(cx, dx) or max(cx, dx) < min(ax, bx):
@@ -414,7 +415,7 @@ def _segments_touch(ax, ay, bx, by, cx, cy, dx, dy, tol):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _polygon_is_simple(p, tol):
     """True when no two non-adjacent edges of the closed polygon ``p`` (k, 2) touch or cross."""
     k = p.shape[0]
@@ -429,7 +430,7 @@ def _polygon_is_simple(p, tol):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _polygons_touch(p, pid, q, qid, tol):
     """True when an edge of the closed polygon ``p`` touches an edge of ``q`` (both (k, 2)),
     except edges that share an end vertex (same id in ``pid`` and ``qid``) there."""
@@ -450,7 +451,7 @@ def _area2(p: np.ndarray) -> float:
     return float(x @ np.r_[y[1:], y[:1]] - np.r_[x[1:], x[:1]] @ y)
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _points_in_polygon(q, p):
     """Crossing-number test of points ``q`` (s, 2) against the closed polygon ``p`` (k, 2)."""
     k = p.shape[0]
@@ -468,7 +469,7 @@ def _points_in_polygon(q, p):
     return out
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _triangle_weight(p, i, m, j, k, nref, rim_normals, min_quality, rim_min_cos, shape_weight):
     """Cost of the patch triangle (j, m, i) of loop polygon ``p``; inf when it is unacceptable."""
     ax, ay, az = p[j, 0], p[j, 1], p[j, 2]
@@ -499,7 +500,7 @@ def _triangle_weight(p, i, m, j, k, nref, rim_normals, min_quality, rim_min_cos,
     return 0.5 * nlen + shape_weight * (l1 + l2 + l3)
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _dp_triangulation(p, nref, rim_normals, forbidden, min_quality, rim_min_cos, shape_weight):
     """Minimum-area triangulation of the closed 3-D polygon ``p`` (k, 3).
 
@@ -555,21 +556,7 @@ def _dp_triangulation(p, nref, rim_normals, forbidden, min_quality, rim_min_cos,
     return tris
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
-def _key_in_sorted(keys, key):
-    """Whether ``key`` is in the sorted array ``keys`` (binary search)."""
-    lo = 0
-    hi = keys.shape[0]
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if keys[mid] < key:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo < keys.shape[0] and keys[lo] == key
-
-
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys, n, added, min_quality, rim_min_cos, shape_weight, tris, ok):
     """Close loops by their minimum-area triangulation, one after the other.
 
@@ -613,7 +600,7 @@ def _fill_batch(P, loop_vertices, loop_starts, loop_nref, rim_normals, edge_keys
                     continue
                 vj = loop_vertices[s0 + j]
                 key = min(vi, vj) * n + max(vi, vj)
-                forbidden[i, j] = _key_in_sorted(edge_keys, key) or added[table_slot(added, key)] == key
+                forbidden[i, j] = key_in_sorted(edge_keys, key) or added[table_slot(added, key)] == key
         local = _dp_triangulation(p, nref, rim_normals[s0 : s0 + k], forbidden, min_quality, rim_min_cos, shape_weight)
         if local.shape[0] == 0:
             ok[l] = False

@@ -21,7 +21,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .geometry import triangle_edges
-from .hashing import hash_slot
+from .hashing import hash_slot, key_in_sorted
+from .kernels import JIT_HELPER, JIT_KERNEL
 from .topology import faces_touching, half_edge_twins, vertex_mask
 
 logger = logging.getLogger(__name__)
@@ -151,7 +152,7 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     return rows, np.flatnonzero(faces_touching(vertex_mask(len(points), faces[rows]), faces))
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _in_cells(points, vertices, lo, cell, dims, wanted):
     """(n,) bool: the ``vertices`` whose grid cell (``(i * dims + j) * dims + k``, indices
     from 1) is among the sorted keys ``wanted`` (one pass, no (n, 3) temporaries)."""
@@ -162,8 +163,7 @@ def _in_cells(points, vertices, lo, cell, dims, wanted):
         j = np.int64(math.floor((points[v, 1] - lo[1]) / cell)) + 1
         k = np.int64(math.floor((points[v, 2] - lo[2]) / cell)) + 1
         key = (i * dims + j) * dims + k
-        pos = np.searchsorted(wanted, key)
-        inside[v] = pos < wanted.shape[0] and wanted[pos] == key
+        inside[v] = key_in_sorted(wanted, key)
     return inside
 
 
@@ -186,7 +186,7 @@ def _work_adjacency(faces: np.ndarray, rows: np.ndarray, ring: np.ndarray, n_ver
 # which are at most a quarter of it, so every probe sequence ends.
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _edge_find(table, key):
     """Slot of ``key`` in the edge set, or -1."""
     mask = table.shape[0] - 1
@@ -200,7 +200,7 @@ def _edge_find(table, key):
         h = (h + 1) & mask
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _edge_put(table, fill, key):
     mask = table.shape[0] - 1
     h = hash_slot(key, mask)
@@ -221,7 +221,7 @@ def _edge_put(table, fill, key):
         h = (h + 1) & mask
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _edge_add(table, fill, key):
     _edge_put(table, fill, key)
     if fill[0] * 10 > table.shape[0] * 7:
@@ -232,26 +232,26 @@ def _edge_add(table, fill, key):
             _edge_put(table, fill, live[i])
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _edge_remove(table, key):
     slot = _edge_find(table, key)
     if slot >= 0:
         table[slot] = -2
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _edge_key(a, b, n):
     return (min(a, b) * n + max(a, b)) if a != b else -3
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _fill_edges(faces, nf, table, fill, n):
     for f in range(nf):
         for k in range(3):
             _edge_add(table, fill, _edge_key(np.int64(faces[f, k]), np.int64(faces[f, (k + 1) % 3]), n))
 
 
-@numba.njit("(float64[:, ::1], int64, int64, int64)", cache=True)
+@numba.njit("(float64[:, ::1], int64, int64, int64)", **JIT_HELPER)
 def _unit_normal(P, a, b, c):
     ex, ey, ez, fx, fy, fz, nx, ny, nz = triangle_edges(P, a, b, c)
     length = math.sqrt(nx * nx + ny * ny + nz * nz)
@@ -260,7 +260,7 @@ def _unit_normal(P, a, b, c):
     return nx / length, ny / length, nz / length
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _barycentric(P, a, b, c, q, rx, ry, rz):
     """Triangle (a, b, c) and point q seen along the unit direction r (q's normal).
 
@@ -280,7 +280,7 @@ def _barycentric(P, a, b, c, q, rx, ry, rz):
     return True, 1.0 - lb - lc, lb, lc, h
 
 
-@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64, int64, int64, int64)", cache=True)
+@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64, int64, int64, int64)", **JIT_HELPER)
 def _set_face(faces, nbr, f, a, b, c, across_ab, across_bc, across_ca):
     """Face ``f`` becomes (a, b, c), with the faces across its edges a-b, b-c and c-a."""
     faces[f, 0] = a
@@ -291,7 +291,7 @@ def _set_face(faces, nbr, f, a, b, c, across_ab, across_bc, across_ca):
     nbr[f, 2] = across_ca
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _local(faces, f, v):
     for j in range(3):
         if faces[f, j] == v:
@@ -299,7 +299,7 @@ def _local(faces, f, v):
     return -1
 
 
-@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64)", cache=True)
+@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64)", **JIT_HELPER)
 def _relink(faces, nbr, g, u, w, new):
     """In face g, point its edge u -> w at face ``new``."""
     if g < 0:
@@ -310,7 +310,7 @@ def _relink(faces, nbr, g, u, w, new):
             return
 
 
-@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64)", cache=True)
+@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64)", **JIT_HELPER)
 def _tangent_angle(P, x, u, w, mx, my, mz):
     """Angle at x of triangle (x, u, w) projected on the plane with unit normal m."""
     ax, ay, az, bx, by, bz, _, _, _ = triangle_edges(P, x, u, w)
@@ -328,7 +328,7 @@ def _tangent_angle(P, x, u, w, mx, my, mz):
     return math.atan2(abs(cx * mx + cy * my + cz * mz), ax * bx + ay * by + az * bz)
 
 
-@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64, float64)", cache=True)
+@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64, float64)", **JIT_HELPER)
 def _agrees(P, a, b, c, rx, ry, rz, min_cos):
     nx, ny, nz = _unit_normal(P, a, b, c)
     if nx == 0.0 and ny == 0.0 and nz == 0.0:
@@ -336,7 +336,7 @@ def _agrees(P, a, b, c, rx, ry, rz, min_cos):
     return nx * rx + ny * ry + nz * rz >= min_cos
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_HELPER)
 def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
     """Delaunay flip of the edge of face f opposite its vertex x; the other face, or -1.
 
@@ -379,7 +379,7 @@ def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
     return g
 
 
-@numba.njit(cache=True)
+@numba.njit(**JIT_KERNEL)
 def _insert_kernel(
     P, N, cand, start, faces, nbr, nf0, table, fill, max_dist, min_cos, flip_cos, edge_eps, vertex_eps, outside, stack,
     status,

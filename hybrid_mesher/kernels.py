@@ -28,13 +28,31 @@ import time
 from collections.abc import Iterator
 from typing import Callable, TextIO
 
-__all__ = ["configure_cache", "CompileReport", "compile_report", "kernels_cache_folder", "quiet_thread", "warm_up"]
+__all__ = [
+    "JIT_HELPER",
+    "JIT_KERNEL",
+    "configure_cache",
+    "CompileReport",
+    "compile_report",
+    "kernels_cache_folder",
+    "quiet_thread",
+    "warm_up",
+]
 
 logger = logging.getLogger(__name__)
 
 _PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
 #: the kernel modules, in the order a full warm-up loads them
 KERNEL_MODULES = ("pivot", "normals", "holes", "insertion")
+
+#: ``numba.njit`` options of every kernel called from Python. One set of options for all:
+#: numba compiles a library function a kernel calls (``np.empty``, ``np.zeros``, ``min``,
+#: ...) once per set of options of its callers, so mixed options compile them several
+#: times. No cfunc wrapper: no kernel is passed as a C function pointer.
+JIT_KERNEL = {"cache": True, "nogil": True, "no_cfunc_wrapper": True}
+#: ... and of every function called only from compiled code: no Python wrapper either
+#: (its arguments are never boxed or unboxed).
+JIT_HELPER = {**JIT_KERNEL, "no_cpython_wrapper": True}
 
 _configured = False
 _no_cache_warned = False

@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from .config import ORIENT_MODES
 from .errors import ConfigError, InputError
+from .kernels import JIT_HELPER, JIT_KERNEL
 
 __all__ = [
     "ORIENT_RULES",
@@ -160,7 +161,7 @@ class _Neighbours:
         return out
 
 
-@njit(cache=True, nogil=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@njit(**JIT_HELPER)
 def _smallest_eigenvector(a: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
     """Unit eigenvector of the smallest eigenvalue of a symmetric 3 x 3 matrix.
 
@@ -222,7 +223,7 @@ def _smallest_eigenvector(a: np.ndarray, v: np.ndarray, out: np.ndarray) -> None
         out[m] = v[m, best] / norm
 
 
-@njit(cache=True, nogil=True)
+@njit(**JIT_KERNEL)
 def _pca_kernel(points: np.ndarray, index: np.ndarray, start: int, stop: int, out: np.ndarray) -> None:
     """Smallest-eigenvalue eigenvector of each neighbourhood's covariance.
 
@@ -273,7 +274,7 @@ def _pca_kernel(points: np.ndarray, index: np.ndarray, start: int, stop: int, ou
         _smallest_eigenvector(a, v, out[i])
 
 
-@njit(cache=True, nogil=True)
+@njit(**JIT_KERNEL)
 def _edge_keys(
     points: np.ndarray,
     unit: np.ndarray,
@@ -341,7 +342,7 @@ def _edge_keys(
             agree[i, c] = -1 if dot < 0 else 1
 
 
-@njit(cache=True, nogil=True)
+@njit(**JIT_KERNEL)
 def _sorted_edges(key: np.ndarray, keep: np.ndarray, like: np.ndarray) -> np.ndarray:
     """Flat ids of the kept edges, by increasing key, ties by id (a stable counting sort).
 
@@ -381,7 +382,7 @@ def _pca_core(nb: _Neighbours, workers: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True, nogil=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@njit(**JIT_HELPER)
 def _find(parent: np.ndarray, parity: np.ndarray, x: int) -> tuple[int, int]:
     """Root of ``x`` and the sign of ``x`` relative to it, compressing the path."""
     r = x
@@ -401,7 +402,7 @@ def _find(parent: np.ndarray, parity: np.ndarray, x: int) -> tuple[int, int]:
     return r, p
 
 
-@njit(cache=True, nogil=True)
+@njit(**JIT_KERNEL)
 def _kruskal_signs(
     order: np.ndarray, index: np.ndarray, agree: np.ndarray, fixed: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -35,6 +35,7 @@ import numpy as np
 from .hashing import hash_slot
 from .config import TOLERANCES, Settings
 from .geometry import triangle_edges
+from .kernels import JIT_HELPER, JIT_KERNEL
 
 __all__ = ["PivotPass", "PivotResult", "ball_pivot", "warm_up"]
 
@@ -100,7 +101,7 @@ class _Grid:
     rows: np.ndarray
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _fill_hash(table, cell_keys):
     mask = table.shape[0] - 1
     for c in range(cell_keys.shape[0]):
@@ -111,7 +112,7 @@ def _fill_hash(table, cell_keys):
         table[h, 1] = c
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _hash_find(table, key):
     """Cell number of an occupied cell's key, or -1."""
     mask = table.shape[0] - 1
@@ -125,7 +126,7 @@ def _hash_find(table, key):
         h = (h + 1) & mask
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _cell_keys(points, origin, cell, strides, keys):
     """Key of each point's cell (one loop instead of several (n, 3) temporaries)."""
     for p in range(points.shape[0]):
@@ -136,7 +137,7 @@ def _cell_keys(points, origin, cell, strides, keys):
         )
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _fill_rows(uniq, starts, table, s1, s2, rows):
     """For each occupied cell, the ranges of its 9 rows of three neighbour cells (keys
     ``centre - 1 .. centre + 1`` with ``centre = key + s1 * dj + s2 * dk``); empty rows get
@@ -267,7 +268,7 @@ def _build_grid(points: np.ndarray, cell: float) -> _Grid:
 # --------------------------------------------------------------------------- kernel helpers
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _cell_of(x, y, z, origin, cell):
     return (
         np.int64(math.floor((x - origin[0]) / cell)),
@@ -276,7 +277,7 @@ def _cell_of(x, y, z, origin, cell):
     )
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _cell_number(i, j, k, dims, keys):
     """Number of the occupied cell (i, j, k), or -1 when it is empty or out of bounds."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
@@ -284,7 +285,7 @@ def _cell_number(i, j, k, dims, keys):
     return _hash_find(keys, i * dims[3] + j * dims[4] + k * dims[5])
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _cell_range(i, j, k, dims, keys, starts):
     """Range in ``order`` of the points in cell (i, j, k); empty when out of bounds."""
     c = _cell_number(i, j, k, dims, keys)
@@ -293,7 +294,7 @@ def _cell_range(i, j, k, dims, keys, starts):
     return starts[c], starts[c + 1]
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     """Range in ``order`` of block ``r`` of the 27 cells around cell (ci, cj, ck).
 
@@ -306,7 +307,7 @@ def _block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     return _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _block_points(here, ci, cj, ck, dims, keys, starts, rows):
     """Points in the 3 x 3 x 3 cells around cell (ci, cj, ck)."""
     total = 0
@@ -316,7 +317,7 @@ def _block_points(here, ci, cj, ck, dims, keys, starts, rows):
     return total
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
     ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(i), np.int64(j), np.int64(k))
@@ -336,7 +337,7 @@ def _circumcenter(P, i, j, k):
     return True, P[i, 0] + cx, P[i, 1] + cy, P[i, 2] + cz, r2, nx, ny, nz
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _ball_center(P, i, j, k, radius, side):
     """Center of the ball of ``radius`` through points i, j, k on the ``side`` (+1/-1) of
     the oriented normal (pj-pi)x(pk-pi). Returns ok, center, unit normal."""
@@ -354,7 +355,7 @@ def _ball_center(P, i, j, k, radius, side):
     return True, cx + h * nx, cy + h * ny, cz + h * nz, nx, ny, nz
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _find_edge(vhead, ev, enext, a, b):
     e = vhead[a]
     while e >= 0:
@@ -369,7 +370,7 @@ def _find_edge(vhead, ev, enext, a, b):
     return -1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _on_front(vhead, ev, enext, enf, v):
     """True when vertex v has an incident edge used by only one face."""
     e = vhead[v]
@@ -380,7 +381,7 @@ def _on_front(vhead, ev, enext, enf, v):
     return False
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _new_edge(a, b, opp, ev, eopp, eopp2, enf, enext, vhead, counters, stamp):
     e = counters[4]
     if e >= 0:  # a released slot
@@ -403,7 +404,7 @@ def _new_edge(a, b, opp, ev, eopp, eopp2, enf, enext, vhead, counters, stamp):
     return e
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _push(queue, inq, counters, e):
     if inq[e]:
         return
@@ -413,7 +414,7 @@ def _push(queue, inq, counters, e):
     inq[e] = True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _unlink(v, e, ev, enext, vhead):
     """Take edge e out of vertex v's list (v is closed: an empty list becomes -2)."""
     prev = -1
@@ -430,7 +431,7 @@ def _unlink(v, e, ev, enext, vhead):
         enext[prev, 1] = nxt
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _release_edge(e, ev, enf, enext, vhead, counters):
     """Free the slot of an interior edge between two closed vertices."""
     _unlink(ev[e, 0], e, ev, enext, vhead)
@@ -441,7 +442,7 @@ def _release_edge(e, ev, enf, enext, vhead, counters):
     counters[7] += 1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _release_vertex(u, ev, enf, enext, vhead, counters, inq):
     """Vertex u has no front edge left, so no face will ever be added at it: free its edges
     whose other end is closed too (no test looks at edges between closed vertices).
@@ -455,7 +456,7 @@ def _release_vertex(u, ev, enf, enext, vhead, counters, inq):
         e = nxt
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, release):
     """Append triangle (a, b, c); glue to existing front edges, create the others; with
     ``release``, free the edges around vertices it closes."""
@@ -482,7 +483,7 @@ def _add_face(a, b, c, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queu
                 _release_vertex(u, ev, enf, enext, vhead, counters, inq)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _inside_wedge(P, v, p, q, dx, dy, dz):
     """Does direction d from v point into triangle (v, p, q) (strictly, near its plane)?"""
     ax, ay, az, bx, by, bz, nx, ny, nz = triangle_edges(P, np.int64(v), np.int64(p), np.int64(q))
@@ -498,7 +499,7 @@ def _inside_wedge(P, v, p, q, dx, dy, dz):
     return h * h < 0.5 * nl2 * d2
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _sector_free(P, v, w, vhead, ev, eopp, eopp2, enf, enext):
     """True when the new edge v-w does not run into any face around v."""
     dx = P[w, 0] - P[v, 0]
@@ -522,7 +523,7 @@ def _sector_free(P, v, w, vhead, ev, eopp, eopp2, enf, enext):
     return True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
     """True when no edge at v runs into the new face's corner (v, p, q).
 
@@ -571,7 +572,7 @@ def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
     return True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     """Can triangle (a, b, k) be added without breaking edge-manifoldness or orientation,
     and without overlapping the faces around its vertices?
@@ -608,7 +609,7 @@ def _face_allowed(P, N, a, b, k, vhead, ev, eopp, eopp2, enext, enf):
     return True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _turn(y, x, eps):
     """How far the ball turns to reach direction (x, y), as a number in [0, 4) growing with
     the angle over [0, 2 pi) (a "diamond angle": a division instead of an arc tangent; only
@@ -624,7 +625,7 @@ def _turn(y, x, eps):
     return 3.0 + x / (x - y)
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, side, min_agree, fold_cos, eps, max_block):
     """Pivot the ball around front edge e; return the first point it hits (or -1).
 
@@ -712,7 +713,7 @@ def _pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, row
     return best
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
     """Close the front at edge e = a->b with a neighbouring front vertex.
 
@@ -772,7 +773,7 @@ def _close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos):
     return best
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, starts, rows, order, margin):
     lim = (radius * (1.0 - margin)) ** 2
     ci, cj, ck = _cell_of(cx, cy, cz, origin, cell)
@@ -804,7 +805,7 @@ _NO_BLOCK_LIMIT = np.iinfo(np.int64).max
 SEED_NEIGHBOURS = 16
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _find_seed(
     P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, own_lo, own_hi,
     max_block,
@@ -882,13 +883,13 @@ def _find_seed(
     return -1, -1, -1
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _room(ev, counters):
     """Edge slots left: never used, or released."""
     return ev.shape[0] - counters[1] + counters[7]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _run_pass(
     P,
     N,
@@ -913,7 +914,6 @@ def _run_pass(
     stamp,
     own_lo,
     own_hi,
-    resume,
     rotate,
     fold_cos,
     eps,
@@ -921,33 +921,19 @@ def _run_pass(
     max_neighbors,
     max_block,
 ):
-    """One pass at one ball radius: pivot every front edge, then seed new components.
+    """One pass at one ball radius: pivot every queued front edge, then seed new components
+    (the caller queues the front first, :func:`_queue_front`).
 
     Only vertices in [own_lo, own_hi) get faces; where the ball first touches another
     point, the edge stays on the front for a later pass over all points. Runs without the
     GIL, so regions (disjoint owned ranges) can be pivoted by parallel threads.
     Returns (triangles added, seeds, status) with status 1 when the capacity ran out before
-    the next step: the caller grows the arrays and calls again with ``resume``, which goes on
-    exactly where this call stopped."""
+    the next step: the caller grows the arrays and calls again, which goes on exactly where
+    this call stopped."""
     start_faces = counters[0]
     n_seeds = 0
     nb = np.empty(max_neighbors, dtype=np.int64)
     nbd = np.empty(max_neighbors, dtype=np.float64)
-    if not resume:
-        # every current front edge gets another chance with this ball, oldest first
-        m = 0
-        for e in range(counters[1]):
-            if enf[e] == 1:
-                m += 1
-        front = np.empty(m, np.int64)
-        m = 0
-        for e in range(counters[1]):
-            if enf[e] == 1:
-                front[m] = e
-                m += 1
-        for e in front[np.argsort(stamp[front])]:
-            _push(queue, inq, counters, e)
-        counters[5] = 0
     while True:
         while counters[3] > 0:
             if counters[0] + 1 > faces.shape[0] or _room(ev, counters) < 2:
@@ -1004,7 +990,7 @@ def _run_pass(
     return counters[0] - start_faces, n_seeds, 0
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _load_faces(init, start, faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp):
     """Enter faces ``init[start:]`` into the edge structure. Returns the number of faces
     entered so far: less than ``len(init)`` when the capacity ran out (grow, call again)."""
@@ -1097,6 +1083,20 @@ class _Front:
         return np.unique(self.ev[:ne][self.enf[:ne] == 1])
 
 
+def _queue_front(front: _Front) -> None:
+    """Give every front edge another chance with the next ball, oldest first: appended to
+    the queue in order of creation (an edge queued already keeps its place), and the seed
+    search starts over. (Here rather than in the kernel: numpy's sort, not a compiled one.)"""
+    c = front.counters
+    edges = np.flatnonzero(front.enf[: c[1]] == 1)
+    edges = edges[np.argsort(front.stamp[edges], kind="stable")]  # (stamps are distinct)
+    edges = edges[~front.inq[edges]]
+    front.queue[(c[2] + c[3] + np.arange(len(edges))) % len(front.queue)] = edges
+    front.inq[edges] = True
+    c[3] += len(edges)
+    c[5] = 0
+
+
 def _pass(
     P, N, radius: float, grid: _Grid, front: _Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int],
     max_block: int = -1,
@@ -1109,7 +1109,7 @@ def _pass(
     if max_block < 0:
         max_block = _NO_BLOCK_LIMIT
     added = seeds = 0
-    resume = False
+    _queue_front(front)
     while True:
         a, s, status = _run_pass(
             P,
@@ -1125,7 +1125,6 @@ def _pass(
             *front.arrays(),
             own[0],
             own[1],
-            resume,
             rotate_ball,
             -0.5,
             TOLERANCES.angle_epsilon,
@@ -1137,7 +1136,6 @@ def _pass(
         if not status:
             return added, seeds
         front.grow()
-        resume = True
 
 
 def _load(front: _Front, faces: np.ndarray) -> None:
@@ -1216,7 +1214,7 @@ def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np
     return merged
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _permute_rows(a, b, perm, inverse):
     """Reorder the rows of a and b in place, following the cycles of ``perm`` (no copy of
     the arrays): ``a[i] = a[perm[i]]`` for all i at once, or with ``inverse``
@@ -1259,7 +1257,7 @@ def _permute_rows(a, b, perm, inverse):
                 j = k
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def _renumber(faces, perm):
     """Vertex numbers of the sorted cloud to the input's, in place."""
     for f in range(faces.shape[0]):

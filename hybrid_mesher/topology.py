@@ -9,6 +9,7 @@ import numba
 import numpy as np
 
 from .hashing import table_slot
+from .kernels import JIT_KERNEL
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
            "faces_touching", "boundary_edges", "boundary_loops"]
@@ -33,7 +34,7 @@ def directed_edges(faces: np.ndarray) -> np.ndarray:
     return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def half_edge_twins(keys, reversed_keys):
     """For each half-edge (directed key ``from * n + to``, all >= 0), the one half-edge with
     its reversed key, or -1 when there is none or several, or when its own key repeats
@@ -61,7 +62,7 @@ def half_edge_twins(keys, reversed_keys):
     return twin
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**JIT_KERNEL)
 def open_half_edges(faces, n):
     """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j) lies in no other
     face. Faces are listed by vertex (a counting sort), and each edge a -> b is looked
