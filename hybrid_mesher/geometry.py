@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numba
 
-from .kernels import JIT_HELPER
+from .kernels import JIT_TYPED_HELPER
 
 __all__ = ["triangle_edges"]
 
 
-@numba.njit("(float64[:, ::1], int64, int64, int64)", **JIT_HELPER)
+@numba.njit("(float64[:, ::1], int64, int64, int64)", **JIT_TYPED_HELPER)
 def triangle_edges(P, i, j, k):
     """Edge vectors of triangle (i, j, k) of the points ``P`` ((n, 3) float64) from corner i,
     and their cross product: ``a = P[j] - P[i]``, ``b = P[k] - P[i]``, ``n = a x b``

@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import triangle_edges
 from .hashing import hash_slot, key_in_sorted
-from .kernels import JIT_HELPER, JIT_KERNEL
+from .kernels import JIT_HELPER, JIT_KERNEL, JIT_TYPED_HELPER
 from .topology import faces_touching, half_edge_twins, vertex_mask
 
 logger = logging.getLogger(__name__)
@@ -251,7 +251,7 @@ def _fill_edges(faces, nf, table, fill, n):
             _edge_add(table, fill, _edge_key(np.int64(faces[f, k]), np.int64(faces[f, (k + 1) % 3]), n))
 
 
-@numba.njit("(float64[:, ::1], int64, int64, int64)", **JIT_HELPER)
+@numba.njit("(float64[:, ::1], int64, int64, int64)", **JIT_TYPED_HELPER)
 def _unit_normal(P, a, b, c):
     ex, ey, ez, fx, fy, fz, nx, ny, nz = triangle_edges(P, a, b, c)
     length = math.sqrt(nx * nx + ny * ny + nz * nz)
@@ -280,7 +280,7 @@ def _barycentric(P, a, b, c, q, rx, ry, rz):
     return True, 1.0 - lb - lc, lb, lc, h
 
 
-@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64, int64, int64, int64)", **JIT_HELPER)
+@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64, int64, int64, int64)", **JIT_TYPED_HELPER)
 def _set_face(faces, nbr, f, a, b, c, across_ab, across_bc, across_ca):
     """Face ``f`` becomes (a, b, c), with the faces across its edges a-b, b-c and c-a."""
     faces[f, 0] = a
@@ -299,7 +299,7 @@ def _local(faces, f, v):
     return -1
 
 
-@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64)", **JIT_HELPER)
+@numba.njit("(int32[:, ::1], int32[:, ::1], int64, int64, int64, int64)", **JIT_TYPED_HELPER)
 def _relink(faces, nbr, g, u, w, new):
     """In face g, point its edge u -> w at face ``new``."""
     if g < 0:
@@ -310,7 +310,7 @@ def _relink(faces, nbr, g, u, w, new):
             return
 
 
-@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64)", **JIT_HELPER)
+@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64)", **JIT_TYPED_HELPER)
 def _tangent_angle(P, x, u, w, mx, my, mz):
     """Angle at x of triangle (x, u, w) projected on the plane with unit normal m."""
     ax, ay, az, bx, by, bz, _, _, _ = triangle_edges(P, x, u, w)
@@ -328,7 +328,7 @@ def _tangent_angle(P, x, u, w, mx, my, mz):
     return math.atan2(abs(cx * mx + cy * my + cz * mz), ax * bx + ay * by + az * bz)
 
 
-@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64, float64)", **JIT_HELPER)
+@numba.njit("(float64[:, ::1], int64, int64, int64, float64, float64, float64, float64)", **JIT_TYPED_HELPER)
 def _agrees(P, a, b, c, rx, ry, rz, min_cos):
     nx, ny, nz = _unit_normal(P, a, b, c)
     if nx == 0.0 and ny == 0.0 and nz == 0.0:

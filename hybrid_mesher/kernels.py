@@ -31,6 +31,7 @@ from typing import Callable, TextIO
 __all__ = [
     "JIT_HELPER",
     "JIT_KERNEL",
+    "JIT_TYPED_HELPER",
     "configure_cache",
     "CompileReport",
     "compile_report",
@@ -51,8 +52,12 @@ KERNEL_MODULES = ("pivot", "normals", "holes", "insertion")
 #: times. No cfunc wrapper: no kernel is passed as a C function pointer.
 JIT_KERNEL = {"cache": True, "nogil": True, "no_cfunc_wrapper": True}
 #: ... and of every function called only from compiled code: no Python wrapper either
-#: (its arguments are never boxed or unboxed).
-JIT_HELPER = {**JIT_KERNEL, "no_cpython_wrapper": True}
+#: (its arguments are never boxed or unboxed), and not cached: a cached kernel holds the
+#: code of the helpers it calls, so a helper's own cache entry would never be read.
+JIT_HELPER = {**JIT_KERNEL, "cache": False, "no_cpython_wrapper": True}
+#: ... but a helper with an explicit signature is compiled when its module is imported:
+#: cached, so that later imports load it.
+JIT_TYPED_HELPER = {**JIT_HELPER, "cache": True}
 
 _configured = False
 _no_cache_warned = False
@@ -290,12 +295,18 @@ def _listen() -> None:
     from numba.core import event
 
     class Listener(event.Listener):
+        where: str | None = None
+
         def on_start(self, ev) -> None:
             if not _reports:
                 return
-            where = dispatcher_cache_folder(ev.data["dispatcher"])
+            dispatcher = ev.data["dispatcher"]
+            if getattr(dispatcher, "targetoptions", {}).get("cache", False):
+                self.where = dispatcher_cache_folder(dispatcher)
+            # else a helper (or numba's own function), never cached: it is compiled within
+            # a kernel's compilation, and goes where that kernel goes
             for report in list(_reports):
-                report.started(where)
+                report.started(self.where)
 
         def on_end(self, ev) -> None:
             pass
