@@ -142,26 +142,42 @@ def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
 def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_area):
     """Unused boundary edge leaving the end of ``cur`` with the smallest clockwise turn from
     the reversed incoming edge, in the tangent plane of the incoming edge's face (-1 if none)."""
+    # (in scalars: array expressions would each compile a loop of their own)
     v = b_to[cur]
     u = b_from[cur]
-    n = b_area[cur]
-    nn = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    nx = b_area[cur, 0]
+    ny = b_area[cur, 1]
+    nz = b_area[cur, 2]
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
     if nn > 0.0:
-        n = n / nn
-    a = vpos[u] - vpos[v]
-    a = a - (a[0] * n[0] + a[1] * n[1] + a[2] * n[2]) * n
+        nx = nx / nn
+        ny = ny / nn
+        nz = nz / nn
+    ax = vpos[u, 0] - vpos[v, 0]
+    ay = vpos[u, 1] - vpos[v, 1]
+    az = vpos[u, 2] - vpos[v, 2]
+    h = ax * nx + ay * ny + az * nz
+    ax = ax - h * nx
+    ay = ay - h * ny
+    az = az - h * nz
     best = -1
     best_turn = 10.0
     for q in range(out_ptr[v], out_ptr[v + 1]):
         c = out_ids[q]
         if used[c] and c != start:
             continue
-        b = vpos[b_to[c]] - vpos[v]
-        b = b - (b[0] * n[0] + b[1] * n[1] + b[2] * n[2]) * n
-        cx = a[1] * b[2] - a[2] * b[1]
-        cy = a[2] * b[0] - a[0] * b[2]
-        cz = a[0] * b[1] - a[1] * b[0]
-        ccw = math.atan2(cx * n[0] + cy * n[1] + cz * n[2], a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+        w = b_to[c]
+        bx = vpos[w, 0] - vpos[v, 0]
+        by = vpos[w, 1] - vpos[v, 1]
+        bz = vpos[w, 2] - vpos[v, 2]
+        h = bx * nx + by * ny + bz * nz
+        bx = bx - h * nx
+        by = by - h * ny
+        bz = bz - h * nz
+        cx = ay * bz - az * by
+        cy = az * bx - ax * bz
+        cz = ax * by - ay * bx
+        ccw = math.atan2(cx * nx + cy * ny + cz * nz, ax * bx + ay * by + az * bz)
         turn = -ccw if ccw < 0.0 else 2.0 * math.pi - ccw  # clockwise angle in (0, 2 pi]
         if turn < best_turn:
             best_turn = turn

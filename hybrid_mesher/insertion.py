@@ -225,7 +225,16 @@ def _edge_put(table, fill, key):
 def _edge_add(table, fill, key):
     _edge_put(table, fill, key)
     if fill[0] * 10 > table.shape[0] * 7:
-        live = table[table >= 0].copy()
+        m = 0
+        for i in range(table.shape[0]):
+            if table[i] >= 0:
+                m += 1
+        live = np.empty(m, np.int64)  # (a loop, not a compiled array expression)
+        m = 0
+        for i in range(table.shape[0]):
+            if table[i] >= 0:
+                live[m] = table[i]
+                m += 1
         table[:] = -1
         fill[0] = 0
         for i in range(live.shape[0]):
