@@ -294,6 +294,8 @@ def _listen() -> None:
     global _listening
     from numba.core import event
 
+    from numba.core.caching import NullCache
+
     class Listener(event.Listener):
         where: str | None = None
 
@@ -301,7 +303,7 @@ def _listen() -> None:
             if not _reports:
                 return
             dispatcher = ev.data["dispatcher"]
-            if getattr(dispatcher, "targetoptions", {}).get("cache", False):
+            if not isinstance(getattr(dispatcher, "_cache", None), NullCache):
                 self.where = dispatcher_cache_folder(dispatcher)
             # else a helper (or numba's own function), never cached: it is compiled within
             # a kernel's compilation, and goes where that kernel goes

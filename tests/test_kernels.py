@@ -29,7 +29,7 @@ from conftest import EXAMPLE_CLOUD
 
 import hybrid_mesher
 from hybrid_mesher.cli import main
-from hybrid_mesher.kernels import CompileReport
+from hybrid_mesher.kernels import CompileReport, compile_report, dispatcher_cache_folder
 
 # Runs the command in a fresh interpreter with every numba cache folder unwritable and
 # writes the compilations, per kernel, as JSON.
@@ -159,6 +159,36 @@ def test_compile_report_plain_stream_gets_one_line():
         report.started("/cache/folder")
     report.close()
     assert stream.getvalue() == "compiling the numba kernels, once (cached in /cache/folder) ...\n"
+
+
+def test_compile_line_names_the_kernels_cache_folder_not_a_helpers(tmp_path, monkeypatch):
+    # a cached kernel calling a helper that is not cached (as the package's helpers are):
+    # the line says where the kernel goes, whichever compilation comes first
+    (tmp_path / "tiny_kernels.py").write_text(
+        textwrap.dedent(
+            """
+            import numba
+
+            @numba.njit(cache=False, no_cpython_wrapper=True)
+            def helper(x):
+                return x + 1
+
+            @numba.njit(cache=True)
+            def kernel(x):
+                return helper(x) * 2
+            """
+        )
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import tiny_kernels
+
+    folder = dispatcher_cache_folder(tiny_kernels.kernel)  # (the tmp folder, or NUMBA_CACHE_DIR)
+    assert folder is not None
+    stream = io.StringIO()
+    with compile_report(CompileReport(stream)) as report:
+        assert tiny_kernels.kernel(np.int64(3)) == 8
+    assert report.count >= 2
+    assert stream.getvalue() == f"compiling the numba kernels, once (cached in {folder}) ...\n"
 
 
 def test_compile_report_on_a_terminal_counts_then_keeps_one_line():
