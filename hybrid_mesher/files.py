@@ -72,7 +72,7 @@ def _warm_up_pivot() -> None:
         from .pivot import warm_up
 
         with quiet_thread():  # its tiny passes are not the run's
-            warm_up(initial_faces=False)  # (the kernel for given faces: loaded when needed)
+            warm_up()  # (not the kernel for given faces: loaded when needed)
             warm_up_fragments()
     except Exception:  # the pivot loads its kernels itself when called, and reports its own errors
         logger.debug("pivot warm-up failed", exc_info=True)

@@ -293,7 +293,6 @@ def _listen() -> None:
     """Register the one listener that feeds the active reports (once per process)."""
     global _listening
     from numba.core import event
-
     from numba.core.caching import NullCache
 
     class Listener(event.Listener):
@@ -359,7 +358,7 @@ def warm_up(modules: tuple[str, ...] = KERNEL_MODULES) -> int:
         if "pivot" in modules:
             from . import pivot
 
-            pivot.warm_up()
+            pivot.warm_up(initial_faces=True)
         if "normals" in modules or "holes" in modules:
             from .config import Settings
             from .core import reconstruct

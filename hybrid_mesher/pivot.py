@@ -1459,12 +1459,12 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
     return PivotResult(faces, passes, boundary, boundary_vertices)
 
 
-def warm_up(initial_faces: bool = True) -> None:
+def warm_up(initial_faces: bool = False) -> None:
     """Load the compiled kernels (from numba's cache; compiled on the very first run) by
     pivoting a tiny cloud, so that a caller can overlap this fixed cost with reading its
-    input. Loads the same specialisations as :func:`ball_pivot` on real clouds; with
-    ``initial_faces`` False, not the kernel that enters given faces (scan sets, slices),
-    which a first run then compiles only if it needs it."""
+    input. Loads the same specialisations as :func:`ball_pivot` on real clouds; the kernel
+    that enters given faces (scan sets, slices) only with ``initial_faces``: otherwise a
+    first run compiles it only if it needs it."""
     t = np.linspace(0.0, 1.0, 5)
     grid = np.stack(np.meshgrid(t, t), axis=-1).reshape(-1, 2)
     points = np.column_stack([grid, np.zeros(len(grid))])
