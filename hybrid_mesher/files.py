@@ -65,13 +65,18 @@ _warm_up_thread: threading.Thread | None = None
 
 
 def _warm_up_pivot() -> None:
-    """Load the pivot's compiled kernels (and numba); any failure is left to the real call."""
+    """Load the pivot's compiled kernels (and numba) when they are cached; any failure is
+    left to the real call. Nothing is compiled here on a first run: the run compiles what
+    it needs in its own thread, which costs less (measured: about 1.5 CPU-s less system
+    time, in CPython's mapping and unmapping of frame-stack chunks)."""
     try:
+        from . import kernels
         from .fragments import warm_up as warm_up_fragments
-        from .kernels import quiet_thread
-        from .pivot import warm_up
+        from .pivot import _run_pass, warm_up
 
-        with quiet_thread():  # its tiny passes are not the run's
+        if not kernels.dispatcher_is_cached(_run_pass):
+            return
+        with kernels.quiet_thread():  # its tiny passes are not the run's
             warm_up()  # (not the kernel for given faces: loaded when needed)
             warm_up_fragments()
     except Exception:  # the pivot loads its kernels itself when called, and reports its own errors

@@ -35,6 +35,7 @@ __all__ = [
     "configure_cache",
     "CompileReport",
     "compile_report",
+    "dispatcher_is_cached",
     "kernels_cache_folder",
     "quiet_thread",
     "warm_up",
@@ -144,6 +145,15 @@ def dispatcher_cache_folder(dispatcher) -> str | None:
     if _read_only_locator is not None and isinstance(getattr(impl, "locator", None), _read_only_locator):
         return None
     return getattr(cache, "cache_path", None)
+
+
+def dispatcher_is_cached(dispatcher) -> bool:
+    """Whether numba's cache holds compilations of ``dispatcher`` (its index file exists;
+    they may still be stale); ``True`` when that cannot be told."""
+    try:
+        return os.path.exists(dispatcher._cache._cache_file._index_path)
+    except AttributeError:
+        return True
 
 
 def kernels_cache_folder() -> str | None:

@@ -210,12 +210,29 @@ def test_workers_are_passed_to_the_reconstruction(tmp_path, stub):
     assert [c["workers"] for c in stub.calls] == [1, 2]
 
 
+def test_the_background_warm_up_compiles_nothing_on_a_first_run(tmp_path, stub, monkeypatch):
+    # with no kernels cached yet, the run compiles what it needs itself, in its own thread
+    import hybrid_mesher.files as files_module
+    import hybrid_mesher.kernels as kernels_module
+    import hybrid_mesher.pivot as pivot_module
+
+    asked, tried = [], []
+    monkeypatch.setattr(kernels_module, "dispatcher_is_cached", lambda dispatcher: asked.append(dispatcher) or False)
+    monkeypatch.setattr(pivot_module, "warm_up", lambda *args, **kwargs: tried.append(1))
+    monkeypatch.setattr(files_module, "_warm_up_thread", None)
+    points, _ = sphere_cloud(25)
+    mesh_file(write_ply_file(tmp_path / "in.ply", vertex_array(points)), tmp_path / "a.ply")
+    files_module._warm_up_thread.join(10.0)
+    assert asked == [pivot_module._run_pass] and tried == []
+
+
 def test_a_failing_warm_up_changes_nothing(tmp_path, stub, monkeypatch, caplog):
     # the kernels are loaded in the background while the input is read; if that fails,
     # nothing is reported and the run is the same (the pivot loads them itself)
     import threading
 
     import hybrid_mesher.files as files_module
+    import hybrid_mesher.kernels as kernels_module
     import hybrid_mesher.pivot as pivot_module
 
     tried = []
@@ -225,6 +242,7 @@ def test_a_failing_warm_up_changes_nothing(tmp_path, stub, monkeypatch, caplog):
         raise RuntimeError("no kernels")
 
     monkeypatch.setattr(pivot_module, "warm_up", broken)
+    monkeypatch.setattr(kernels_module, "dispatcher_is_cached", lambda dispatcher: True)
     monkeypatch.setattr(files_module, "_warm_up_thread", None)
     uncaught = []
     monkeypatch.setattr(threading, "excepthook", uncaught.append)
