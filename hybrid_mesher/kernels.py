@@ -1,7 +1,7 @@
 """The compiled (numba) kernels as a whole: where they are cached, what is said while they compile.
 
-The kernels are compiled on their first use in a new installation (45 to 60 s
-of CPU) and cached; later runs load them in a fraction of a second. numba caches a
+The kernels are compiled on their first use in a new installation (about 26 s
+of CPU for the example cloud's run) and cached; later runs load them in a fraction of a second. numba caches a
 function next to its source (``__pycache__`` in the package folder) when that folder is
 writable, else in the per-user cache (``~/.cache/numba``), or wherever
 ``NUMBA_CACHE_DIR`` says. When none of these can be written, numba refuses to define the
