@@ -1,7 +1,7 @@
 """The compiled (numba) kernels as a whole: where they are cached, what is said while they compile.
 
-The kernels are compiled on their first use in a new installation (45 to 60 s
-of CPU) and cached; later runs load them in a fraction of a second. numba caches a
+The kernels are compiled on their first use in a new installation (about 26 s
+of CPU for the example cloud's run) and cached; later runs load them in a fraction of a second. numba caches a
 function next to its source (``__pycache__`` in the package folder) when that folder is
 writable, else in the per-user cache (``~/.cache/numba``), or wherever
 ``NUMBA_CACHE_DIR`` says. When none of these can be written, numba refuses to define the
@@ -28,13 +28,37 @@ import time
 from collections.abc import Iterator
 from typing import Callable, TextIO
 
-__all__ = ["configure_cache", "CompileReport", "compile_report", "kernels_cache_folder", "quiet_thread", "warm_up"]
+__all__ = [
+    "JIT_HELPER",
+    "JIT_KERNEL",
+    "JIT_TYPED_HELPER",
+    "configure_cache",
+    "CompileReport",
+    "compile_report",
+    "dispatcher_is_cached",
+    "kernels_cache_folder",
+    "quiet_thread",
+    "warm_up",
+]
 
 logger = logging.getLogger(__name__)
 
 _PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
 #: the kernel modules, in the order a full warm-up loads them
 KERNEL_MODULES = ("pivot", "normals", "holes", "insertion")
+
+#: ``numba.njit`` options of every kernel called from Python. One set of options for all:
+#: numba compiles a library function a kernel calls (``np.empty``, ``np.zeros``, ``min``,
+#: ...) once per set of options of its callers, so mixed options compile them several
+#: times. No cfunc wrapper: no kernel is passed as a C function pointer.
+JIT_KERNEL = {"cache": True, "nogil": True, "no_cfunc_wrapper": True}
+#: ... and of every function called only from compiled code: no Python wrapper either
+#: (its arguments are never boxed or unboxed), and not cached: a cached kernel holds the
+#: code of the helpers it calls, so a helper's own cache entry would never be read.
+JIT_HELPER = {**JIT_KERNEL, "cache": False, "no_cpython_wrapper": True}
+#: ... but a helper with an explicit signature is compiled when its module is imported:
+#: cached, so that later imports load it.
+JIT_TYPED_HELPER = {**JIT_HELPER, "cache": True}
 
 _configured = False
 _no_cache_warned = False
@@ -121,6 +145,15 @@ def dispatcher_cache_folder(dispatcher) -> str | None:
     if _read_only_locator is not None and isinstance(getattr(impl, "locator", None), _read_only_locator):
         return None
     return getattr(cache, "cache_path", None)
+
+
+def dispatcher_is_cached(dispatcher) -> bool:
+    """Whether numba's cache holds compilations of ``dispatcher`` (its index file exists;
+    they may still be stale); ``True`` when that cannot be told."""
+    try:
+        return os.path.exists(dispatcher._cache._cache_file._index_path)
+    except AttributeError:
+        return True
 
 
 def kernels_cache_folder() -> str | None:
@@ -270,14 +303,21 @@ def _listen() -> None:
     """Register the one listener that feeds the active reports (once per process)."""
     global _listening
     from numba.core import event
+    from numba.core.caching import NullCache
 
     class Listener(event.Listener):
+        where: str | None = None
+
         def on_start(self, ev) -> None:
             if not _reports:
                 return
-            where = dispatcher_cache_folder(ev.data["dispatcher"])
+            dispatcher = ev.data["dispatcher"]
+            if not isinstance(getattr(dispatcher, "_cache", None), NullCache):
+                self.where = dispatcher_cache_folder(dispatcher)
+            # else a helper (or numba's own function), never cached: it is compiled within
+            # a kernel's compilation, and goes where that kernel goes
             for report in list(_reports):
-                report.started(where)
+                report.started(self.where)
 
         def on_end(self, ev) -> None:
             pass
@@ -328,7 +368,7 @@ def warm_up(modules: tuple[str, ...] = KERNEL_MODULES) -> int:
         if "pivot" in modules:
             from . import pivot
 
-            pivot.warm_up()
+            pivot.warm_up(initial_faces=True)
         if "normals" in modules or "holes" in modules:
             from .config import Settings
             from .core import reconstruct
