@@ -139,16 +139,6 @@ def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
 
 
 @numba.njit(**JIT_HELPER)
-def _in_plane(vpos, v, u, nx, ny, nz):
-    """The vector from vertex v to vertex u, less its part along the unit normal n."""
-    ax = vpos[u, 0] - vpos[v, 0]
-    ay = vpos[u, 1] - vpos[v, 1]
-    az = vpos[u, 2] - vpos[v, 2]
-    h = ax * nx + ay * ny + az * nz
-    return ax - h * nx, ay - h * ny, az - h * nz
-
-
-@numba.njit(**JIT_HELPER)
 def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_area):
     """Unused boundary edge leaving the end of ``cur`` with the smallest clockwise turn from
     the reversed incoming edge, in the tangent plane of the incoming edge's face (-1 if none)."""
@@ -163,7 +153,13 @@ def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_are
         nx = nx / nn
         ny = ny / nn
         nz = nz / nn
-    ax, ay, az = _in_plane(vpos, v, u, nx, ny, nz)
+    ax = vpos[u, 0] - vpos[v, 0]
+    ay = vpos[u, 1] - vpos[v, 1]
+    az = vpos[u, 2] - vpos[v, 2]
+    h = ax * nx + ay * ny + az * nz
+    ax = ax - h * nx
+    ay = ay - h * ny
+    az = az - h * nz
     best = -1
     best_turn = 10.0
     for q in range(out_ptr[v], out_ptr[v + 1]):
@@ -171,7 +167,13 @@ def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_are
         if used[c] and c != start:
             continue
         w = b_to[c]
-        bx, by, bz = _in_plane(vpos, v, w, nx, ny, nz)
+        bx = vpos[w, 0] - vpos[v, 0]
+        by = vpos[w, 1] - vpos[v, 1]
+        bz = vpos[w, 2] - vpos[v, 2]
+        h = bx * nx + by * ny + bz * nz
+        bx = bx - h * nx
+        by = by - h * ny
+        bz = bz - h * nz
         cx = ay * bz - az * by
         cy = az * bx - ax * bz
         cz = ax * by - ay * bx

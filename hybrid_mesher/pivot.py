@@ -784,21 +784,15 @@ def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, sta
             q = order[s]
             if q == i or q == j or q == k:
                 continue
-            if _within(P, np.int64(q), cx, cy, cz, lim):
+            dx = P[q, 0] - cx
+            dy = P[q, 1] - cy
+            dz = P[q, 2] - cz
+            if dx * dx + dy * dy + dz * dz < lim:
                 return False
     return True
 
 
-@numba.njit(**JIT_HELPER)
-def _within(P, q, cx, cy, cz, lim):
-    """Whether point q lies closer than sqrt(lim) to (cx, cy, cz)."""
-    dx = P[q, 0] - cx
-    dy = P[q, 1] - cy
-    dz = P[q, 2] - cz
-    return dx * dx + dy * dy + dz * dz < lim
-
-
-@numba.njit(**JIT_HELPER)
+@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def _holds_one_of(P, cx, cy, cz, radius, near, n_near, u, w, margin):
     """Whether the ball (centre c, ``radius``) holds one of ``near[:n_near]`` other than u, w.
     A ball resting on a vertex holds its nearest neighbours first: testing them before the
@@ -806,7 +800,12 @@ def _holds_one_of(P, cx, cy, cz, radius, near, n_near, u, w, margin):
     lim = (radius * (1.0 - margin)) ** 2
     for t in range(n_near):
         q = near[t]
-        if q != u and q != w and _within(P, q, cx, cy, cz, lim):
+        if q == u or q == w:
+            continue
+        dx = P[q, 0] - cx
+        dy = P[q, 1] - cy
+        dz = P[q, 2] - cz
+        if dx * dx + dy * dy + dz * dz < lim:
             return True
     return False
 
@@ -843,7 +842,7 @@ def _find_seed(
     reach2 = 4.0 * radius * radius
     r2 = radius * radius
     # the points within one radius of v: the first to test whether a ball on v is empty
-    n_near = np.int64(0)  # (not the literal 0: one version of the helpers it is passed to)
+    n_near = 0
     fits = False
     foreign = False
     ci, cj, ck = _cell_of(P[v, 0], P[v, 1], P[v, 2], origin, cell)
