@@ -792,7 +792,7 @@ def _ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, sta
     return True
 
 
-@numba.njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@numba.njit(**JIT_HELPER)
 def _holds_one_of(P, cx, cy, cz, radius, near, n_near, u, w, margin):
     """Whether the ball (centre c, ``radius``) holds one of ``near[:n_near]`` other than u, w.
     A ball resting on a vertex holds its nearest neighbours first: testing them before the
@@ -842,7 +842,7 @@ def _find_seed(
     reach2 = 4.0 * radius * radius
     r2 = radius * radius
     # the points within one radius of v: the first to test whether a ball on v is empty
-    n_near = 0
+    n_near = np.int64(0)  # (not the literal 0: one version of the helpers it is passed to)
     fits = False
     foreign = False
     ci, cj, ck = _cell_of(P[v, 0], P[v, 1], P[v, 2], origin, cell)
