@@ -1585,10 +1585,8 @@ def fill_holes(
     out = np.empty((n_stay + sum(len(t) for t in new), 3), given.dtype)
     np.compress(stays, given, axis=0, out=out[:n_stay])
     del stays
-    o = n_stay
-    for t in new:
-        out[o : o + len(t)] = t
-        o += len(t)
+    if new:
+        np.concatenate(new, out=out[n_stay:], casting="same_kind")
     labels = np.repeat(np.arange(len(new), dtype=np.int64), [len(t) for t in new])
     faces_added = len(labels)
     too_large = closed & (sizes > max_hole_edges)
