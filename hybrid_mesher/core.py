@@ -252,7 +252,9 @@ def hole_width_limit(settings: Settings, largest_diameter: float) -> float:
 INSERT_DISTANCE = 0.25
 
 
-def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float) -> tuple[np.ndarray, int]:
+def _insert_unreached(
+    points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float, unreached: np.ndarray | None = None
+) -> tuple[np.ndarray, int]:
     """Insert the points no face uses into the faces they lie on, and those of small
     fragments (:mod:`hybrid_mesher.fragments`) into the surface beside them.
 
@@ -263,6 +265,8 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
         Overwritten (the caller's own array: a large mesh is not copied to drop a few rows).
     max_distance : float
         Largest distance from a point to its face along the point's normal.
+    unreached : (n,) bool or None
+        The points no face uses, when known (else found here); overwritten.
 
     Returns
     -------
@@ -279,16 +283,24 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
     if len(fragments):
         faces = keep_rows_in_place(faces, ~in_fragment)
     del in_fragment
-    unreached = np.flatnonzero(~vertex_mask(len(points), faces))
+    if unreached is None:
+        unreached = ~vertex_mask(len(points), faces)
+    elif len(fragments):
+        unreached[fragments.ravel()] = True  # (a fragment's vertices are in no other face)
+    candidates = np.flatnonzero(unreached)
+    del unreached
     inserted = 0
-    if len(unreached):
+    went_in = candidates[:0]
+    if len(candidates):
         from .insertion import INSERTED, insert_points
 
-        result = insert_points(points, normals, faces, unreached, max_distance=max_distance)
-        faces, inserted = result.faces, int(np.count_nonzero(result.status == INSERTED))
+        result = insert_points(points, normals, faces, candidates, max_distance=max_distance, candidates_unused=True)
+        faces, went_in = result.faces, candidates[result.status == INSERTED]
+        inserted = len(went_in)
     if len(fragments):
-        # a fragment face whose points all stayed out of the surface is kept
-        kept = ~faces_touching(vertex_mask(len(points), faces), fragments)
+        # a fragment face whose points all stayed out of the surface is kept (its points
+        # were in no other face: only an insertion can have put one into the mesh)
+        kept = ~faces_touching(vertex_mask(len(points), went_in), fragments)
         logger.debug("%d fragment faces dissolved, %d kept", int((~kept).sum()), int(kept.sum()))
         if kept.any():
             faces = np.concatenate([faces, fragments[kept].astype(faces.dtype)])
@@ -463,6 +475,7 @@ def reconstruct(
     del pivoted
 
     t0 = time.perf_counter()
+    unreached = None  # (n,) bool: the points no face uses, once known
     # a closed surface has no hole to fill: skip the boundary search over all edges
     if settings.max_hole > 0 and pivoted_boundary != 0:
         from .holes import fill_holes  # (and scipy.spatial: only when there are holes)
@@ -477,8 +490,12 @@ def reconstruct(
             boundary_vertices=boundary_vertices,
         )
         faces_local = np.asarray(filled.faces)
+        unreached = filled.unreached
         if stats.height_field:
+            kept = len(faces_local)
             faces_local = _facing_up(local, faces_local)
+            if len(faces_local) < kept:
+                unreached = None  # (faces were dropped: found again)
         stats.holes_found = filled.holes_found
         stats.holes_filled = filled.holes_filled
         stats.points_added_by_filling = filled.points_added
@@ -486,7 +503,10 @@ def reconstruct(
     if progress:
         progress("holes", 1, 1)
     if settings.insert_unreached and len(faces_local):
-        faces_local, stats.points_inserted = _insert_unreached(local, pivot_normals, faces_local, INSERT_DISTANCE * d0)
+        faces_local, stats.points_inserted = _insert_unreached(
+            local, pivot_normals, faces_local, INSERT_DISTANCE * d0, unreached
+        )
+    del unreached
     del local
 
     if every:

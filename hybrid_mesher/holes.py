@@ -90,6 +90,9 @@ class HoleFillResult:
         Input faces removed as flaps hanging into a hole (indices into the input faces).
     removed_patch : (r,) int64
         The patch that replaces each removed face: dropping that patch means keeping the face.
+    unreached : (n,) bool or None
+        The points no output face uses, when ``unreached`` was given (found without a pass
+        over the whole mesh).
     """
 
     faces: np.ndarray
@@ -101,6 +104,7 @@ class HoleFillResult:
     patch_labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     faces_removed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     removed_patch: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    unreached: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -1257,6 +1261,19 @@ def _is_oriented_manifold(faces: np.ndarray, n: int) -> bool:
 RING_GROWTH = 3
 #: rounds of opening up stubborn loops (a loop whose faces around it are folded may need two)
 RING_ROUNDS = 2
+#: rings of faces around the boundary that hole filling can look at: the first round's
+#: faces touch a boundary vertex; the flap round's reach one ring further, and each round of
+#: opening up one more beyond the faces it can remove (see :func:`_within_a_ring`)
+LOCAL_RINGS = RING_ROUNDS + 2
+
+
+def _rows_within_rings(near: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
+    """(r,) int64 sorted: the rows of ``faces`` (m, 3) with a vertex at most ``rings - 1``
+    edges from ``near`` ((n,) bool)."""
+    reach = near
+    for _ in range(rings - 1):
+        reach = reach | vertex_mask(len(near), faces[faces_touching(reach, faces)])
+    return np.flatnonzero(faces_touching(reach, faces))
 
 
 def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, max_width=None, near=None):
@@ -1465,6 +1482,19 @@ def fill_holes(
         if len(boundary_vertices) and (boundary_vertices.min() < 0 or boundary_vertices.max() >= n):
             raise InputError(f"boundary_vertices must lie in [0, {n})")
         near = vertex_mask(n, boundary_vertices)
+    # Every round below looks only at faces a few rings from the boundary: they are taken
+    # out once, so that the work follows the holes, not the mesh. A vertex no local face
+    # uses keeps its state (used or not) throughout.
+    region_rows = _rows_within_rings(near, faces, LOCAL_RINGS)
+    used_anywhere = vertex_mask(n, faces)
+    if unreached is not None:
+        unreached = unreached & ~used_anywhere  # (a point some face uses is reached)
+    faces = faces[region_rows]
+    used_outside = used_anywhere
+    used_outside[faces.ravel()] = False
+    del used_anywhere
+    if removable is not None:
+        removable = removable[region_rows]
     b, patches, joined, failed, points_added, eligible = _fill_round(
         points, normals, faces, unreached, max_hole_edges, insert_later=insert_later, max_width=max_width, near=near
     )
@@ -1484,7 +1514,7 @@ def fill_holes(
     if len(flaps):
         keep = np.ones(len(faces), bool)
         keep[flaps] = False
-        used = vertex_mask(n, faces[keep], *new)
+        used = used_outside | vertex_mask(n, faces[keep], *new)
         unreached2 = ~used if unreached is None else (unreached | ~used)
         del used
         nk = np.int64(max(n, 1))
@@ -1553,7 +1583,7 @@ def fill_holes(
         current = np.concatenate([faces[local_rows]] + [t.astype(faces.dtype) for t in new])
         can_go = np.zeros(len(current), bool)
         can_go[: len(local_rows)] = True if removable is None else removable[kept_rows[local_rows]]
-        used = vertex_mask(n, faces, *new)
+        used = used_outside | vertex_mask(n, faces, *new)
         unreached3 = ~used if unreached is None else (unreached | ~used)
         gone, gone_label, new3 = _ring_round(
             points, normals, current, can_go, unreached3, max_hole_edges, max_width, near=near
@@ -1569,16 +1599,22 @@ def fill_holes(
             keep[gone] = False
             removed = np.concatenate([removed, kept_rows[gone]])
             removed_label = np.concatenate([removed_label, len(new) + gone_label])
-            # (compacted in place once it is this function's own copy)
-            faces = faces[keep] if faces is given else keep_rows_in_place(faces, keep)
+            faces = keep_rows_in_place(faces, keep)  # (the local rows are this function's own copy)
             new = new + new3
             filled_count += len(new3)
             inserted = np.zeros(n, bool)
             inserted[np.concatenate(new3).ravel()] = True
             points_added += int((inserted & ~used_before).sum())
+    unreached_out = None
+    if unreached is not None:
+        unreached_out = ~used_outside
+        unreached_out[faces.ravel()] = False
+        for t in new:
+            unreached_out[t.ravel()] = False
     # the output in one array, written from the input rows that stay: no third copy of a
     # large mesh beside the input and the output
     del faces
+    removed = region_rows[removed]  # rows of the input
     stays = np.ones(len(given), bool)
     stays[removed] = False
     n_stay = int(np.count_nonzero(stays))
@@ -1608,4 +1644,5 @@ def fill_holes(
         patch_labels=labels,
         faces_removed=removed,
         removed_patch=removed_label,
+        unreached=unreached_out,
     )

@@ -130,9 +130,9 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     sample = faces[:: max(1, m // 4096)]
     lengths = np.linalg.norm(points[sample[:, 1]] - points[sample[:, 0]], axis=1)
     typical = float(np.median(lengths)) if len(lengths) else 0.0
-    vertices = np.flatnonzero(vertex_mask(len(points), faces))
-    lo = points.min(axis=0)
-    extent = float((points.max(axis=0) - lo).max())
+    # (column by column: a reduction along the rows of an (n, 3) array is several times slower)
+    lo = np.array([points[:, j].min() for j in range(3)])
+    extent = float(max(points[:, j].max() - lo[j] for j in range(3)))
     # (cells no smaller than a millionth of the extent: the keys below stay within int64)
     cell = max(INDEX_REACH_EDGES * typical, extent * 1e-6)
     if not cell > 0.0 or extent <= 2.0 * cell:
@@ -145,7 +145,9 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     target_cells = np.floor((points[targets] - lo) / cell).astype(np.int64) + 1
     offsets = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
     wanted = np.unique(keys((target_cells[:, None, :] + offsets[None, :, :]).reshape(-1, 3)))
-    inside = _in_cells(points, vertices, lo, float(cell), dims, wanted)
+    # every point is tested (a point no face uses touches no face below): cheaper than
+    # finding the mesh's vertices first
+    inside = _in_cells(points, np.arange(len(points), dtype=np.int64), lo, float(cell), dims, wanted)
     rows = np.flatnonzero(faces_touching(inside, faces))
     if 2 * len(rows) > m:
         return all_rows, all_rows
@@ -559,6 +561,7 @@ def insert_points(
     max_distance: float,
     min_cos: float = INSERT_MIN_COS,
     edge_fraction: float = EDGE_FRACTION,
+    candidates_unused: bool = False,
 ) -> InsertResult:
     """Insert points into the triangle mesh they lie on, keeping it manifold and oriented.
 
@@ -590,6 +593,8 @@ def insert_points(
     edge_fraction : float
         A point whose barycentric coordinate in its face is below this for one vertex
         splits the opposite edge instead of the face (no sliver along that edge).
+    candidates_unused : bool
+        The caller knows that no face uses a candidate: they are not looked up in the mesh.
 
     Returns
     -------
@@ -604,10 +609,13 @@ def insert_points(
     status = np.zeros(len(cand), dtype=np.int8)
     if len(f_in) == 0 or len(cand) == 0:
         return InsertResult(f_in.astype(np.int32), status)
-    used = np.zeros(len(p), dtype=bool)
-    used[f_in.ravel()] = True
-    todo = np.flatnonzero(~used[cand])
-    del used
+    if candidates_unused:
+        todo = np.arange(len(cand))
+    else:
+        used = np.zeros(len(p), dtype=bool)
+        used[f_in.ravel()] = True
+        todo = np.flatnonzero(~used[cand])
+        del used
     if len(todo) == 0:
         return InsertResult(f_in.astype(np.int32), status)
     # the part of the mesh the insertions can touch, and the faces around it

@@ -106,7 +106,8 @@ def vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
 
 def faces_touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m,) bool: the faces (m, 3) with a vertex in ``mask`` ((n,) bool)."""
-    return mask[faces[:, 0]] | mask[faces[:, 1]] | mask[faces[:, 2]]
+    corner = np.take(mask, faces)  # (one gather over contiguous indices: faster than three over columns)
+    return corner[:, 0] | corner[:, 1] | corner[:, 2]
 
 
 #: rows moved at a time by :func:`keep_rows_in_place` (its only temporary)
