@@ -180,7 +180,7 @@ def _as_float(a: np.ndarray) -> np.ndarray:
 
 def _prepare_normals(
     points: np.ndarray, normals: np.ndarray | None, settings: Settings, centre: np.ndarray | None = None
-) -> tuple[np.ndarray, str, str]:
+) -> tuple[np.ndarray, str, str, float | None]:
     """The normals to pivot with, where they came from and which way they face.
 
     Parameters
@@ -204,6 +204,8 @@ def _prepare_normals(
         ``"input"`` or ``"estimated"``.
     orientation : str
         ``"input"`` (given normals as given), ``"viewpoint"``, ``"up"`` or ``"outward"``.
+    steep_share : float or None
+        :func:`~hybrid_mesher.normals.steep_share` of the points, when measured on the way.
     """
     if settings.normals == "input" and normals is None:
         raise InputError("--normals input was given but the input has no normals (nx, ny, nz)")
@@ -219,10 +221,10 @@ def _prepare_normals(
         if good.all():
             normals /= length[:, None]
             if eye is None:
-                return normals, "input", "input"
+                return normals, "input", "input", None
             from . import normals as normals_module
 
-            return normals_module.orient_normals_towards(points, normals, eye), "input", "viewpoint"
+            return normals_module.orient_normals_towards(points, normals, eye), "input", "viewpoint", None
         logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
     from . import normals as normals_module  # (and scipy.spatial: only when estimating)
 
@@ -231,7 +233,7 @@ def _prepare_normals(
     )
     if estimated.balance is not None:
         logger.info("normals face %s (surface balance %.2f)", estimated.rule, estimated.balance)
-    return estimated.normals, "estimated", estimated.rule
+    return estimated.normals, "estimated", estimated.rule, estimated.steep_share
 
 
 #: with the default ``max_hole``, holes wider than this many radii of the largest ball stay
@@ -407,7 +409,7 @@ def reconstruct(
     given = None
     if normals is not None and settings.normals in ("auto", "input"):
         given = _own_float64(_as_float(normals), rows, copy)  # normalised in place
-    local_normals, stats.normals_source, stats.orientation = _prepare_normals(local, given, settings, centre)
+    local_normals, stats.normals_source, stats.orientation, steep = _prepare_normals(local, given, settings, centre)
     del given
     # reordered in place by the pivot: float64 and C-contiguous (already so, then no copy)
     local_normals = np.ascontiguousarray(local_normals, dtype=np.float64)
@@ -424,7 +426,9 @@ def reconstruct(
     if settings.height_field or (settings.height_field is None and stats.orientation == "up"):
         from . import normals as normals_module
 
-        stats.height_field = settings.height_field or normals_module.is_height_field(local, settings.normal_neighbors)
+        stats.height_field = settings.height_field or normals_module.is_height_field(
+            local, settings.normal_neighbors, steep=steep
+        )
         if stats.height_field:
             pivot_normals = np.zeros_like(local_normals)
             pivot_normals[:, 2] = 1.0

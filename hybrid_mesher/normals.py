@@ -954,13 +954,24 @@ def choose_orientation(points: np.ndarray, k: int = 16, *, workers: int = -1) ->
     ConfigError
         ``k`` is not a positive integer.
     """
+    rule, balance, _ = _orientation_and_steep_share(points, k, workers)
+    return rule, balance
+
+
+def _orientation_and_steep_share(points: np.ndarray, k: int, workers: int) -> tuple[str, float, float]:
+    """:func:`choose_orientation` and, from the same PCA normals, :func:`steep_share`."""
     p = _as_points(points)
     k = _check_k(k)
     if len(p) < 3:
-        return "outward", 0.0
+        return "outward", 0.0, 1.0
     nb = _Neighbours(p, k, workers)
-    balance = _balance_of(nb, _pca_core(nb, workers), workers)[0]
-    return _rule_of(balance), balance
+    unoriented = _pca_core(nb, workers)
+    balance = _balance_of(nb, unoriented, workers)[0]
+    return _rule_of(balance), balance, _steep_share_of(unoriented)
+
+
+def _steep_share_of(normals: np.ndarray) -> float:
+    return float(np.mean(np.abs(normals[:, 2]) < STEEP_NZ))
 
 
 #: an open cloud (the ``up`` rule) is meshed as a height field seen from above when its
@@ -1016,19 +1027,21 @@ def steep_share(points: np.ndarray, k: int = 16, *, workers: int = -1) -> float:
     p = _decision_sample(points)
     if len(p) < 3:
         return 1.0
-    return float(np.mean(np.abs(pca_normals(p, min(k, len(p) - 1), workers=workers)[:, 2]) < STEEP_NZ))
+    return _steep_share_of(pca_normals(p, min(k, len(p) - 1), workers=workers))
 
 
-def is_height_field(points: np.ndarray, k: int = 16, *, workers: int = -1) -> bool:
+def is_height_field(points: np.ndarray, k: int = 16, *, workers: int = -1, steep: float | None = None) -> bool:
     """Whether an open cloud is meshed as a height field seen from above: its
     :func:`height_ratio` is at most ``HEIGHT_FIELD_RATIO`` and its :func:`steep_share` at
     most ``HEIGHT_FIELD_STEEP_SHARE`` (both measured on the same fixed sample of rows, so
-    that an in-core and a streamed run decide alike)."""
+    that an in-core and a streamed run decide alike). ``steep``: that share, when already
+    measured (see :attr:`OrientedNormals.steep_share`)."""
     ratio = height_ratio(points)
     if ratio > HEIGHT_FIELD_RATIO:
         logger.debug("height over width %.3f: not a height field", ratio)
         return False
-    steep = steep_share(points, k, workers=workers)
+    if steep is None:
+        steep = steep_share(points, k, workers=workers)
     logger.debug("height over width %.3f, steep normals %.3f", ratio, steep)
     return steep <= HEIGHT_FIELD_STEEP_SHARE
 
@@ -1069,12 +1082,16 @@ class OrientedNormals:
         The rule applied: ``"up"``, ``"outward"`` or ``"viewpoint"``.
     balance : float or None
         The :func:`surface_balance` ``auto`` decided on; None when the rule was given.
+    steep_share : float or None
+        The :func:`steep_share` of the points, when ``auto`` measured it on the way (from
+        the same PCA normals); None otherwise.
     """
 
     normals: np.ndarray
     pieces: np.ndarray
     rule: str
     balance: float | None = None
+    steep_share: float | None = None
 
 
 def estimate_oriented_normals(
@@ -1132,7 +1149,7 @@ def estimate_oriented_normals(
     t1 = time.perf_counter()
     unoriented = _pca_core(nb, workers)
     t2 = time.perf_counter()
-    balance = None
+    balance = steep = None
     done = None
     if rule == "viewpoint":
         out = orient_normals_towards(p, nb.scatter(unoriented), eye)
@@ -1148,10 +1165,11 @@ def estimate_oriented_normals(
                 # the whole cloud is the sample: its outward orientation is measured, and kept if chosen
                 balance, sign, label = _balance_of(nb, unoriented, workers)
                 done = (sign, label) if fixed is None else None
+                steep = _steep_share_of(unoriented)
             else:
                 from .spacing import sample_rows
 
-                balance = choose_orientation(p[sample_rows(len(p), AUTO_SAMPLE)], k, workers=workers)[1]
+                _, balance, steep = _orientation_and_steep_share(p[sample_rows(len(p), AUTO_SAMPLE)], k, workers)
             rule = _rule_of(balance)
             logger.debug("surface balance %.3f: orientation %s", balance, rule)
         if rule == "outward" and done is not None:
@@ -1168,7 +1186,7 @@ def estimate_oriented_normals(
         rule,
         time.perf_counter() - t2,
     )
-    return OrientedNormals(out, pieces, rule, balance)
+    return OrientedNormals(out, pieces, rule, balance, steep)
 
 
 def estimate_normals(
