@@ -27,11 +27,14 @@ FRAGMENT_MESH_RATIO = 100
 
 
 @numba.njit(**JIT_KERNEL)
-def _face_roots(faces, n):
-    """Union-find over the vertices joined by the faces' edges: the root vertex of each
-    face's piece, (m,) int64. (scipy's ``connected_components`` over the same graph
-    takes five times as long on a 2 M-face mesh, most of it building the sparse matrix.)"""
-    parent = np.arange(n)
+def _small_piece_faces(faces, n, max_faces):
+    """(m,) bool: the faces of pieces of at most ``max_faces`` faces, by a union-find over
+    the vertices joined by the faces' edges. (scipy's ``connected_components`` over the
+    same graph takes five times as long on a 2 M-face mesh, most of it building the sparse
+    matrix; int32 parents and counts halve the memory the pass reads and holds.)"""
+    parent = np.empty(n, np.int32)
+    for v in range(n):
+        parent[v] = v
     m = faces.shape[0]
     for f in range(m):
         for k in range(1, 3):
@@ -47,13 +50,15 @@ def _face_roots(faces, n):
                     parent[b] = a
                 else:
                     parent[a] = b
-    roots = np.empty(m, np.int64)
+    for v in range(n):  # every vertex straight to its root (roots have the smallest number)
+        parent[v] = parent[parent[v]]
+    size = np.zeros(n, np.int32)
     for f in range(m):
-        a = faces[f, 0]
-        while parent[a] != a:
-            a = parent[a]
-        roots[f] = a
-    return roots
+        size[parent[faces[f, 0]]] += 1
+    small = np.empty(m, np.bool_)
+    for f in range(m):
+        small[f] = size[parent[faces[f, 0]]] <= max_faces
+    return small
 
 
 def fragment_faces(faces: np.ndarray, n_vertices: int, max_faces: int = FRAGMENT_MAX_FACES) -> np.ndarray:
@@ -80,11 +85,9 @@ def fragment_faces(faces: np.ndarray, n_vertices: int, max_faces: int = FRAGMENT
     if faces.dtype not in (np.int32, np.int64):
         faces = faces.astype(np.int64)
     # (int32 faces, as a mesher makes them, are not copied)
-    roots = _face_roots(np.ascontiguousarray(faces), np.int64(n_vertices))
-    size = np.bincount(roots, minlength=n_vertices)
-    return size[roots] <= max_faces
+    return _small_piece_faces(np.ascontiguousarray(faces), np.int64(n_vertices), np.int64(max_faces))
 
 
 def warm_up() -> None:
     """Load the compiled kernel (for the int32 faces of a reconstruction) ahead of use."""
-    _face_roots(np.array([[0, 1, 2]], np.int32), np.int64(3))
+    _small_piece_faces(np.array([[0, 1, 2]], np.int32), np.int64(3), np.int64(FRAGMENT_MAX_FACES))

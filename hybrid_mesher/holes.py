@@ -40,7 +40,7 @@ from .config import TOLERANCES
 from .errors import ConfigError, InputError
 from .hashing import key_in_sorted, table_slot
 from .kernels import JIT_HELPER, JIT_KERNEL
-from .topology import directed_edges, faces_touching, half_edge_twins, keep_rows_in_place, open_half_edges, vertex_mask
+from .topology import copy_kept_rows, directed_edges, faces_touching, half_edge_twins, keep_rows_in_place, open_half_edges, vertex_mask
 
 __all__ = ["HoleFillResult", "fill_holes", "boundary_cycles"]
 
@@ -1619,7 +1619,7 @@ def fill_holes(
     stays[removed] = False
     n_stay = int(np.count_nonzero(stays))
     out = np.empty((n_stay + sum(len(t) for t in new), 3), given.dtype)
-    np.compress(stays, given, axis=0, out=out[:n_stay])
+    copy_kept_rows(given, stays, out)
     del stays
     if new:
         np.concatenate(new, out=out[n_stay:], casting="same_kind")

@@ -12,7 +12,7 @@ from .hashing import table_slot
 from .kernels import JIT_KERNEL
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
-           "faces_touching", "keep_rows_in_place", "boundary_edges", "boundary_loops"]
+           "faces_touching", "keep_rows_in_place", "copy_kept_rows", "boundary_edges", "boundary_loops"]
 
 logger = logging.getLogger(__name__)
 
@@ -106,8 +106,18 @@ def vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
 
 def faces_touching(mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m,) bool: the faces (m, 3) with a vertex in ``mask`` ((n,) bool)."""
-    corner = np.take(mask, faces)  # (one gather over contiguous indices: faster than three over columns)
-    return corner[:, 0] | corner[:, 1] | corner[:, 2]
+    out = np.empty(len(faces), bool)
+    # a block at a time: one gather over contiguous indices is faster than three over
+    # columns, and the indices' intp copy stays small
+    for s in range(0, len(faces), _TOUCH_ROWS):
+        corner = np.take(mask, faces[s : s + _TOUCH_ROWS])
+        np.logical_or(corner[:, 0], corner[:, 1], out=out[s : s + _TOUCH_ROWS])
+        out[s : s + _TOUCH_ROWS] |= corner[:, 2]
+    return out
+
+
+#: rows looked at a time by :func:`faces_touching`
+_TOUCH_ROWS = 1 << 16
 
 
 #: rows moved at a time by :func:`keep_rows_in_place` (its only temporary)
@@ -124,11 +134,26 @@ def keep_rows_in_place(rows: np.ndarray, keep: np.ndarray) -> np.ndarray:
     rows : (m, k) array, overwritten
     keep : (m,) bool
     """
-    kept = np.flatnonzero(keep)
-    for lo in range(0, len(kept), _COMPACT_ROWS):
-        block = kept[lo : lo + _COMPACT_ROWS]
-        rows[lo : lo + len(block)] = rows[block]  # (kept[i] >= i: the sources lie at or after)
-    return rows[: len(kept)]
+    return rows[: copy_kept_rows(rows, keep, rows)]
+
+
+def copy_kept_rows(rows: np.ndarray, keep: np.ndarray, out: np.ndarray) -> int:
+    """Write the rows of ``rows`` where ``keep`` holds to the start of ``out``, in order, a
+    block at a time (``out`` may be ``rows`` itself: a row is written at or before the
+    place it is read from); returns how many. No index array or copy of all the rows.
+
+    Parameters
+    ----------
+    rows : (m, k) array
+    keep : (m,) bool
+    out : (>= kept, k) array
+    """
+    done = 0
+    for lo in range(0, len(rows), _COMPACT_ROWS):
+        block = rows[lo : lo + _COMPACT_ROWS][keep[lo : lo + _COMPACT_ROWS]]
+        out[done : done + len(block)] = block
+        done += len(block)
+    return done
 
 
 def _edge_keys(edges: np.ndarray, n_vertices: int) -> np.ndarray:
