@@ -1250,32 +1250,39 @@ def _pivot_region(
 
 def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np.ndarray, faces: np.ndarray) -> _Front:
     """One front holding the live edges of the regions' fronts (renumbered, oldest first,
-    region by region) and none of their faces."""
-    live = []
-    for f in fronts:
+    region by region) and none of their faces. ``fronts`` is emptied on the way: each front
+    is freed once its live edges are taken out, before the merged front is made."""
+    seed_blocked = fronts[0].seed_blocked  # (shared by all fronts)
+    taken = []
+    o = 0
+    for r, (lo, hi) in enumerate(ranges):
+        f = fronts[r]
         ne = int(f.counters[1])
         ids = np.flatnonzero(f.enf[:ne] != 0)
-        live.append(ids[np.argsort(f.stamp[ids], kind="stable")])
-    total = sum(len(ids) for ids in live)
-    # the pass over all points that follows adds few edges beyond the live ones
-    merged = _Front(vhead, fronts[0].seed_blocked, faces, total + total // 8 + 1024)
-    merged.grow(total)  # (when the capacity given is too small)
-    o = 0
-    for f, ids, (lo, hi) in zip(fronts, live, ranges):
-        new_id = np.full(int(f.counters[1]), -1, np.int32)
+        ids = ids[np.argsort(f.stamp[ids], kind="stable")]
+        new_id = np.full(ne, -1, np.int32)
         new_id[ids] = np.arange(o, o + len(ids), dtype=np.int32)
-        dst = slice(o, o + len(ids))
-        merged.ev[dst] = f.ev[ids]
-        merged.eopp[dst] = f.eopp[ids]
-        merged.eopp2[dst] = f.eopp2[ids]
-        merged.enf[dst] = f.enf[ids]
         nxt = f.enext[ids]
-        merged.enext[dst] = np.where(nxt >= 0, new_id[np.maximum(nxt, 0)], -1)
-        merged.stamp[dst] = np.arange(o, o + len(ids))
-        merged.deferred[dst] = f.deferred[ids]
         head = vhead[lo:hi]
         vhead[lo:hi] = np.where(head >= 0, new_id[np.maximum(head, 0)], head)
+        taken.append((f.ev[ids], f.eopp[ids], f.eopp2[ids], f.enf[ids], np.where(nxt >= 0, new_id[np.maximum(nxt, 0)], -1),
+                      f.deferred[ids]))
         o += len(ids)
+        fronts[r] = f = None
+    total = o
+    # the pass over all points that follows adds few edges beyond the live ones
+    merged = _Front(vhead, seed_blocked, faces, total + total // 8 + 1024)
+    o = 0
+    for ev, eopp, eopp2, enf, enext, deferred in taken:
+        dst = slice(o, o + len(ev))
+        merged.ev[dst] = ev
+        merged.eopp[dst] = eopp
+        merged.eopp2[dst] = eopp2
+        merged.enf[dst] = enf
+        merged.enext[dst] = enext
+        merged.deferred[dst] = deferred
+        o += len(ev)
+    merged.stamp[:o] = np.arange(o)
     merged.counters[1] = merged.counters[6] = o
     return merged
 
@@ -1462,12 +1469,14 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
                 for own, o, c in zip(ranges, offsets, caps)
             ]
             results = [run.result() for run in runs]
+        del runs  # (the futures hold the fronts too)
         fronts = [front for front, _ in results]
         region_seeds = sum(seeds for _, seeds in results)
         region_added = sum(f.n_faces for f in fronts)
         parts = [f.faces[: f.n_faces] for f in fronts]
+        del results
         front = _merge_fronts(fronts, ranges, vhead, buffer[offsets[-1] :])
-        del fronts, results
+        del fronts
         logger.debug(
             "first pass in %d regions: %d triangles, %d live edges (%.2f s)",
             len(ranges),
