@@ -1272,6 +1272,7 @@ def _merge_fronts(fronts: list[_Front], ranges: list[tuple[int, int]], vhead: np
     total = o
     # the pass over all points that follows adds few edges beyond the live ones
     merged = _Front(vhead, seed_blocked, faces, total + total // 8 + 1024)
+    merged.grow(total)  # (when the capacity given is too small)
     o = 0
     for ev, eopp, eopp2, enf, enext, deferred in taken:
         dst = slice(o, o + len(ev))
