@@ -20,7 +20,7 @@ from collections.abc import Iterator
 import click
 
 from . import __version__, kernels
-from .config import NORMAL_MODES, ORIENT_MODES, Settings
+from .config import NORMAL_MODES, ORIENT_MODES, Settings, parse_size
 from .errors import ConfigError, HybridMesherError
 from .files import check_output_path, mesh_file
 from .io.ply_writer import output_target
@@ -28,7 +28,6 @@ from .io.filters import RETURN_MODES, PointFilter
 from .io.inputs import is_scan_set_file
 from .kernels import CompileReport, compile_report
 from .distributed import parse_cluster
-from .slices import parse_size
 from .stats import ProgressLine, RunStats, release_freed_memory_promptly, write_json
 from .streaming import mesh_file_streaming, needs_streaming
 

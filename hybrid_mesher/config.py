@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import numbers
+import re
 from dataclasses import dataclass, replace
 
 from .errors import ConfigError
 
-__all__ = ["Settings", "Tolerances", "TOLERANCES", "NORMAL_MODES", "ORIENT_MODES"]
+__all__ = ["Settings", "Tolerances", "TOLERANCES", "NORMAL_MODES", "ORIENT_MODES", "parse_size"]
 
 NORMAL_MODES = ("auto", "input", "estimate")
 #: orientation rules of estimated normals (see :mod:`hybrid_mesher.normals`)
@@ -159,3 +161,59 @@ class Settings:
         if top > out[-1] * (1 + 1e-9):
             out.append(top)
         return out
+
+
+# --------------------------------------------------------------------------- sizes
+
+_UNITS = {
+    "": 1, "b": 1,
+    "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
+    "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40,
+    "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40,
+}
+_SIZE_RE = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*([a-zA-Z]*)\s*$")
+
+
+def parse_size(text: str | int, *, option: str = "--memory-limit") -> int:
+    """Parse a memory size such as ``"512MB"``, ``"1.5GiB"`` or ``"1000000"``.
+
+    Units are case-insensitive: ``B``; decimal ``KB``, ``MB``, ``GB``, ``TB``
+    (powers of 1000); binary ``KiB``, ``MiB``, ``GiB``, ``TiB`` and the one-letter
+    ``K``, ``M``, ``G``, ``T`` (powers of 1024). A bare number is in bytes.
+
+    Parameters
+    ----------
+    text : str or int
+        The size; an int is taken as bytes.
+    option : str
+        Name used in error messages.
+
+    Returns
+    -------
+    int
+        Size in bytes, rounded to the nearest byte, at least 1.
+
+    Raises
+    ------
+    ConfigError
+        Unparseable text, unknown unit, or a size that is zero.
+    """
+    if isinstance(text, numbers.Integral) and not isinstance(text, bool):  # (numpy integers too)
+        if text < 1:
+            raise ConfigError(f"{option} must be positive, got {text}")
+        return int(text)
+    m = _SIZE_RE.match(str(text))
+    if not m:
+        raise ConfigError(
+            f"{option}: cannot read {text!r} as a size; expected a number with an optional unit, "
+            "e.g. 512MB, 2GB, 1.5GiB or 1000000 (bytes)"
+        )
+    value, unit = float(m.group(1)), m.group(2).lower()
+    if unit not in _UNITS:
+        raise ConfigError(
+            f"{option}: unknown unit {m.group(2)!r} in {text!r}; use B, KB, MB, GB, TB, KiB, MiB, GiB or TiB"
+        )
+    size = round(value * _UNITS[unit])
+    if size < 1:
+        raise ConfigError(f"{option} must be positive, got {text!r}")
+    return int(size)

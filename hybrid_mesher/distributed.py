@@ -1,5 +1,5 @@
-"""Slice tasks on a Dask cluster: a :class:`~hybrid_mesher.streaming.SliceExecutor` over
-``dask.distributed``.
+"""Slice tasks on a Dask cluster: a :class:`~hybrid_mesher.streaming.executors.SliceExecutor`
+over ``dask.distributed``.
 
 The streamed run's slice tasks are functions of files in a workspace folder (see
 :mod:`~hybrid_mesher.streaming`), so they run on any machine that sees that folder at the
@@ -28,8 +28,12 @@ from typing import Any, Callable
 
 from . import __version__
 from .errors import ConfigError, HybridMesherError, OutputError, ReconstructionError
+from .stats import release_freed_memory_promptly
+from .streaming.executors import WARM_UP_THREAD, first_completed, run_in_worker, sigint_ignored, warm_up
+from .streaming.workspace import WorkspaceError
 
-__all__ = ["DaskSliceExecutor", "INSTALL_HINT", "parse_cluster", "require_distributed", "CONNECT_TIMEOUT_S"]
+__all__ = ["DaskSliceExecutor", "INSTALL_HINT", "parse_cluster", "require_distributed", "threads_per_task",
+           "CONNECT_TIMEOUT_S"]
 
 logger = logging.getLogger(__name__)
 
@@ -98,7 +102,7 @@ def _worker_check(folder: str, probe: str, version: str) -> str | None:
     return None
 
 
-def _threads_per_task(info: dict[str, dict], cores: dict[str, int | None]) -> int:
+def threads_per_task(info: dict[str, dict], cores: dict[str, int | None]) -> int:
     """Threads one task may use: the cores of a worker's machine divided by the worker
     threads of every worker there (the smallest share over the cluster).
 
@@ -130,25 +134,20 @@ class _TaskFailed:
 
 
 def _run_task(fn: Callable, task, level: int):
-    """A slice task on a worker: :func:`~hybrid_mesher.streaming._in_worker`, the library's
-    errors returned as :class:`_TaskFailed`."""
-    from .streaming import _in_worker
-
+    """A slice task on a worker: :func:`~hybrid_mesher.streaming.executors.run_in_worker`,
+    the library's errors returned as :class:`_TaskFailed`."""
     try:
-        return _in_worker(fn, task, level)
+        return run_in_worker(fn, task, level)
     except HybridMesherError as e:
         e.__traceback__ = None
         return _TaskFailed(e)
 
 
 def _warm_up_in_background() -> None:
-    from .stats import release_freed_memory_promptly
-    from .streaming import _WARM_UP_THREAD, _warm_up
-
     release_freed_memory_promptly()
     # on a thread: the worker keeps talking to the scheduler while the kernels load (or
     # compile, on a cold numba cache); a task that needs them waits for numba's lock
-    threading.Thread(target=_warm_up, name=_WARM_UP_THREAD, daemon=True).start()
+    threading.Thread(target=warm_up, name=WARM_UP_THREAD, daemon=True).start()
 
 
 def _ignore_sigint() -> None:
@@ -243,7 +242,7 @@ class DaskSliceExecutor:
             self.worker_pids = self._client.run(os.getpid)
             cores = self._client.run(os.cpu_count)
             self.capacity = sum(int(w["nthreads"]) for w in info.values())
-            self.threads = _threads_per_task(info, cores)
+            self.threads = threads_per_task(info, cores)
             limits = [int(w.get("memory_limit") or 0) // max(1, int(w["nthreads"])) for w in info.values()]
             self.slice_memory = int(MEMORY_FRACTION * min(limits)) if all(limits) else None
             self._client.register_plugin(_warm_up_plugin(self._cluster is not None))
@@ -271,17 +270,17 @@ class DaskSliceExecutor:
             try:
                 self._client = Client(self.scheduler, timeout=self.connect_timeout, set_as_default=False)
             except (OSError, TimeoutError, ValueError) as e:
+                # (Dask retries a refused or unresolved address until the timeout, then
+                # raises an OSError: no answer; a ValueError is an address it cannot read)
                 problem = " ".join(str(e).split()) or type(e).__name__
-                if len(problem) > 160 or isinstance(e, TimeoutError) or "Timed out" in problem:
+                if isinstance(e, (OSError, TimeoutError)) or len(problem) > 160:
                     problem = f"no answer within {self.connect_timeout:g} s"
                 raise ReconstructionError(f"{self.scheduler}: cannot reach the Dask scheduler: {problem}") from None
             return
         per_worker: Any = "auto" if self.memory_limit is None else max(1, self.memory_limit // self.local_workers)
-        from .streaming import _sigint_ignored
-
         try:
             # started with Ctrl-C ignored, which the worker processes inherit
-            with _sigint_ignored():
+            with sigint_ignored():
                 self._cluster = LocalCluster(
                     n_workers=self.local_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                     dashboard_address=None, memory_limit=per_worker,
@@ -344,7 +343,7 @@ class DaskSliceExecutor:
         try:
             path.write_bytes(b"driver")
         except OSError as e:
-            raise OutputError(f"{workspace}: cannot write slice workspace file: {e.strerror or e}") from None
+            raise WorkspaceError(workspace, e.strerror or str(e), writing=True) from None
         try:
             answers = self._client.run(_worker_check, str(Path(workspace).resolve()), probe, __version__)
         except Exception as e:  # noqa: BLE001 (a worker that cannot even run the check)
@@ -388,13 +387,19 @@ class DaskSliceExecutor:
         inner.add_done_callback(copy)
         return outer
 
+    def wait(self, futures) -> set[Future]:
+        """Wait until at least one of ``futures`` (of :meth:`submit`) is done; the done ones."""
+        return first_completed(futures)
+
 
 def _translate(e: BaseException, name: str) -> BaseException:
     """The driver's error for a task that failed on the cluster: errors of the library as
     they are, a task whose workers kept dying in one line."""
     if isinstance(e, HybridMesherError):
         return e
-    if type(e).__name__ == "KilledWorker":
+    from distributed import KilledWorker
+
+    if isinstance(e, KilledWorker):
         return ReconstructionError(
             f"{name}: the Dask workers meshing a slice died repeatedly (killed, or out of memory)"
         )

@@ -19,7 +19,7 @@ from .io.ply_reader import NORMAL_PROPERTIES, point_arrays
 from .io.ply_writer import PlyMeshWriter, output_target
 from .stats import PeakMemoryMonitor, RunStats, RunTimer
 
-__all__ = ["MeshFileStats", "mesh_file", "check_output_path"]
+__all__ = ["MeshFileStats", "mesh_file", "check_output_path", "output_vertices"]
 
 logger = logging.getLogger(__name__)
 
@@ -163,6 +163,10 @@ def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np
             column = np.rint(column)  # an integer property: -1, 0 or 1 at best
         out[name] = column
     return out, True
+
+
+#: the output vertex layout, for the other file-to-file paths
+output_vertices = _output_vertices
 
 
 def _added_vertices(dtype: np.dtype, n: int, points: np.ndarray | None, normals: np.ndarray | None) -> np.ndarray:

@@ -43,6 +43,7 @@ __all__ = [
     "orient_normals_up",
     "orient_normals_towards",
     "continue_orientation",
+    "join_signs",
     "surface_balance",
     "choose_orientation",
     "height_ratio",
@@ -478,6 +479,61 @@ def _kruskal_signs(
         root[x] = r
         sign[x] = p
     return root, sign
+
+
+@njit(**JIT_KERNEL)
+def _join_signs_kernel(u: np.ndarray, v: np.ndarray, agree: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Kruskal over an edge list in the given order, with the sign-carrying union-find
+    (union by size, the first endpoint's root kept on a tie): see :func:`join_signs`."""
+    parent = np.arange(n)
+    parity = np.ones(n, dtype=np.int8)
+    size = np.ones(n, dtype=np.int64)
+    for e in range(u.size):
+        ri, pi = _find(parent, parity, u[e])
+        rj, pj = _find(parent, parity, v[e])
+        if ri == rj:
+            continue
+        if size[ri] < size[rj]:
+            ri, rj, pi, pj = rj, ri, pj, pi
+        parent[rj] = ri
+        parity[rj] = agree[e] * pi * pj
+        size[ri] += size[rj]
+    root = np.empty(n, dtype=np.int64)
+    sign = np.empty(n, dtype=np.int8)
+    for x in range(n):
+        r, p = _find(parent, parity, x)
+        root[x] = r
+        sign[x] = p
+    return root, sign
+
+
+def join_signs(u: np.ndarray, v: np.ndarray, agree: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Join ``n`` nodes along a spanning forest of weighted edges, fixing relative signs.
+
+    The union-find that orients normals along a spanning tree, over an explicit edge
+    list: each edge, in the given order (strongest first), that joins two components
+    fixes their relative sign so that its endpoints agree (``agree > 0``) or disagree.
+
+    Parameters
+    ----------
+    u, v : (e,) int64
+        Endpoints of each edge, in ``[0, n)``.
+    agree : (e,) int8
+        +1 where the endpoints must have the same sign, -1 where opposite ones.
+    n : int
+        Nodes.
+
+    Returns
+    -------
+    root : (n,) int64
+        Representative of each node's component.
+    sign : (n,) int8
+        Sign of each node relative to its representative.
+    """
+    return _join_signs_kernel(
+        np.ascontiguousarray(u, dtype=np.int64), np.ascontiguousarray(v, dtype=np.int64),
+        np.ascontiguousarray(agree, dtype=np.int8), int(n),
+    )
 
 
 def _outward_flips(points: np.ndarray, normals: np.ndarray, label: np.ndarray, m: int) -> np.ndarray:

@@ -22,9 +22,10 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import torus_cloud, vertex_array, write_ply_file
-from hybrid_mesher import cli, streaming
+from hybrid_mesher import cli
+from hybrid_mesher.streaming import driver as streaming_driver
 from hybrid_mesher.config import Settings
-from hybrid_mesher.distributed import DaskSliceExecutor, _threads_per_task
+from hybrid_mesher.distributed import DaskSliceExecutor, threads_per_task
 from hybrid_mesher.errors import OutputError
 from hybrid_mesher.streaming import mesh_file_streaming
 
@@ -96,7 +97,7 @@ def _truncating(fn, task, *, log_dir: str, target: int):
     """Record the attempt; the mesh task of slice ``target`` finds its slice file cut short."""
     with open(os.path.join(log_dir, f"{fn.__name__}-{task.index}-{os.getpid()}-{uuid.uuid4().hex}"), "w"):
         pass
-    if fn.__name__ == "_mesh_task" and task.index == target:
+    if fn.__name__ == "mesh_task" and task.index == target:
         with open(task.file.path, "r+b") as f:
             f.truncate(os.path.getsize(task.file.path) // 2)
     return fn(task)
@@ -150,7 +151,7 @@ def test_tasks_run_in_the_workers_and_give_the_in_process_bytes(cluster, wide_to
     assert out.read_bytes() == reference["wide"]
     attempts = _attempts(log)
     # given normals: one mesh task per slice, each run once, in the worker processes
-    assert sorted(attempts) == [f"_mesh_task-{i}" for i in range(N_SLICES)]
+    assert sorted(attempts) == [f"mesh_task-{i}" for i in range(N_SLICES)]
     assert all(len(runs) == 1 for runs in attempts.values())
     pids = {pid for runs in attempts.values() for pid in runs}
     assert os.getpid() not in pids and pids <= set(inner.worker_pids.values())
@@ -170,12 +171,12 @@ def test_without_a_slice_count_every_worker_gets_a_slice_in_each_round(cluster, 
 
 def test_a_task_gets_its_share_of_the_cores_of_its_machine():
     two_here = {f"tcp://10.0.0.1:{port}": {"host": "10.0.0.1", "nthreads": 1} for port in (1, 2)}
-    assert _threads_per_task(two_here, {"tcp://10.0.0.1:1": 8, "tcp://10.0.0.1:2": 8}) == 4
+    assert threads_per_task(two_here, {"tcp://10.0.0.1:1": 8, "tcp://10.0.0.1:2": 8}) == 4
     # the smallest share over the machines; never less than one thread
     other = {"tcp://10.0.0.2:1": {"host": "10.0.0.2", "nthreads": 2}}
-    assert _threads_per_task({**two_here, **other}, {"tcp://10.0.0.1:1": 8, "tcp://10.0.0.1:2": 8,
+    assert threads_per_task({**two_here, **other}, {"tcp://10.0.0.1:1": 8, "tcp://10.0.0.1:2": 8,
                                                      "tcp://10.0.0.2:1": 2}) == 1
-    assert _threads_per_task(two_here, {"tcp://10.0.0.1:1": 1, "tcp://10.0.0.1:2": None}) == 1
+    assert threads_per_task(two_here, {"tcp://10.0.0.1:1": 1, "tcp://10.0.0.1:2": None}) == 1
 
 
 @needs_dask
@@ -185,15 +186,15 @@ def test_a_worker_killed_mid_task_is_replaced_and_the_bytes_stay_the_same(cluste
     # the even slice 2's mesh task: its files are written, its worker dies before it returns
     executor = Wrapped(
         DaskSliceExecutor(cluster.scheduler_address),
-        functools.partial(_traced, log_dir=str(log), kill=("_mesh_task", 2)),
+        functools.partial(_traced, log_dir=str(log), kill=("mesh_task", 2)),
     )
     out = tmp_path / "long.ply"
     mesh_file_streaming(long_torus, out, Settings(), n_slices=N_SLICES, executor=executor, workspace=tmp_path)
     assert out.read_bytes() == reference["long"]
     attempts = _attempts(log)
-    assert len(attempts["_mesh_task-2"]) == 2  # killed once, run again by the scheduler
-    assert len(set(attempts["_mesh_task-2"])) == 2  # by another worker process
-    assert all(len(runs) == 1 for key, runs in attempts.items() if key != "_mesh_task-2")
+    assert len(attempts["mesh_task-2"]) == 2  # killed once, run again by the scheduler
+    assert len(set(attempts["mesh_task-2"])) == 2  # by another worker process
+    assert all(len(runs) == 1 for key, runs in attempts.items() if key != "mesh_task-2")
     assert _workspaces(tmp_path) == []
 
 
@@ -207,7 +208,7 @@ def test_a_truncated_slice_file_fails_once_without_a_retry(cluster, wide_torus, 
     out = tmp_path / "wide.ply"
     with pytest.raises(OutputError, match=r"slice_00001\.bin: slice file holds \d+ records, expected \d+$"):
         mesh_file_streaming(wide_torus, out, Settings(), n_slices=N_SLICES, executor=executor, workspace=tmp_path)
-    assert len(_attempts(log)["_mesh_task-1"]) == 1  # an error of the task: not run again
+    assert len(_attempts(log)["mesh_task-1"]) == 1  # an error of the task: not run again
     assert not out.exists() and _workspaces(tmp_path) == []
 
 
@@ -253,7 +254,7 @@ def test_cli_cluster_gives_the_in_process_bytes_and_leaves_nothing(cloud, long_t
 
 @needs_dask
 def test_cli_truncated_slice_file_is_one_line_and_leaves_nothing(wide_torus, tmp_path, monkeypatch):
-    bucket = streaming.bucket_points
+    bucket = streaming_driver.bucket_points
 
     def cut_short(*args, **kwargs):
         files = bucket(*args, **kwargs)
@@ -261,7 +262,7 @@ def test_cli_truncated_slice_file_is_one_line_and_leaves_nothing(wide_torus, tmp
             f.truncate(files[2].n_points // 2)
         return files
 
-    monkeypatch.setattr(streaming, "bucket_points", cut_short)
+    monkeypatch.setattr(streaming_driver, "bucket_points", cut_short)
     before = _children()
     out = tmp_path / "wide.ply"
     result = CliRunner().invoke(

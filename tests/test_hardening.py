@@ -694,7 +694,7 @@ def test_two_rows_on_one_ascii_line_are_reported_as_such(tmp_path, out_dir, stre
 def test_full_disk_while_bucketing_names_the_output(tmp_path, out_dir, monkeypatch):
     import errno
 
-    import hybrid_mesher.slices as slices
+    from hybrid_mesher.streaming import workspace
 
     points, _ = capsule()
     src = write_ply_file(tmp_path / "c.ply", vertex_array(points))
@@ -716,7 +716,7 @@ def test_full_disk_while_bucketing_names_the_output(tmp_path, out_dir, monkeypat
             return Full()
         return f
 
-    monkeypatch.setattr(slices, "open", full_open, raising=False)
+    monkeypatch.setattr(workspace, "open", full_open, raising=False)
     out = out_dir / "m.ply"
     result = run(src, out, True)
     assert_refused(result, 1, f"{out}: cannot write: no space left on device", out_dir)

@@ -14,21 +14,17 @@ from hypothesis import strategies as st
 
 from hybrid_mesher.errors import ConfigError, InputError
 from hybrid_mesher.io.chunked import PlyVertexSource
-from hybrid_mesher.slices import (
+from hybrid_mesher.config import parse_size
+from hybrid_mesher.streaming.bounds import Bounds, GrowingHistogram, scan_bounds
+from hybrid_mesher.streaming.plan import (
     DEFAULT_MEMORY_SHARE,
     MAX_SLICES,
-    Bounds,
     SlicePlan,
-    _GrowingHistogram,
-    bucket_points,
     default_memory_limit,
-    load_slice,
-    parse_size,
     plan_slices,
     plan_slices_from_histogram,
-    scan_bounds,
-    slice_workspace,
 )
+from hybrid_mesher.streaming.workspace import bucket_points, load_slice, slice_workspace
 
 # ---------------------------------------------------------------- sizes
 
@@ -239,7 +235,7 @@ def test_plan_is_frozen():
 @settings(max_examples=100, deadline=None, derandomize=True, database=None)
 @given(st.lists(st.lists(finite, min_size=0, max_size=30), min_size=1, max_size=8), st.randoms(use_true_random=False))
 def test_growing_histogram_is_exact_and_chunking_independent(chunks, rnd):
-    h = _GrowingHistogram(16)
+    h = GrowingHistogram(16)
     for c in chunks:
         h.add(np.array(c, dtype=np.float64))
     values = np.array([v for c in chunks for v in c], dtype=np.float64)
@@ -254,12 +250,12 @@ def test_growing_histogram_is_exact_and_chunking_independent(chunks, rnd):
     np.testing.assert_array_equal(f.counts, np.bincount(k, minlength=16))
     # resolution: unless at its floor, the width is the smallest that fits
     m, M = values.min(), values.max()
-    if w > _GrowingHistogram._floor_width(max(abs(m), abs(M))):
+    if w > GrowingHistogram.floor_width(max(abs(m), abs(M))):
         assert math.floor(M / (w / 2)) - math.floor(m / (w / 2)) >= 16
     # the same values in other chunks and another order give the same histogram
     shuffled = values.copy()
     rnd.shuffle(shuffled)
-    g = _GrowingHistogram(16)
+    g = GrowingHistogram(16)
     cuts = sorted(rnd.sample(range(len(values) + 1), min(3, len(values) + 1)))
     for part in np.split(shuffled, cuts):
         g.add(part)
@@ -269,7 +265,7 @@ def test_growing_histogram_is_exact_and_chunking_independent(chunks, rnd):
 
 
 def test_growing_histogram_constant_then_spread():
-    h = _GrowingHistogram(64)
+    h = GrowingHistogram(64)
     h.add(np.full(10, 3.0))
     h.add(np.full(5, 3.0))
     f = h.freeze()
@@ -281,7 +277,7 @@ def test_growing_histogram_constant_then_spread():
 
 
 def make_bounds(points: np.ndarray, n_bins: int = 4096, chunk: int = 1000) -> Bounds:
-    hists = [_GrowingHistogram(n_bins) for _ in range(3)]
+    hists = [GrowingHistogram(n_bins) for _ in range(3)]
     for s in range(0, len(points), chunk):
         for j in range(3):
             hists[j].add(points[s:s + chunk, j])

@@ -15,7 +15,7 @@ from hybrid_mesher import streaming
 from hybrid_mesher.errors import ConfigError
 from hybrid_mesher.streaming import estimate_spacing_streaming, mesh_file_streaming
 from hybrid_mesher.io.chunked import PlyVertexSource
-from hybrid_mesher.slices import plan_slices_from_histogram, scan_bounds
+from hybrid_mesher.streaming import plan_slices_from_histogram, scan_bounds
 from hybrid_mesher.topology import mesh_report
 
 
@@ -239,11 +239,78 @@ def test_any_executor_finishing_tasks_in_any_order_gives_the_same_bytes(torus_fi
         stats = mesh_file_streaming(torus_file, shuffled, Settings(), n_slices=4, executor=executor)
         assert stats.workers == 3 and stats.slices == 4
         # the normals pass and the meshing pass, each of the four slices, all through the executor
-        kinds = ("_normals_task", "_mesh_task")
+        kinds = ("normals_task", "mesh_task")
         assert sorted(executor.ran) == sorted(f"{kind}:{i}" for kind in kinds for i in range(4))
         assert shuffled.read_bytes() == reference.read_bytes()
-        orders.append([int(r.split(":")[1]) for r in executor.ran if r.startswith("_mesh")])
+        orders.append([int(r.split(":")[1]) for r in executor.ran if r.startswith("mesh")])
     assert any(order != sorted(order) for order in orders), orders  # slices did finish out of order
+
+
+class InlineShuffledExecutor:
+    """Runs the slice tasks in the driver's own thread, only when the driver waits: a
+    random share of those submitted, in a random order, and reports one finished task
+    at a time, chosen at random (the scheduler's ``wait`` hook)."""
+
+    def __init__(self, capacity: int, seed: int) -> None:
+        import random
+
+        self.capacity, self.threads = capacity, 1
+        self._random = random.Random(seed)
+        self._pending: list = []
+        self._finished: list = []
+        self.ran: list[str] = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def submit(self, fn, task):
+        from concurrent.futures import Future
+
+        future = Future()
+        self._pending.append((fn, task, future))
+        return future
+
+    def wait(self, futures):
+        if not self._finished:
+            self._random.shuffle(self._pending)
+            k = self._random.randint(1, len(self._pending))
+            run, self._pending = self._pending[:k], self._pending[k:]
+            for fn, task, future in run:
+                self.ran.append(f"{fn.__name__}:{task.index}")
+                future.set_result((fn(task), []))
+                self._finished.append(future)
+        return {self._finished.pop(self._random.randrange(len(self._finished)))}
+
+
+@pytest.mark.parametrize("with_normals", [False, True])
+def test_inline_tasks_in_a_shuffled_order_give_the_process_pool_bytes(tmp_path, with_normals):
+    points, normals = torus_cloud(320, 24)
+    points[:, 0] *= 4.0
+    path = write_ply_file(tmp_path / "torus.ply", vertex_array(points, normals if with_normals else None))
+    reference = tmp_path / "pool.ply"
+    stats = mesh_file_streaming(path, reference, Settings(), n_slices=4, workers=2)
+    assert stats.workers == 2 and stats.slices == 4
+    n, faces = _faces(reference)
+    assert mesh_report(faces, n).is_clean
+    orders = []
+    for seed in (1, 2, 3):
+        out = tmp_path / f"inline{seed}.ply"
+        executor = InlineShuffledExecutor(capacity=4, seed=seed)
+        mesh_file_streaming(path, out, Settings(), n_slices=4, executor=executor)
+        assert out.read_bytes() == reference.read_bytes()
+        meshed = [int(r.split(":")[1]) for r in executor.ran if r.startswith("mesh_task")]
+        assert sorted(meshed) == list(range(4))
+        # an odd slice never runs before both of its even neighbours
+        for i in (1, 3):
+            assert all(meshed.index(j) < meshed.index(i) for j in (i - 1, i + 1) if j < 4), meshed
+        orders.append(executor.ran)
+    # the order did change, and slices ran out of their order
+    assert len({tuple(order) for order in orders}) > 1, orders
+    assert any(order != sorted(order, key=lambda r: (r.startswith("mesh"), int(r.split(":")[1])))
+               for order in orders), orders
 
 
 def test_cores_are_two_overlaps_wide(torus_file, tmp_path):
@@ -312,12 +379,12 @@ class _RoundExecutor:
         self.pending.append((fn, task, future))
         return future
 
-    def wait(self, futures, return_when=None):
+    def wait(self, futures):
         batch, self.pending = self.pending, []
         self.rounds.append([f"{fn.__name__}:{task.index}" for fn, task, _ in batch])
         for fn, task, future in batch:
             future.set_result((fn(task), []))
-        return set(futures), set()
+        return set(futures)
 
 
 @pytest.fixture(scope="module")
@@ -327,20 +394,19 @@ def strip_file(tmp_path_factory) -> Path:
     return write_ply_file(tmp_path_factory.mktemp("strip") / "strip.ply", vertex_array(points))
 
 
-def test_estimated_normals_task_graph_depth_does_not_grow_with_the_slices(strip_file, tmp_path, monkeypatch):
+def test_estimated_normals_task_graph_depth_does_not_grow_with_the_slices(strip_file, tmp_path):
     settings = Settings(diameter=1.5, max_diameter=1.5)
     depths = {}
     for n_slices in (4, 16, 64):
         executor = _RoundExecutor()
-        monkeypatch.setattr(streaming, "wait", executor.wait)
         out = tmp_path / f"s{n_slices}.ply"
         stats = mesh_file_streaming(strip_file, out, settings, n_slices=n_slices, executor=executor)
         assert stats.slices == n_slices
         depths[n_slices] = len(executor.rounds)
         # every slice's normals at once, then the even slices, then the odd ones
-        assert sorted(executor.rounds[0]) == sorted(f"_normals_task:{i}" for i in range(n_slices))
-        assert sorted(executor.rounds[1]) == sorted(f"_mesh_task:{i}" for i in range(0, n_slices, 2))
-        assert sorted(executor.rounds[2]) == sorted(f"_mesh_task:{i}" for i in range(1, n_slices, 2))
+        assert sorted(executor.rounds[0]) == sorted(f"normals_task:{i}" for i in range(n_slices))
+        assert sorted(executor.rounds[1]) == sorted(f"mesh_task:{i}" for i in range(0, n_slices, 2))
+        assert sorted(executor.rounds[2]) == sorted(f"mesh_task:{i}" for i in range(1, n_slices, 2))
         n, faces = _faces(out)
         report = mesh_report(faces, n)
         assert report.is_clean and stats.points_used == n
@@ -352,7 +418,9 @@ def test_an_odd_slice_continues_its_neighbours_orientation_through_its_core(tmp_
     # a wall along the slicing axis that the odd slice oriented the other way round from
     # both even neighbours: not only the bands it shares with them, its whole core turns,
     # so the wall keeps one side across both seams (a sign change would crack it open)
-    from hybrid_mesher.slices import SlicePlan
+    from hybrid_mesher.streaming import SlicePlan
+    from hybrid_mesher.streaming.tasks import NormalsMode, SliceTask, start_from_neighbours
+    from hybrid_mesher.streaming.workspace import Seam, Workspace
 
     plan = SlicePlan(axis=0, edges=np.array([0.0, 4.0, 8.0, 12.0]), overlap=1.0)
     x, z = np.meshgrid(np.arange(3.0, 9.0001, 0.05), np.arange(0.0, 1.0, 0.05), indexing="ij")
@@ -361,12 +429,11 @@ def test_an_odd_slice_continues_its_neighbours_orientation_through_its_core(tmp_
     for j in (0, 2):
         lo, hi = plan.extended_range(j)
         shared = (pts[:, 0] >= lo) & (pts[:, 0] <= hi)
-        streaming._save(
-            streaming._path(tmp_path, "seam", j, 1), faces=np.zeros((0, 3), np.int64), rows=rows[shared],
-            normals=np.tile([0.0, 1.0, 0.0], (int(shared.sum()), 1)),
+        Workspace(tmp_path).save_seam(
+            j, 1, Seam(np.zeros((0, 3), np.int64), rows[shared], np.tile([0.0, 1.0, 0.0], (int(shared.sum()), 1)))
         )
-    task = streaming._SliceTask(1, plan, None, tmp_path, Settings(orient=orient), "spool")
+    task = SliceTask(1, plan, None, Workspace(tmp_path), Settings(orient=orient), NormalsMode.SPOOL)
     nrm = np.tile([0.0, -1.0, 0.0], (len(pts), 1))
-    initial = streaming._start_from_neighbours(task, rows, pts, nrm, [0, 2])
+    initial = start_from_neighbours(task, rows, pts, nrm, [0, 2])
     assert len(initial) == 0
     assert np.all(nrm[:, 1] == 1.0)

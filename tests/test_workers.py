@@ -20,7 +20,9 @@ from hybrid_mesher import Settings
 from hybrid_mesher import streaming
 from hybrid_mesher.errors import OutputError, ReconstructionError
 from hybrid_mesher.io.chunked import PlyVertexSource
-from hybrid_mesher.slices import bucket_points, load_slice, plan_slices_from_histogram, scan_bounds
+from hybrid_mesher.streaming import bucket_points, load_slice, plan_run, plan_slices_from_histogram, scan_bounds
+from hybrid_mesher.streaming import driver, orientation, workspace
+from hybrid_mesher.streaming.tasks import NormalsMode, SliceTask, normals_task
 from hybrid_mesher.streaming import mesh_file_streaming
 from hybrid_mesher.topology import mesh_report
 
@@ -168,7 +170,8 @@ def test_sliced_closed_surfaces_are_watertight_and_outward(runs, name, with_norm
 
 def test_faces_appended_in_chunks_give_the_same_bytes(runs, tmp_path, monkeypatch):
     _, _, meshes = runs["torus", False]
-    monkeypatch.setattr(streaming, "_FACE_CHUNK", 1000)  # some 9000 faces per slice
+    monkeypatch.setattr(driver, "FACE_CHUNK", 1000)  # some 9000 faces per slice
+    monkeypatch.setattr(workspace, "FACE_CHUNK", 1000)  # (and read back from the spool)
     out = tmp_path / "o.ply"
     mesh_file_streaming(meshes["input"], out, Settings(), n_slices=3)
     assert out.read_bytes() == meshes[3, 1][0].read_bytes()
@@ -205,17 +208,18 @@ def test_estimated_orientation_agrees_across_slices(tmp_path):
     # the rule the driver decides once for the whole (closed) cloud and gives every slice
     settings = Settings(diameter=0.12, orient="outward")
     files = bucket_points(source, plan, tmp_path)
-    tasks = [streaming._SliceTask(i, plan, files[i], tmp_path, settings, "spool") for i in range(plan.n_slices)]
-    results = [streaming._normals_task(task) for task in reversed(tasks)][::-1]  # in any order
+    tasks = [SliceTask(i, plan, files[i], workspace.Workspace(tmp_path), settings, NormalsMode.SPOOL)
+             for i in range(plan.n_slices)]
+    results = [normals_task(task) for task in reversed(tasks)][::-1]  # in any order
     votes = {
-        i: streaming._seam_votes(results[i]["bands"][i + 1], results[i + 1]["bands"][i])
+        i: orientation.seam_votes(results[i].bands[i + 1], results[i + 1].bands[i])
         for i in range(plan.n_slices - 1)
     }
-    tops = {i: r["top"] for i, r in enumerate(results)}
-    flips = streaming._resolve_orientation([r["n_pieces"] for r in results], votes, tops, 17)
+    tops = {i: r.top for i, r in enumerate(results)}
+    flips = orientation.resolve_orientation([r.n_pieces for r in results], votes, tops, 17)
     # once every piece is turned, neighbours agree on the points they share
     for i in range(plan.n_slices - 1):
-        (ra, pa, na), (rb, pb, nb) = results[i]["bands"][i + 1], results[i + 1]["bands"][i]
+        (ra, pa, na), (rb, pb, nb) = results[i].bands[i + 1], results[i + 1].bands[i]
         _, ia, ib = np.intersect1d(ra, rb, return_indices=True)
         turned_a = na[ia] * flips[i][pa[ia]][:, None]
         turned_b = nb[ib] * flips[i + 1][pb[ib]][:, None]
@@ -252,12 +256,12 @@ def test_peak_memory_counts_the_workers(tmp_path, monkeypatch):
     path = write_ply_file(tmp_path / "t.ply", vertex_array(points))
     monitors = []
 
-    class Recording(streaming.PeakMemoryMonitor):
+    class Recording(driver.PeakMemoryMonitor):
         def __enter__(self):
             monitors.append(self)
             return super().__enter__()
 
-    monkeypatch.setattr(streaming, "PeakMemoryMonitor", Recording)
+    monkeypatch.setattr(driver, "PeakMemoryMonitor", Recording)
     stats = mesh_file_streaming(path, tmp_path / "o.ply", Settings(), n_slices=3, workers=2)
     (monitor,) = monitors
     own = psutil.Process().memory_info().rss
@@ -273,8 +277,8 @@ def test_memory_limit_is_shared_by_the_workers(tmp_path):
     bounds = scan_bounds(PlyVertexSource(path))
     overlap = 0.2
     limit = streaming.BASELINE_BYTES + 2 * streaming.WORKER_BASELINE_BYTES + 2 * 6000 * streaming.BYTES_PER_POINT
-    plan2, workers2 = streaming._plan(bounds, overlap, None, limit, 2)
-    plan1, workers1 = streaming._plan(bounds, overlap, None, limit, 1)
+    plan2, workers2 = plan_run(bounds, overlap, None, limit, 2)
+    plan1, workers1 = plan_run(bounds, overlap, None, limit, 1)
     assert workers2 == 2 and workers1 == 1
     # two slices at a time get half the room each: more, smaller slices
     assert plan2.n_slices > plan1.n_slices
@@ -283,7 +287,7 @@ def test_memory_limit_is_shared_by_the_workers(tmp_path):
     assert max(held) <= 1.05 * 6000
     # no room for a second worker's baseline: one process meshes the slices
     small = streaming.BASELINE_BYTES + streaming.WORKER_BASELINE_BYTES
-    assert streaming._plan(bounds, overlap, None, small, 2)[1] == 1
+    assert plan_run(bounds, overlap, None, small, 2)[1] == 1
 
 
 def test_workers_with_room_for_the_whole_cloud_still_get_a_slice_each_round(tmp_path):
@@ -293,13 +297,13 @@ def test_workers_with_room_for_the_whole_cloud_still_get_a_slice_each_round(tmp_
     overlap = 0.2
     roomy = streaming.WORKER_BASELINE_BYTES + 100 * len(points) * streaming.BYTES_PER_POINT
     # one slice would fit a worker; three workers need six slices (three even, three odd)
-    assert streaming._plan(bounds, overlap, None, 0, 1, roomy)[0].n_slices == 1
-    assert streaming._plan(bounds, overlap, None, 0, 1, roomy, min_slices=6)[0].n_slices == 6
+    assert plan_run(bounds, overlap, None, 0, 1, roomy)[0].n_slices == 1
+    assert plan_run(bounds, overlap, None, 0, 1, roomy, min_slices=6)[0].n_slices == 6
     # a cloud too short for that many cores of two overlaps gets as many as fit
-    short = streaming._plan(bounds, overlap, None, 0, 1, roomy, min_slices=1000)[0]
+    short = plan_run(bounds, overlap, None, 0, 1, roomy, min_slices=1000)[0]
     assert short.n_slices == int((bounds.hi[short.axis] - bounds.lo[short.axis]) // (2 * overlap))
     # a given slice count is kept
-    assert streaming._plan(bounds, overlap, 3, 0, 1, roomy, min_slices=6)[0].n_slices == 3
+    assert plan_run(bounds, overlap, 3, 0, 1, roomy, min_slices=6)[0].n_slices == 3
 
 
 def test_interrupt_stops_the_workers_and_leaves_nothing(tmp_path):
