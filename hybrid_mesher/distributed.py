@@ -22,6 +22,7 @@ import re
 import signal
 import threading
 import uuid
+from collections.abc import Collection
 from concurrent.futures import CancelledError, Future
 from pathlib import Path
 from typing import Any, Callable
@@ -30,6 +31,7 @@ from . import __version__
 from .errors import ConfigError, HybridMesherError, OutputError, ReconstructionError
 from .stats import release_freed_memory_promptly
 from .streaming.executors import WARM_UP_THREAD, first_completed, run_in_worker, sigint_ignored, warm_up
+from .streaming.tasks import SliceTask
 from .streaming.workspace import WorkspaceError
 
 __all__ = ["DaskSliceExecutor", "INSTALL_HINT", "parse_cluster", "require_distributed", "threads_per_task",
@@ -133,7 +135,7 @@ class _TaskFailed:
         self.error = error
 
 
-def _run_task(fn: Callable, task, level: int):
+def _run_task(fn: Callable, task: SliceTask, level: int) -> Any:
     """A slice task on a worker: :func:`~hybrid_mesher.streaming.executors.run_in_worker`,
     the library's errors returned as :class:`_TaskFailed`."""
     try:
@@ -357,7 +359,7 @@ class DaskSliceExecutor:
                 # named by the folder the user gave (the run's own folder is inside it)
                 raise OutputError(f"{Path(workspace).parent}: Dask worker {address} {problem}")
 
-    def submit(self, fn: Callable, task) -> Future:
+    def submit(self, fn: Callable, task: SliceTask) -> Future:
         """Start ``fn(task)`` on a worker; the future's result is ``(fn(task), log records)``."""
         if self._executor is None:
             raise RuntimeError("the Dask executor is not open")
@@ -387,7 +389,7 @@ class DaskSliceExecutor:
         inner.add_done_callback(copy)
         return outer
 
-    def wait(self, futures) -> set[Future]:
+    def wait(self, futures: Collection[Future]) -> set[Future]:
         """Wait until at least one of ``futures`` (of :meth:`submit`) is done; the done ones."""
         return first_completed(futures)
 

@@ -24,6 +24,7 @@ from collections.abc import Collection, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+from types import TracebackType
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -90,7 +91,8 @@ class SliceExecutor(Protocol):
 
     def __enter__(self) -> SliceExecutor: ...
 
-    def __exit__(self, exc_type, exc, tb) -> None: ...
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None: ...
 
     def submit(self, fn: TaskFunction, task: SliceTask) -> Future:
         """Start ``fn(task)``; the future's result is ``(fn(task), log records)``, the
@@ -215,7 +217,8 @@ def run_in_worker(fn: TaskFunction, task: SliceTask, level: int) -> tuple[Any, l
     pkg.setLevel(level)
     pkg.propagate = False
 
-    def show(message, category, filename, lineno, file=None, line=None) -> None:
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None,
+             line: str | None = None) -> None:
         logger.debug("%s: %s (%s:%d)", category.__name__, message, os.path.basename(filename), lineno)
 
     try:
@@ -274,7 +277,8 @@ class ProcessSliceExecutor:
             self._processes = [p for p in multiprocessing.active_children() if p not in before]
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         if exc_type is not None:
             self.abort()
             return

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -327,7 +328,7 @@ def _window_max(cdf_x: np.ndarray, cdf_y: np.ndarray, width: float) -> float:
 
 def _count_for_memory(
     hist: AxisHistogram, n: int, a: float, b: float, cap: float, overlap: float, min_core: float, widest: int,
-    interior_edges, label: str,
+    interior_edges: Callable[[int], np.ndarray], label: str,
 ) -> int:
     """The fewest slices (at least 2) whose fullest one holds at most ``cap`` points,
     estimated from the histogram.

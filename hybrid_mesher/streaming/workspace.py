@@ -18,7 +18,7 @@ import os
 import shutil
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -77,7 +77,7 @@ class WorkspaceError(OutputError):
         self.path, self.problem, self.writing, self.what = os.fspath(path), problem, writing, what
         super().__init__(f"{self.path}: cannot {'write' if writing else 'read'} {what}: {problem}")
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Callable[..., WorkspaceError], tuple[str, str, bool, str]]:
         # (errors of a task travel to the driver pickled)
         return _rebuild_workspace_error, (self.path, self.problem, self.writing, self.what)
 
@@ -465,6 +465,7 @@ class FaceSpool:
         """(Nothing to do: read back only once closed.)"""
 
     def close(self) -> None:
+        """Close the spool file (before :meth:`chunks`)."""
         self._file.close()
 
     def chunks(self) -> Iterator[np.ndarray]:
