@@ -404,6 +404,19 @@ def _find(parent: np.ndarray, parity: np.ndarray, x: int) -> tuple[int, int]:
     return r, p
 
 
+@njit(**JIT_HELPER)
+def _roots(parent: np.ndarray, parity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every node's root (int64) and sign relative to it (int8), compressing the paths."""
+    n = parent.size
+    root = np.empty(n, dtype=np.int64)
+    sign = np.empty(n, dtype=np.int8)
+    for x in range(n):
+        r, p = _find(parent, parity, x)
+        root[x] = r
+        sign[x] = p
+    return root, sign
+
+
 @njit(**JIT_KERNEL)
 def _kruskal_signs(
     order: np.ndarray, index: np.ndarray, agree: np.ndarray, fixed: np.ndarray
@@ -472,13 +485,7 @@ def _kruskal_signs(
         if rank[ri] == rank[rj]:
             rank[ri] += 1
         merges += 1
-    root = np.empty(n, dtype=np.int64)
-    sign = np.empty(n, dtype=np.int8)
-    for x in range(n):
-        r, p = _find(parent, parity, x)
-        root[x] = r
-        sign[x] = p
-    return root, sign
+    return _roots(parent, parity)
 
 
 @njit(**JIT_KERNEL)
@@ -498,13 +505,7 @@ def _join_signs_kernel(u: np.ndarray, v: np.ndarray, agree: np.ndarray, n: int) 
         parent[rj] = ri
         parity[rj] = agree[e] * pi * pj
         size[ri] += size[rj]
-    root = np.empty(n, dtype=np.int64)
-    sign = np.empty(n, dtype=np.int8)
-    for x in range(n):
-        r, p = _find(parent, parity, x)
-        root[x] = r
-        sign[x] = p
-    return root, sign
+    return _roots(parent, parity)
 
 
 def join_signs(u: np.ndarray, v: np.ndarray, agree: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

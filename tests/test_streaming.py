@@ -246,19 +246,13 @@ def test_any_executor_finishing_tasks_in_any_order_gives_the_same_bytes(torus_fi
     assert any(order != sorted(order) for order in orders), orders  # slices did finish out of order
 
 
-class InlineShuffledExecutor:
-    """Runs the slice tasks in the driver's own thread, only when the driver waits: a
-    random share of those submitted, in a random order, and reports one finished task
-    at a time, chosen at random (the scheduler's ``wait`` hook)."""
+class _InlineExecutor:
+    """Keeps the tasks submitted; they run in the driver's own thread when it waits."""
 
-    def __init__(self, capacity: int, seed: int) -> None:
-        import random
+    threads = 1
 
-        self.capacity, self.threads = capacity, 1
-        self._random = random.Random(seed)
-        self._pending: list = []
-        self._finished: list = []
-        self.ran: list[str] = []
+    def __init__(self) -> None:
+        self.pending: list = []
 
     def __enter__(self):
         return self
@@ -270,14 +264,29 @@ class InlineShuffledExecutor:
         from concurrent.futures import Future
 
         future = Future()
-        self._pending.append((fn, task, future))
+        self.pending.append((fn, task, future))
         return future
+
+
+class InlineShuffledExecutor(_InlineExecutor):
+    """Runs the slice tasks in the driver's own thread, only when the driver waits: a
+    random share of those submitted, in a random order, and reports one finished task
+    at a time, chosen at random (the scheduler's ``wait`` hook)."""
+
+    def __init__(self, capacity: int, seed: int) -> None:
+        import random
+
+        super().__init__()
+        self.capacity = capacity
+        self._random = random.Random(seed)
+        self._finished: list = []
+        self.ran: list[str] = []
 
     def wait(self, futures):
         if not self._finished:
-            self._random.shuffle(self._pending)
-            k = self._random.randint(1, len(self._pending))
-            run, self._pending = self._pending[:k], self._pending[k:]
+            self._random.shuffle(self.pending)
+            k = self._random.randint(1, len(self.pending))
+            run, self.pending = self.pending[:k], self.pending[k:]
             for fn, task, future in run:
                 self.ran.append(f"{fn.__name__}:{task.index}")
                 future.set_result((fn(task), []))
@@ -354,30 +363,16 @@ def test_plan_cores_have_the_smallest_width(tmp_path):
                                    min_core=width)
 
 
-class _RoundExecutor:
+class _RoundExecutor(_InlineExecutor):
     """Runs the tasks in flight in rounds: whenever the driver waits, every task it has
     submitted by then runs. With room for every task at once, the number of rounds is
     the longest chain of tasks that depend on each other (the task graph's depth)."""
 
     capacity = 10**6
-    threads = 1
 
     def __init__(self) -> None:
-        self.pending: list = []
+        super().__init__()
         self.rounds: list[list[str]] = []
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        pass
-
-    def submit(self, fn, task):
-        from concurrent.futures import Future
-
-        future = Future()
-        self.pending.append((fn, task, future))
-        return future
 
     def wait(self, futures):
         batch, self.pending = self.pending, []
