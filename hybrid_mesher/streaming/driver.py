@@ -14,11 +14,12 @@ import logging
 from collections.abc import Hashable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from .. import __version__, core
+from ..core import ProgressCallback
 from ..config import Settings
 from ..errors import ConfigError, InputError, OutputError, ReconstructionError
 from ..files import check_output_path, output_vertices
@@ -58,9 +59,6 @@ from .workspace import (
 __all__ = ["ProgressCallback", "StreamStats", "mesh_file_streaming", "needs_streaming"]
 
 logger = logging.getLogger(__name__)
-
-ProgressCallback = Callable[[str, int, int], None]
-
 
 @dataclass
 class StreamStats(RunStats):
@@ -107,13 +105,23 @@ def _remap_output(global_index: np.ndarray, nonfinite: np.ndarray) -> np.ndarray
 # --------------------------------------------------------------------------- meshing the slices
 
 
+class FaceSink(Protocol):
+    """Where the slices' faces are appended: the output writer, or a :class:`FaceSpool`."""
+
+    faces_written: int
+
+    def write_faces(self, faces: np.ndarray) -> None: ...
+
+    def flush(self) -> None: ...
+
+
 @dataclass
 class _Output:
     """Where the slices' faces go, in slice order, and what the run counts of them."""
 
     name: str
     workspace: Workspace
-    writer: Any  # PlyMeshWriter or FaceSpool: write_faces(), flush()
+    writer: FaceSink
     nonfinite: np.ndarray
     stats: StreamStats
     timer: RunTimer
@@ -212,7 +220,7 @@ def slice_graph(base: SliceTask, files: list[SliceFile], orientation: Callable[[
     return graph
 
 
-def _mesh_slices(name: str, base: SliceTask, files: list[SliceFile], runner: SliceExecutor, writer: Any,
+def _mesh_slices(name: str, base: SliceTask, files: list[SliceFile], runner: SliceExecutor, writer: FaceSink,
                  nonfinite: np.ndarray, stats: StreamStats, timer: RunTimer, progress: ProgressCallback | None,
                  after_slice: Callable[[int], None] | None) -> None:
     """Run the slice tasks as their inputs become ready; append the faces in slice order.

@@ -68,16 +68,19 @@ class WorkspaceError(OutputError):
     writing : bool
         True when writing failed: the output cannot be written then
         (:meth:`for_output`).
-    what : str
-        What the file is, in the message.
+    what : str or None
+        What the file is, in the message ``PATH: cannot read|write WHAT: PROBLEM``;
+        None for a file that could be read but does not hold what was written to it
+        (the message is then ``PATH: PROBLEM``).
     """
 
     def __init__(self, path: str | os.PathLike[str], problem: str, *, writing: bool = False,
-                 what: str = "slice workspace file") -> None:
+                 what: str | None = "slice workspace file") -> None:
         self.path, self.problem, self.writing, self.what = os.fspath(path), problem, writing, what
-        super().__init__(f"{self.path}: cannot {'write' if writing else 'read'} {what}: {problem}")
+        action = "" if what is None else f"cannot {'write' if writing else 'read'} {what}: "
+        super().__init__(f"{self.path}: {action}{problem}")
 
-    def __reduce__(self) -> tuple[Callable[..., WorkspaceError], tuple[str, str, bool, str]]:
+    def __reduce__(self) -> tuple[Callable[..., WorkspaceError], tuple[str, str, bool, str | None]]:
         # (errors of a task travel to the driver pickled)
         return _rebuild_workspace_error, (self.path, self.problem, self.writing, self.what)
 
@@ -91,7 +94,7 @@ class WorkspaceError(OutputError):
         return OutputError(f"{os.fspath(output_path)}: cannot write: {problem}")
 
 
-def _rebuild_workspace_error(path: str, problem: str, writing: bool, what: str) -> WorkspaceError:
+def _rebuild_workspace_error(path: str, problem: str, writing: bool, what: str | None) -> WorkspaceError:
     return WorkspaceError(path, problem, writing=writing, what=what)
 
 
@@ -208,7 +211,7 @@ def bucket_points(
     ------
     InputError
         The file is malformed or truncated.
-    OutputError
+    WorkspaceError
         A slice file cannot be written (full disk, unwritable folder).
     """
     tmpdir = Path(tmpdir)
@@ -297,14 +300,13 @@ def load_slice(slice_file: SliceFile) -> SliceData:
 
     Raises
     ------
-    OutputError
+    WorkspaceError
         The file does not hold the records written to it.
     """
     rec = np.fromfile(slice_file.path, dtype=record_dtype(slice_file.has_normals))
     if len(rec) != slice_file.n_points:
-        raise OutputError(
-            f"{slice_file.path}: slice file holds {len(rec)} records, expected {slice_file.n_points}"
-        )
+        raise WorkspaceError(slice_file.path, f"slice file holds {len(rec)} records, expected {slice_file.n_points}",
+                             what=None)
     gidx = np.ascontiguousarray(rec["index"], dtype=np.int64)
     pts = np.ascontiguousarray(rec["xyz"], dtype=np.float64)
     nrm = np.ascontiguousarray(rec["normal"], dtype=np.float32) if slice_file.has_normals else None
