@@ -127,7 +127,7 @@ def spacing_from_neighbours(distances: np.ndarray) -> float:
     return float(np.median(d)) if len(d) else float("inf")
 
 
-def delaunay_radii(centres: np.ndarray, neighbours: np.ndarray, valid: np.ndarray, chunk: int = 1024) -> np.ndarray:
+def delaunay_radii(centres: np.ndarray, neighbours: np.ndarray, valid: np.ndarray, chunk: int = 256) -> np.ndarray:
     """Circumradii of the Delaunay triangles around each centre, in its tangent plane.
 
     The tangent plane is the PCA plane of the neighbours. The centre's Voronoi cell is the
