@@ -46,6 +46,17 @@ logger = logging.getLogger(__name__)
 _PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
 #: the kernel modules, in the order a full warm-up loads them
 KERNEL_MODULES = ("pivot", "normals", "holes", "insertion")
+#: the modules (or packages) whose compiled functions :func:`warm_up` counts
+_COUNTED_MODULES = ("geometry", "hashing", "topology", "fragments") + KERNEL_MODULES
+#: the loggers of the kernel modules' passes, which a background warm-up silences (a
+#: logger's filter does not see its children's records: each module is named)
+KERNEL_LOGGERS = (
+    "hybrid_mesher.pivot",
+    "hybrid_mesher.normals",
+    "hybrid_mesher.holes.fill",
+    "hybrid_mesher.holes.flaps",
+    "hybrid_mesher.holes.rings",
+)
 
 #: ``numba.njit`` options of every kernel called from Python. One set of options for all:
 #: numba compiles a library function a kernel calls (``np.empty``, ``np.zeros``, ``min``,
@@ -211,7 +222,7 @@ _QUIET_FILTER = _QuietFilter()
 
 
 @contextlib.contextmanager
-def quiet_thread(loggers: tuple[str, ...] = ("hybrid_mesher.pivot", "hybrid_mesher.normals", "hybrid_mesher.holes")) -> Iterator[None]:
+def quiet_thread(loggers: tuple[str, ...] = KERNEL_LOGGERS) -> Iterator[None]:
     """Silence the given loggers for the calling thread only (a background warm-up whose
     passes are not the run's); other threads log as usual."""
     for name in loggers:
@@ -405,12 +416,14 @@ def _sphere(n: int):
 def _loaded_kernels() -> int:
     from numba.core.registry import CPUDispatcher
 
+    prefixes = tuple(f"{__package__}.{name}" for name in _COUNTED_MODULES)
+    seen: set[int] = set()  # (a package re-exports its modules' functions)
     n = 0
-    for name in ("geometry",) + KERNEL_MODULES:
-        mod = sys.modules.get(f"{__package__}.{name}")
-        if mod is None:
+    for name, mod in list(sys.modules.items()):
+        if mod is None or not (name in prefixes or name.startswith(tuple(p + "." for p in prefixes))):
             continue
         for obj in vars(mod).values():
-            if isinstance(obj, CPUDispatcher):
+            if isinstance(obj, CPUDispatcher) and id(obj) not in seen:
+                seen.add(id(obj))
                 n += len(obj.overloads)
     return n

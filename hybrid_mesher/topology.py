@@ -1,18 +1,27 @@
-"""Vectorized mesh topology: edges, boundary loops and the invariants the tests assert."""
+"""Vectorized mesh topology: edges, twins, boundary loops and the invariants the tests assert.
+
+The one home of the mesh's combinatorics: directed half-edges and their keys
+(``from * n + to``), twins, the faces around a set of vertices, the oriented-manifold
+check, and the boundary, both as connected components (:func:`boundary_loops`) and as
+simple cycles walked around each hole (:func:`boundary_walk`).
+"""
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
 
 from .hashing import table_slot
-from .kernels import JIT_KERNEL
+from .kernels import JIT_HELPER, JIT_KERNEL
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
-           "faces_touching", "keep_rows_in_place", "copy_kept_rows", "boundary_edges", "boundary_loops"]
+           "faces_touching", "keep_rows_in_place", "copy_kept_rows", "boundary_edges", "boundary_loops",
+           "undirected_keys", "is_oriented_manifold", "faces_within_a_ring", "rows_within_rings",
+           "replacement_keeps_manifold", "Boundary", "boundary_walk", "open_boundary_edges"]
 
 logger = logging.getLogger(__name__)
 
@@ -289,3 +298,295 @@ def mesh_report(faces: np.ndarray, n_vertices: int) -> MeshReport:
         boundary_loops=n_loops,
         vertices_used=int(len(np.unique(f))),
     )
+
+
+# --------------------------------------------------------------------------------------------
+# boundary cycles: the walk around each hole
+# --------------------------------------------------------------------------------------------
+
+
+#: a fan walk around a vertex gives up after this many faces (only reached on broken topology)
+_FAN_MAX_STEPS = 1024
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """Half-edge view of a mesh's boundary: its half-edges and the cycles they form."""
+
+    n_vertices: int
+    edge_keys: np.ndarray  # (e,) int64 sorted undirected edge keys lo * n + hi
+    b_from: np.ndarray  # (b,) int64 global vertex each boundary half-edge leaves
+    b_to: np.ndarray  # (b,) int64 global vertex it enters
+    b_face: np.ndarray  # (b,) int64 face owning it
+    b_area: np.ndarray  # (b, 3) float64 area vector (2 * area * unit normal) of that face
+    cycle_edges: np.ndarray  # (c,) int64 boundary edge ids, cycles concatenated in walk order
+    cycle_starts: np.ndarray  # (n_cycles + 1,) int64 offsets into cycle_edges
+    cycle_closed: np.ndarray  # (n_cycles,) bool False for chains the walk could not close
+
+
+@numba.njit(**JIT_HELPER)
+def _next_by_fan(cur, b_he, he_next, he_twin, he_bid):
+    """Boundary edge leaving the end vertex of ``cur`` in the same face fan (-1 if none)."""
+    h = he_next[b_he[cur]]
+    for _ in range(_FAN_MAX_STEPS):
+        bid = he_bid[h]
+        if bid >= 0:
+            return bid
+        t = he_twin[h]
+        if t < 0:
+            return -1
+        h = he_next[t]
+    return -1
+
+
+@numba.njit(**JIT_HELPER)
+def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_area):
+    """Unused boundary edge leaving the end of ``cur`` with the smallest clockwise turn from
+    the reversed incoming edge, in the tangent plane of the incoming edge's face (-1 if none)."""
+    # (in scalars: array expressions would each compile a loop of their own)
+    v = b_to[cur]
+    u = b_from[cur]
+    nx = b_area[cur, 0]
+    ny = b_area[cur, 1]
+    nz = b_area[cur, 2]
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if nn > 0.0:
+        nx = nx / nn
+        ny = ny / nn
+        nz = nz / nn
+    ax = vpos[u, 0] - vpos[v, 0]
+    ay = vpos[u, 1] - vpos[v, 1]
+    az = vpos[u, 2] - vpos[v, 2]
+    h = ax * nx + ay * ny + az * nz
+    ax = ax - h * nx
+    ay = ay - h * ny
+    az = az - h * nz
+    best = -1
+    best_turn = 10.0
+    for q in range(out_ptr[v], out_ptr[v + 1]):
+        c = out_ids[q]
+        if used[c] and c != start:
+            continue
+        w = b_to[c]
+        bx = vpos[w, 0] - vpos[v, 0]
+        by = vpos[w, 1] - vpos[v, 1]
+        bz = vpos[w, 2] - vpos[v, 2]
+        h = bx * nx + by * ny + bz * nz
+        bx = bx - h * nx
+        by = by - h * ny
+        bz = bz - h * nz
+        cx = ay * bz - az * by
+        cy = az * bx - ax * bz
+        cz = ax * by - ay * bx
+        ccw = math.atan2(cx * nx + cy * ny + cz * nz, ax * bx + ay * by + az * bz)
+        turn = -ccw if ccw < 0.0 else 2.0 * math.pi - ccw  # clockwise angle in (0, 2 pi]
+        if turn < best_turn:
+            best_turn = turn
+            best = c
+    return best
+
+
+@numba.njit(**JIT_KERNEL)
+def _walk_cycles(start_order, b_from, b_to, b_he, he_next, he_twin, he_bid, out_ptr, out_ids, vpos, b_area):
+    """Chain boundary half-edges into cycles and split each at repeated vertices.
+
+    ``b_from``/``b_to`` are compact boundary-vertex ids; walks start from edges in
+    ``start_order``. At each vertex the successor of an incoming edge is the outgoing boundary
+    edge of the same face fan (exact on an oriented edge-manifold mesh); where that fails, the
+    smallest clockwise turn decides. A closed walk that passes a vertex twice is cut there into
+    simple cycles; a walk that gets stuck is returned as an open chain.
+    """
+    nb = b_from.shape[0]
+    used = np.zeros(nb, np.bool_)
+    seq = np.empty(nb, np.int64)
+    starts = np.empty(nb + 1, np.int64)
+    closed = np.empty(nb, np.bool_)
+    walk = np.empty(nb, np.int64)
+    stack = np.empty(nb, np.int64)
+    pos = np.full(vpos.shape[0], -1, np.int64)
+    n_cycles = 0
+    n_seq = 0
+    for s in start_order:
+        if used[s]:
+            continue
+        length = 0
+        cur = s
+        is_closed = False
+        while True:
+            used[cur] = True
+            walk[length] = cur
+            length += 1
+            nxt = _next_by_fan(cur, b_he, he_next, he_twin, he_bid)
+            if nxt < 0 or (used[nxt] and nxt != s) or b_from[nxt] != b_to[cur]:
+                nxt = _next_by_angle(cur, s, used, b_from, b_to, out_ptr, out_ids, vpos, b_area)
+            if nxt < 0:
+                break
+            if nxt == s:
+                is_closed = True
+                break
+            cur = nxt
+        if not is_closed:
+            starts[n_cycles] = n_seq
+            for i in range(length):
+                seq[n_seq] = walk[i]
+                n_seq += 1
+            closed[n_cycles] = False
+            n_cycles += 1
+            continue
+        top = 0
+        for i in range(length):
+            e = walk[i]
+            a = b_from[e]
+            p = pos[a]
+            if p >= 0:
+                # the walk came back to a: edges since its first visit form a simple cycle
+                starts[n_cycles] = n_seq
+                for j in range(p, top):
+                    seq[n_seq] = stack[j]
+                    n_seq += 1
+                    pos[b_from[stack[j]]] = -1
+                closed[n_cycles] = True
+                n_cycles += 1
+                top = p
+            stack[top] = e
+            pos[a] = top
+            top += 1
+        starts[n_cycles] = n_seq
+        for j in range(top):
+            seq[n_seq] = stack[j]
+            n_seq += 1
+            pos[b_from[stack[j]]] = -1
+        closed[n_cycles] = True
+        n_cycles += 1
+    starts[n_cycles] = n_seq
+    return seq, starts[: n_cycles + 1].copy(), closed[:n_cycles].copy()
+
+
+def boundary_walk(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = None) -> Boundary:
+    """Half-edge structure of the boundary and its cycles (vectorized apart from the walk).
+
+    ``near`` ((n,) bool), when given, holds every vertex of the boundary (and may hold
+    more): only the faces touching those are looked at. Every edge at such a vertex lies
+    in those faces, so the boundary, and the edge keys at those vertices, come out as over
+    the whole mesh, in time that follows the holes rather than the mesh.
+    """
+    if near is None:
+        return _walk_boundary(points, faces)
+    rows = np.flatnonzero(faces_touching(near, faces))
+    b = _walk_boundary(points, faces[rows], near)
+    return replace(b, b_face=rows[b.b_face])
+
+
+def faces_within_a_ring(near: np.ndarray, faces: np.ndarray, patches: list[np.ndarray]) -> np.ndarray:
+    """(m,) bool: the faces with a vertex at most one edge away from ``near`` (through
+    ``faces`` or ``patches``). Every face a round of opening up or of flap removal can
+    change or must check lies among those and ``patches``."""
+    reach = near | vertex_mask(len(near), faces[faces_touching(near, faces)], *patches)
+    return faces_touching(reach, faces)
+
+
+def open_boundary_edges(faces: np.ndarray, n: int) -> np.ndarray:
+    """(b, 2) int64: the edges of ``faces`` (m, 3) used by one face only."""
+    if len(faces) == 0:
+        return np.zeros((0, 2), np.int64)
+    once = np.flatnonzero(open_half_edges(faces.astype(np.int64, copy=False), max(n, 1)))
+    k, j = np.divmod(once, len(faces))
+    return np.column_stack([faces[j, k], faces[j, (k + 1) % 3]])
+
+
+def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = None) -> Boundary:
+    """:func:`boundary_walk` over the faces given (all of them: no row selection)."""
+    faces = faces.astype(np.int64, copy=False)  # (the kernels take int64: one version of each)
+    n = len(points)
+    m = len(faces)
+    nk = np.int64(max(n, 1))
+    is_boundary = open_half_edges(faces, max(n, 1)).reshape(3, m)  # half-edge k * m + j
+    lo = np.minimum(faces, np.roll(faces, -1, axis=1)).T  # (3, m): edge k of face j
+    hi = np.maximum(faces, np.roll(faces, -1, axis=1)).T
+    if near is None:
+        ukeys = np.unique(lo * nk + hi)
+    else:
+        # faces touching ``near`` only: an edge away from it may have its other face left
+        # out; the edges indexed are those between two ``near`` vertices (the only ones a
+        # patch between loop vertices could repeat)
+        both = near[lo] & near[hi]
+        is_boundary &= both
+        ukeys = np.unique(lo[both] * nk + hi[both])
+    del lo, hi
+    if not is_boundary.any():
+        empty = np.zeros(0, np.int64)
+        no_cycles = np.zeros(1, np.int64), np.zeros(0, bool)
+        return Boundary(n, ukeys, empty, empty, empty, np.zeros((0, 3)), empty, *no_cycles)
+
+    # the walk only turns around boundary vertices: keep the faces touching one
+    on_boundary = np.zeros(n, bool)
+    on_boundary[faces[is_boundary.any(axis=0)]] = True
+    sel = np.flatnonzero(on_boundary[faces].any(axis=1))
+    ms = len(sel)
+    ds = directed_edges(faces[sel])  # local half-edge h = k * ms + j is edge k of face sel[j]
+    b_he = np.flatnonzero(is_boundary[:, sel].ravel())  # same (k, face) order as topology.boundary_edges
+
+    # twins: the unique half-edge running the other way, when this one is unique too
+    he_twin = half_edge_twins(ds[:, 0] * nk + ds[:, 1], ds[:, 1] * nk + ds[:, 0])
+    he_next = (np.arange(3 * ms, dtype=np.int64) + ms) % (3 * ms)
+    he_bid = np.full(3 * ms, -1, dtype=np.int64)
+    he_bid[b_he] = np.arange(len(b_he))
+
+    b_from = ds[b_he, 0]
+    b_to = ds[b_he, 1]
+    b_face = sel[b_he % ms]
+    f = faces[b_face]
+    b_area = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])
+
+    verts, local = np.unique(np.concatenate([b_from, b_to]), return_inverse=True)
+    lf, lt = local[: len(b_he)].astype(np.int64), local[len(b_he) :].astype(np.int64)
+    out_ids = np.argsort(lf, kind="stable").astype(np.int64)
+    out_degree = np.bincount(lf, minlength=len(verts))
+    out_ptr = np.concatenate([[0], np.cumsum(out_degree)]).astype(np.int64)
+    # open chains (only where orientation conflicts unbalance a vertex) are walked first, from
+    # their surplus ends, so that they do not swallow the closed loops they touch
+    surplus = out_degree > np.bincount(lt, minlength=len(verts))
+    start_order = np.argsort(~surplus[lf], kind="stable").astype(np.int64)
+    seq, starts, closed = _walk_cycles(
+        start_order, lf, lt, b_he.astype(np.int64), he_next, he_twin, he_bid, out_ptr, out_ids,
+        np.ascontiguousarray(points[verts]), b_area,
+    )
+    return Boundary(n, ukeys, b_from, b_to, b_face, b_area, seq, starts, closed)
+
+
+def undirected_keys(a: np.ndarray, b: np.ndarray, n) -> np.ndarray:
+    """Keys ``lo * n + hi`` of the undirected edges ``a[i] - b[i]`` ((e,) int64 each; ``n``
+    the int64 vertex count, at least 1)."""
+    return np.minimum(a, b) * n + np.maximum(a, b)
+
+
+def is_oriented_manifold(faces: np.ndarray, n: int) -> bool:
+    """Whether ``faces`` (m, 3) over ``n`` vertices use no directed edge twice and no
+    undirected edge more than twice (an edge-manifold, consistently oriented mesh)."""
+    d = directed_edges(faces)
+    nk = np.int64(max(n, 1))
+    dkey = d[:, 0] * nk + d[:, 1]
+    ukey = undirected_keys(d[:, 0], d[:, 1], nk)
+    _, counts = np.unique(ukey, return_counts=True)
+    return len(np.unique(dkey)) == len(dkey) and bool((counts <= 2).all())
+
+
+def replacement_keeps_manifold(faces, removed, kept_patches, patches, n: int) -> bool:
+    """Whether removing the rows ``removed`` of ``faces`` and adding ``patches`` (beside the
+    ``kept_patches`` already added) leaves an oriented manifold. Only faces around the changed
+    vertices can break: those are checked, not the whole mesh."""
+    keep = np.ones(len(faces), bool)
+    keep[removed] = False
+    touched = vertex_mask(n, faces[removed], *patches)
+    around = [faces[keep & touched[faces].any(axis=1)]] + [t[touched[t].any(axis=1)] for t in kept_patches]
+    around = np.concatenate(around)
+    return is_oriented_manifold(np.concatenate([around] + list(patches)), n)
+
+
+def rows_within_rings(near: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
+    """(r,) int64 sorted: the rows of ``faces`` (m, 3) with a vertex at most ``rings - 1``
+    edges from ``near`` ((n,) bool)."""
+    reach = near
+    for _ in range(rings - 1):
+        reach = reach | vertex_mask(len(near), faces[faces_touching(reach, faces)])
+    return np.flatnonzero(faces_touching(reach, faces))

@@ -8,7 +8,8 @@ from conftest import SHARED_DATA
 from scipy.spatial import ConvexHull, Delaunay
 
 from hybrid_mesher.errors import ConfigError, InputError
-from hybrid_mesher.holes import _dp_triangulation, boundary_cycles, fill_holes
+from hybrid_mesher.holes import boundary_cycles, fill_holes
+from hybrid_mesher.holes.planar import dp_triangulation
 from hybrid_mesher.topology import directed_edges, mesh_report
 
 SHARED_BUNNY = SHARED_DATA / "bunny" / "bun_zipper_res3.ply"
@@ -391,7 +392,7 @@ def test_minimum_area_triangulation_of_a_crown():
     t = 2 * np.pi * np.arange(k) / k
     loop = np.c_[np.cos(-t), np.sin(-t), 0.4 * (-1.0) ** np.arange(k)]  # clockwise seen from +z, zigzag
     rim = np.tile([0.0, 0.0, 1.0], (k, 1))
-    tris = _dp_triangulation(loop, np.array([0.0, 0.0, 1.0]), rim, np.zeros((k, k), bool), 1e-10, -0.9, 0.01)
+    tris = dp_triangulation(loop, np.array([0.0, 0.0, 1.0]), rim, np.zeros((k, k), bool), 1e-10, -0.9, 0.01)
     assert tris.shape == (k - 2, 3)
     d = directed_edges(tris)
     keys = {tuple(e) for e in d.tolist()}
@@ -400,7 +401,7 @@ def test_minimum_area_triangulation_of_a_crown():
     assert border == {((i + 1) % k, i) for i in range(k)}
     forbidden = np.zeros((k, k), bool)
     forbidden[0, :] = True  # no diagonal from vertex 0
-    tris = _dp_triangulation(loop, np.array([0.0, 0.0, 1.0]), rim, forbidden, 1e-10, -0.9, 0.01)
+    tris = dp_triangulation(loop, np.array([0.0, 0.0, 1.0]), rim, forbidden, 1e-10, -0.9, 0.01)
     assert tris.shape == (k - 2, 3)
     assert not any(0 in t and ((1 not in t) and (k - 1 not in t)) for t in tris.tolist())
 
