@@ -11,9 +11,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .kernels import JIT_HELPER
+from .kernels import JIT_HELPER, JIT_KERNEL
 
-__all__ = ["HASH_MULTIPLIER", "hash_slot", "key_in_sorted", "table_slot"]
+__all__ = ["HASH_MULTIPLIER", "fill_pair_table", "hash_slot", "key_in_sorted", "pair_table_find", "table_slot"]
 
 #: Fibonacci hashing multiplier (2^64 / golden ratio)
 HASH_MULTIPLIER = np.uint64(11400714819323198485)
@@ -49,3 +49,30 @@ def key_in_sorted(keys, key):
         else:
             hi = mid
     return lo < keys.shape[0] and keys[lo] == key
+
+
+@numba.njit(**JIT_KERNEL)
+def fill_pair_table(table, cell_keys):
+    """Enter ``cell_keys[c]`` with the value ``c`` into ``table`` ((h, 2) int64 rows of
+    (key, value), a power of two; free rows have a negative value, as any key may be)."""
+    mask = table.shape[0] - 1
+    for c in range(cell_keys.shape[0]):
+        h = hash_slot(cell_keys[c], mask)
+        while table[h, 1] >= 0:
+            h = (h + 1) & mask
+        table[h, 0] = cell_keys[c]
+        table[h, 1] = c
+
+
+@numba.njit(**JIT_HELPER)
+def pair_table_find(table, key):
+    """The value of ``key`` in a table filled by :func:`fill_pair_table`, or -1."""
+    mask = table.shape[0] - 1
+    h = hash_slot(key, mask)
+    while True:
+        number = table[h, 1]
+        if number < 0:
+            return -1
+        if table[h, 0] == key:
+            return number
+        h = (h + 1) & mask

@@ -51,8 +51,11 @@ _COUNTED_MODULES = ("geometry", "hashing", "topology", "fragments") + KERNEL_MOD
 #: the loggers of the kernel modules' passes, which a background warm-up silences (a
 #: logger's filter does not see its children's records: each module is named)
 KERNEL_LOGGERS = (
-    "hybrid_mesher.pivot",
-    "hybrid_mesher.normals",
+    "hybrid_mesher.pivot.driver",
+    "hybrid_mesher.pivot.grid",
+    "hybrid_mesher.normals.neighbours",
+    "hybrid_mesher.normals.signs",
+    "hybrid_mesher.normals.rules",
     "hybrid_mesher.holes.fill",
     "hybrid_mesher.holes.flaps",
     "hybrid_mesher.holes.rings",
@@ -171,7 +174,7 @@ def kernels_cache_folder() -> str | None:
     """Where the pivot's kernels are cached (``None``: not cached); imports the pivot."""
     from . import pivot
 
-    return dispatcher_cache_folder(pivot._run_pass)
+    return dispatcher_cache_folder(pivot.run_pass)
 
 
 def _no_cache_warning() -> None:

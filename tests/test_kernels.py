@@ -107,8 +107,10 @@ def first_run(tmp_path_factory):
 def test_first_run_compiles_neither_normals_nor_hole_filling(first_run):
     _, _, compiled, _ = first_run
     modules = {name.rsplit(".", 1)[0] for name in compiled}
-    assert "hybrid_mesher.pivot" in modules  # the pivot was compiled, from nothing
-    assert not {m for m in modules if m in ("hybrid_mesher.normals", "hybrid_mesher.holes")}
+    assert "hybrid_mesher.pivot.passes" in modules  # the pivot was compiled, from nothing
+    # (the packages' modules, the boundary walk of hole filling in topology)
+    assert not {m for m in modules if m.startswith(("hybrid_mesher.normals", "hybrid_mesher.holes"))}
+    assert "hybrid_mesher.topology._walk_cycles" not in compiled
     # (the point-insertion kernels, shared with scan sets, compile when some point was left
     # unreached: inserting those is a stage of every in-core run)
 

@@ -198,21 +198,21 @@ def test_boundary_edges_counted_on_open_surface():
 def test_fronts_grown_from_tiny_capacities_give_the_same_faces(monkeypatch, case):
     # a pass that runs out of room stops before its next step and resumes after the arrays
     # grow: the faces must be those of a run that never ran out
-    import hybrid_mesher.pivot as pivot
+    from hybrid_mesher.pivot.fronts import Front
 
     points, normals = sphere_cloud(6000, jitter=0.005)
     kwargs = {"region_points": 1500 if case == "regions" else 0}
     if case == "initial faces":
         kwargs["initial_faces"] = ball_pivot(points[:3000], normals[:3000], _diameters(points)[:1]).faces
     expected = ball_pivot(points, normals, _diameters(points), **kwargs)
-    front_init = pivot._Front.__init__
+    front_init = Front.__init__
     grown = []
 
     def tiny(self, vhead, seed_blocked, faces, edge_cap):
         front_init(self, vhead, seed_blocked, faces[:4], 4)
         grown.append(self)
 
-    monkeypatch.setattr(pivot._Front, "__init__", tiny)
+    monkeypatch.setattr(Front, "__init__", tiny)
     result = ball_pivot(points, normals, _diameters(points), **kwargs)
     assert all(len(f.faces) > 4 and len(f.ev) > 4 for f in grown)  # every front had to grow
     np.testing.assert_array_equal(result.faces, expected.faces)
@@ -222,17 +222,17 @@ def test_fronts_grown_from_tiny_capacities_give_the_same_faces(monkeypatch, case
 def test_edges_between_closed_vertices_are_released(monkeypatch):
     # once no front edge is left at both ends of an edge no test looks at it again: its slot
     # is reused, so a closed surface keeps a small fraction of its edges at any time
-    import hybrid_mesher.pivot as pivot
+    from hybrid_mesher.pivot.fronts import Front
 
     points, normals = sphere_cloud(20000, jitter=0.005)
     fronts = []
-    front_init = pivot._Front.__init__
+    front_init = Front.__init__
 
     def recorded(self, *args):
         front_init(self, *args)
         fronts.append(self)
 
-    monkeypatch.setattr(pivot._Front, "__init__", recorded)
+    monkeypatch.setattr(Front, "__init__", recorded)
     result = ball_pivot(points, normals, _diameters(points), region_points=0)
     assert mesh_report(result.faces, len(points)).edges_boundary == 0
     (front,) = fronts

@@ -1,0 +1,203 @@
+"""The Python side of one pivoting front: its arrays (growable), one pass on it, and the
+regions' fronts merged into one."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import TOLERANCES
+from .grid import NO_BLOCK_LIMIT, Grid
+from .passes import load_faces, run_pass
+
+class Front:
+    """Kernel state of one pivoting front (shapes as in :mod:`hybrid_mesher.pivot`), growable.
+
+    ``vhead (n,) int32`` is shared by all fronts of a cloud: -1 for an unused vertex, -2 for
+    a closed one whose edges were all released, else its first edge (in the front owning
+    the vertex). ``counters (8,) int64``: faces, edge slots used, queue head, queue length,
+    first released slot (-1: none), seed cursor, next edge stamp, released slots. Edge
+    stamps count creations, so that front edges are revisited oldest first whatever slot
+    they took."""
+
+    def __init__(self, vhead: np.ndarray, seed_blocked: np.ndarray, faces: np.ndarray, edge_cap: int) -> None:
+        self.faces = faces  # (cap, 3) int32, usually a part of the cloud's output buffer
+        self.ev = np.empty((edge_cap, 2), np.int32)
+        self.eopp = np.empty(edge_cap, np.int32)
+        self.eopp2 = np.full(edge_cap, -1, np.int32)
+        self.enf = np.zeros(edge_cap, np.int8)
+        self.enext = np.empty((edge_cap, 2), np.int32)
+        self.vhead = vhead
+        self.seed_blocked = seed_blocked
+        self.counters = np.zeros(8, np.int64)
+        self.counters[4] = -1
+        self.queue = np.empty(edge_cap, np.int32)
+        self.inq = np.zeros(edge_cap, np.bool_)
+        self.stamp = np.empty(edge_cap, np.int64)
+        # 1 for an edge whose ball touched another region's point first
+        self.deferred = np.zeros(edge_cap, np.int8)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return (self.faces, self.ev, self.eopp, self.eopp2, self.enf, self.enext, self.vhead, self.counters, self.queue, self.inq, self.stamp)
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.counters[0])
+
+    def grow(self, edges_needed: int = 4) -> None:
+        """More room for faces and edges (whichever ran short), keeping the state."""
+        c = self.counters
+        nf, ne = int(c[0]), int(c[1])
+        if nf + 3 > len(self.faces):
+            faces = np.empty((len(self.faces) + len(self.faces) // 2 + 1024, 3), np.int32)
+            faces[:nf] = self.faces[:nf]
+            self.faces = faces
+        if len(self.ev) - ne + int(c[7]) < edges_needed:
+            # (by half: the old and the new arrays are held at once while copying)
+            cap = max(len(self.ev) + len(self.ev) // 2 + 1024, ne + edges_needed)
+            for name, fill in (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None),
+                               ("deferred", 0)):
+                old = getattr(self, name)
+                new = np.empty((cap,) + old.shape[1:], old.dtype) if fill is None else np.full((cap,) + old.shape[1:], fill, old.dtype)
+                new[:ne] = old[:ne]
+                setattr(self, name, new)
+            # the ring buffer starts over at 0
+            head, size, old_cap = int(c[2]), int(c[3]), len(self.queue)
+            queue = np.empty(cap, np.int32)
+            queue[:size] = self.queue[(head + np.arange(size)) % old_cap]
+            self.queue = queue
+            c[2] = 0
+
+    def boundary_edges(self) -> int:
+        return int(np.count_nonzero(self.enf[: self.counters[1]] == 1))
+
+    def boundary_vertices(self) -> np.ndarray:
+        """(k,) int32 sorted: the vertices of the front edges (edges of one face)."""
+        ne = self.counters[1]
+        return np.unique(self.ev[:ne][self.enf[:ne] == 1])
+
+
+def queue_front(front: Front, only_deferred: bool = False) -> None:
+    """Give every front edge another chance with the next ball, oldest first: appended to
+    the queue in order of creation (an edge queued already keeps its place), and the seed
+    search starts over. (Here rather than in the kernel: numpy's sort, not a compiled one.)
+
+    With ``only_deferred``, only the edges a region left to the pass over all points (their
+    ball first touched another region's point): the others failed for reasons of their
+    own, and the next ball tries them."""
+    c = front.counters
+    live = front.enf[: c[1]] == 1
+    if only_deferred:
+        live &= front.deferred[: c[1]] != 0
+    edges = np.flatnonzero(live)
+    edges = edges[np.argsort(front.stamp[edges], kind="stable")]  # (stamps are distinct)
+    edges = edges[~front.inq[edges]]
+    front.queue[(c[2] + c[3] + np.arange(len(edges))) % len(front.queue)] = edges
+    front.inq[edges] = True
+    c[3] += len(edges)
+    c[5] = 0
+
+
+def front_pass(
+    P, N, radius: float, grid: Grid, front: Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int],
+    max_block: int = -1, only_deferred: bool = False,
+):
+    """One pivoting pass on a front, growing it as needed; returns (triangles added, seeds).
+
+    With ``max_block`` >= 0, an edge or seed whose 3 x 3 x 3 grid cells hold more points is
+    left alone: there the spacing is much finer than this ball needs (or the points are
+    volume clutter rather than a surface). With ``only_deferred``, only the front edges
+    whose ball first touched another region's point are pivoted again (the pass over all
+    points that follows the regions)."""
+    if max_block < 0:
+        max_block = NO_BLOCK_LIMIT
+    added = seeds = 0
+    queue_front(front, only_deferred)
+    while True:
+        a, s, status = run_pass(
+            P,
+            N,
+            radius,
+            grid.origin,
+            grid.cell,
+            grid.dims,
+            grid.keys,
+            grid.starts,
+            grid.rows,
+            grid.order,
+            *front.arrays(),
+            own[0],
+            own[1],
+            rotate_ball,
+            -0.5,
+            TOLERANCES.angle_epsilon,
+            TOLERANCES.empty_ball_margin,
+            max_neighbors,
+            np.int64(max_block),
+            front.seed_blocked,
+            front.deferred,
+        )
+        added, seeds = added + int(a), seeds + int(s)
+        if not status:
+            return added, seeds
+        front.grow()
+
+
+def load_front_faces(front: Front, faces: np.ndarray) -> None:
+    """Enter given faces (vertex numbers of the sorted cloud) into a front."""
+    done = 0
+    while True:
+        done = load_faces(faces, done, *front.arrays())
+        if done == len(faces):
+            return
+        front.grow()
+
+
+def face_capacity(n_points: int) -> int:
+    """Faces room for a front over ``n_points`` points (a closed surface has 2 n - 4; more
+    only around non-manifold vertices, and then the front grows)."""
+    return int(2.05 * n_points) + 64
+
+
+def edge_capacity(n_points: int) -> int:
+    """Initial edge slots: released slots are reused, so about the front's neighbourhood."""
+    return n_points // 32 + 1024
+
+
+def merge_fronts(fronts: list[Front], ranges: list[tuple[int, int]], vhead: np.ndarray, faces: np.ndarray) -> Front:
+    """One front holding the live edges of the regions' fronts (renumbered, oldest first,
+    region by region) and none of their faces. ``fronts`` is emptied on the way: each front
+    is freed once its live edges are taken out, before the merged front is made."""
+    seed_blocked = fronts[0].seed_blocked  # (shared by all fronts)
+    taken = []
+    o = 0
+    for r, (lo, hi) in enumerate(ranges):
+        f = fronts[r]
+        ne = int(f.counters[1])
+        ids = np.flatnonzero(f.enf[:ne] != 0)
+        ids = ids[np.argsort(f.stamp[ids], kind="stable")]
+        new_id = np.full(ne, -1, np.int32)
+        new_id[ids] = np.arange(o, o + len(ids), dtype=np.int32)
+        nxt = f.enext[ids]
+        head = vhead[lo:hi]
+        vhead[lo:hi] = np.where(head >= 0, new_id[np.maximum(head, 0)], head)
+        taken.append((f.ev[ids], f.eopp[ids], f.eopp2[ids], f.enf[ids], np.where(nxt >= 0, new_id[np.maximum(nxt, 0)], -1),
+                      f.deferred[ids]))
+        o += len(ids)
+        fronts[r] = f = None
+    total = o
+    # the pass over all points that follows adds few edges beyond the live ones
+    merged = Front(vhead, seed_blocked, faces, total + total // 8 + 1024)
+    merged.grow(total)  # (when the capacity given is too small)
+    o = 0
+    for ev, eopp, eopp2, enf, enext, deferred in taken:
+        dst = slice(o, o + len(ev))
+        merged.ev[dst] = ev
+        merged.eopp[dst] = eopp
+        merged.eopp2[dst] = eopp2
+        merged.enf[dst] = enf
+        merged.enext[dst] = enext
+        merged.deferred[dst] = deferred
+        o += len(ev)
+    merged.stamp[:o] = np.arange(o)
+    merged.counters[1] = merged.counters[6] = o
+    return merged
