@@ -9,15 +9,14 @@ from conftest import SHARED_DATA
 
 from hybrid_mesher.errors import ConfigError, InputError
 from hybrid_mesher.normals import (
-    _kruskal_signs,
-    _Neighbours,
-    _pca_core,
     continue_orientation,
     estimate_normals,
     orient_normals_mst,
     orient_normals_towards,
     pca_normals,
 )
+from hybrid_mesher.normals.neighbours import Neighbours, pca_core
+from hybrid_mesher.normals.signs import kruskal_signs
 
 # --------------------------------------------------------------------------- clouds
 
@@ -139,8 +138,8 @@ def test_pca_sign_rule_largest_component_positive(ring):
 def test_pca_kernel_agrees_with_lapack():
     rng = np.random.default_rng(3)
     p = rng.normal(size=(500, 3)) * [1.0, 0.6, 0.2]  # anisotropic: well separated eigenvalues
-    nb = _Neighbours(p, 12, 1)
-    ours = _pca_core(nb, 1)
+    nb = Neighbours(p, 12, 1)
+    ours = pca_core(nb, 1)
     x = nb.points[nb.index]
     x -= x.mean(axis=1, keepdims=True)
     w, v = np.linalg.eigh(np.matmul(x.transpose(0, 2, 1), x))
@@ -179,7 +178,7 @@ def test_spanning_tree_drops_the_heaviest_edge_of_an_inconsistent_cycle(heaviest
     index = np.array([[1, 3], [2, 0], [3, 1], [0, 2], [4, 4]], dtype=np.int32)  # node 4: alone
     agree = np.array([[1, 1], [-1, 1], [1, -1], [1, 1], [1, 1]], dtype=np.int8)
     order = np.array([e for e in (0, 2, 4, 6) if e != heaviest] + [heaviest], dtype=np.int64)
-    root, sign = _kruskal_signs(order, index, agree, np.zeros(5, np.int8))
+    root, sign = kruskal_signs(order, index, agree, np.zeros(5, np.int8))
     assert len(set(root[:4])) == 1 and root[4] == 4
     np.testing.assert_array_equal(sign[:4] * sign[0], expected)
 
@@ -190,7 +189,7 @@ def test_prescribed_signs_are_kept_and_spread_over_their_piece():
     agree = np.ones((5, 2), np.int8)
     order = np.array([0, 2, 4, 6], dtype=np.int64)
     fixed = np.array([-1, 0, 0, 0, 0], np.int8)
-    root, sign = _kruskal_signs(order, index, agree, fixed)
+    root, sign = kruskal_signs(order, index, agree, fixed)
     assert len(set(root[:4])) == 1 and root[4] == 4
     np.testing.assert_array_equal(sign[:4] * sign[0] * -1, [-1, -1, -1, -1])
 
