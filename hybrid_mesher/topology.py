@@ -20,7 +20,7 @@ from .kernels import JIT_HELPER, JIT_KERNEL
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
            "faces_touching", "keep_rows_in_place", "copy_kept_rows", "boundary_edges", "boundary_loops",
-           "undirected_keys", "is_oriented_manifold", "faces_within_a_ring", "rows_within_rings",
+           "directed_keys", "undirected_keys", "is_oriented_manifold", "faces_within_a_ring", "rows_within_rings",
            "replacement_keeps_manifold", "Boundary", "boundary_walk", "open_boundary_edges"]
 
 logger = logging.getLogger(__name__)
@@ -166,7 +166,7 @@ def copy_kept_rows(rows: np.ndarray, keep: np.ndarray, out: np.ndarray) -> int:
 
 
 def _edge_keys(edges: np.ndarray, n_vertices: int) -> np.ndarray:
-    return edges[:, 0] * np.int64(n_vertices) + edges[:, 1]
+    return directed_keys(edges[:, 0], edges[:, 1], np.int64(n_vertices))
 
 
 def boundary_edges(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -527,7 +527,7 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
     b_he = np.flatnonzero(is_boundary[:, sel].ravel())  # same (k, face) order as topology.boundary_edges
 
     # twins: the unique half-edge running the other way, when this one is unique too
-    he_twin = half_edge_twins(ds[:, 0] * nk + ds[:, 1], ds[:, 1] * nk + ds[:, 0])
+    he_twin = half_edge_twins(directed_keys(ds[:, 0], ds[:, 1], nk), directed_keys(ds[:, 1], ds[:, 0], nk))
     he_next = (np.arange(3 * ms, dtype=np.int64) + ms) % (3 * ms)
     he_bid = np.full(3 * ms, -1, dtype=np.int64)
     he_bid[b_he] = np.arange(len(b_he))
@@ -554,6 +554,12 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
     return Boundary(n, ukeys, b_from, b_to, b_face, b_area, seq, starts, closed)
 
 
+def directed_keys(a: np.ndarray, b: np.ndarray, n) -> np.ndarray:
+    """Keys ``a * n + b`` of the half-edges ``a[i] -> b[i]`` ((e,) int64 each; ``n`` the
+    int64 vertex count, at least 1): one number per directed edge, sortable and hashable."""
+    return a * n + b
+
+
 def undirected_keys(a: np.ndarray, b: np.ndarray, n) -> np.ndarray:
     """Keys ``lo * n + hi`` of the undirected edges ``a[i] - b[i]`` ((e,) int64 each; ``n``
     the int64 vertex count, at least 1)."""
@@ -565,7 +571,7 @@ def is_oriented_manifold(faces: np.ndarray, n: int) -> bool:
     undirected edge more than twice (an edge-manifold, consistently oriented mesh)."""
     d = directed_edges(faces)
     nk = np.int64(max(n, 1))
-    dkey = d[:, 0] * nk + d[:, 1]
+    dkey = directed_keys(d[:, 0], d[:, 1], nk)
     ukey = undirected_keys(d[:, 0], d[:, 1], nk)
     _, counts = np.unique(ukey, return_counts=True)
     return len(np.unique(dkey)) == len(dkey) and bool((counts <= 2).all())

@@ -7,7 +7,7 @@ import logging
 
 import numpy as np
 
-from ..topology import Boundary, faces_touching, replacement_keeps_manifold, vertex_mask
+from ..topology import Boundary, directed_keys, faces_touching, replacement_keeps_manifold, vertex_mask
 from .rounds import fill_round
 from .state import FillState
 
@@ -58,7 +58,7 @@ def remove_flaps(points, normals, s: FillState, b: Boundary, failed: dict[int, s
     keep[flaps] = False
     unreached2 = s.free_points(s.used_points(faces[keep], *new))
     nk = np.int64(max(n, 1))
-    required = np.unique(flap_a * nk + flap_c)
+    required = np.unique(directed_keys(flap_a, flap_c, nk))
     near_first = s.near | vertex_mask(n, faces[flaps], *new)
     # the boundary at ``near_first`` is all this round looks at: the faces touching it
     first = faces[keep & faces_touching(near_first, faces)]
@@ -96,9 +96,9 @@ def _flaps_that_go(b2: Boundary, patches2, joined2, f, flaps, flap_a, flap_c, n:
     loop_of_edge: dict[int, int] = {}
     for i in list(patches2) + sorted(joined2):
         e = b2.cycle_edges[b2.cycle_starts[i] : b2.cycle_starts[i + 1]]
-        for key in (b2.b_from[e] * nk + b2.b_to[e]).tolist():
+        for key in directed_keys(b2.b_from[e], b2.b_to[e], nk).tolist():
             loop_of_edge[key] = i
-    flap_loop = np.array([loop_of_edge.get(k, -1) for k in (flap_a * nk + flap_c).tolist()], np.int64)
+    flap_loop = np.array([loop_of_edge.get(k, -1) for k in directed_keys(flap_a, flap_c, nk).tolist()], np.int64)
     tips = np.where((f != flap_a[:, None]) & (f != flap_c[:, None]), f, -1).max(axis=1)
     kept = set(patches2)
     # a flap that stays keeps its tip: a patch of another loop that took the tip as an

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ..config import TOLERANCES
-from ..topology import Boundary, directed_edges
+from ..topology import Boundary, directed_edges, directed_keys, undirected_keys
 from .planar import (
     area2, dp_triangulation, plane_basis, points_in_polygon, polygon_is_simple, polygons_touch, row_cross,
     sin2_min_angle, triangle_normals, unit_rows,
@@ -79,7 +79,7 @@ class PatchFiller:
     # --- mesh edge index ---------------------------------------------------------------------
 
     def edges_exist(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        key = np.minimum(a, b) * self.n + np.maximum(a, b)
+        key = undirected_keys(a, b, self.n)
         if len(self.edge_keys):
             i = np.minimum(np.searchsorted(self.edge_keys, key), len(self.edge_keys) - 1)
             hit = self.edge_keys[i] == key
@@ -91,7 +91,7 @@ class PatchFiller:
 
     def accept(self, tris: np.ndarray, cand_pos: np.ndarray) -> None:
         d = directed_edges(tris)
-        self.added_edges.update((np.minimum(d[:, 0], d[:, 1]) * self.n + np.maximum(d[:, 0], d[:, 1])).tolist())
+        self.added_edges.update(undirected_keys(d[:, 0], d[:, 1], self.n).tolist())
         self.taken[cand_pos] = True
 
     # --- patch checks ------------------------------------------------------------------------
@@ -108,12 +108,12 @@ class PatchFiller:
             return "triangle facing away from the loop normal"
         n = self.n
         d = directed_edges(tris)
-        dkey = d[:, 0] * n + d[:, 1]
-        ukey, uinv, ucount = np.unique(np.minimum(d[:, 0], d[:, 1]) * n + np.maximum(d[:, 0], d[:, 1]),
+        dkey = directed_keys(d[:, 0], d[:, 1], n)
+        ukey, uinv, ucount = np.unique(undirected_keys(d[:, 0], d[:, 1], n),
                                        return_inverse=True, return_counts=True)
         if len(np.unique(dkey)) != len(dkey) or (ucount > 2).any():
             return "patch not an oriented manifold"
-        rev = e_to * n + e_from
+        rev = directed_keys(e_to, e_from, n)
         border = dkey[ucount[uinv] == 1]
         if len(border) != len(rev) or not np.array_equal(np.sort(border), np.sort(rev)):
             return "patch border is not the loop"

@@ -8,7 +8,7 @@ import logging
 import numpy as np
 
 from ..topology import (
-    Boundary, boundary_walk, directed_edges, faces_touching, faces_within_a_ring, keep_rows_in_place,
+    Boundary, boundary_walk, directed_edges, directed_keys, faces_touching, faces_within_a_ring, keep_rows_in_place,
     replacement_keeps_manifold, vertex_mask,
 )
 from .rounds import fill_round, loop_widths
@@ -159,11 +159,11 @@ def _fill_opened(points, normals, faces, b: Boundary, small, ring_ids, unreached
     loop_of_edge = np.repeat(np.arange(len(sizes)), sizes)
     rf = faces[ring_ids]
     d = directed_edges(rf)
-    reversed_keys = d[:, 1] * nk + d[:, 0]
+    reversed_keys = directed_keys(d[:, 1], d[:, 0], nk)
     required = np.unique(reversed_keys)
     # boundary edges of loops too large to fill: a merged loop holding one is left alone
     large = b.cycle_closed & (sizes >= 3) & ~small
-    excluded = np.unique((b.b_from * nk + b.b_to)[b.cycle_edges[large[loop_of_edge]]])
+    excluded = np.unique(directed_keys(b.b_from, b.b_to, nk)[b.cycle_edges[large[loop_of_edge]]])
     keep = np.ones(len(faces), bool)
     keep[ring_ids] = False
     rest = faces[keep]
@@ -191,7 +191,7 @@ def _accepted_rings(b: Boundary, owner, reversed_keys, b2: Boundary, patches2, j
     nk = np.int64(max(b.n_vertices, 1))
     # which opened loop each ring edge now borders
     seq2 = b2.cycle_edges
-    opened_key = (b2.b_from[seq2] * nk + b2.b_to[seq2])
+    opened_key = directed_keys(b2.b_from[seq2], b2.b_to[seq2], nk)
     opened_loop = np.repeat(np.arange(len(b2.cycle_starts) - 1), np.diff(b2.cycle_starts))
     order = np.argsort(opened_key)
     pos = np.searchsorted(opened_key[order], reversed_keys)

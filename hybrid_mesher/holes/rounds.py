@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from ..topology import Boundary, boundary_walk
+from ..topology import Boundary, boundary_walk, directed_keys
 from .patch import PLANE_DISTANCE_FACTOR, RIM_MIN_COS, SHAPE_WEIGHT, PatchFiller
 from .planar import fill_batch, plane_bases, row_cross, sin2_min_angle, triangle_normals, unit_rows
 
@@ -174,7 +174,7 @@ def _loops_holding(b: Boundary, keys: np.ndarray) -> np.ndarray:
     n = np.int64(max(b.n_vertices, 1))
     seq, starts = b.cycle_edges, b.cycle_starts
     sizes = np.diff(starts)
-    hit = np.isin(b.b_from[seq] * n + b.b_to[seq], keys)
+    hit = np.isin(directed_keys(b.b_from[seq], b.b_to[seq], n), keys)
     has = np.zeros(len(sizes), bool)
     nz = sizes > 0
     has[nz] = np.add.reduceat(hit, starts[:-1][nz]) > 0

@@ -114,12 +114,7 @@ def choose_orientation(points: np.ndarray, k: int = 16, *, workers: int = -1) ->
     balance : float
         The measured :func:`surface_balance`.
 
-    Raises
-    ------
-    InputError
-        ``points`` is not (n, 3) or has non-finite coordinates.
-    ConfigError
-        ``k`` is not a positive integer.
+    Raises as :func:`~.neighbours.pca_normals`.
     """
     rule, balance, _ = _orientation_and_steep_share(points, k, workers)
     return rule, balance
@@ -411,13 +406,7 @@ def estimate_normals(
     pieces : (n,) int64
         Only with ``return_pieces``: a label per point (any integers; equal within a piece).
 
-    Raises
-    ------
-    InputError
-        ``points`` is not (n, 3) or has non-finite coordinates.
-    ConfigError
-        ``k`` is not a positive integer, ``viewpoint`` is not three finite numbers, or
-        ``orient`` is unknown or contradicts ``viewpoint``.
+    Raises as :func:`estimate_oriented_normals`.
     """
     result = estimate_oriented_normals(
         points, k, orient=orient, viewpoint=viewpoint, workers=workers, reference=reference

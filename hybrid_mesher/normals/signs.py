@@ -240,22 +240,16 @@ def _up_signs(normals: np.ndarray) -> np.ndarray:
     return np.where(z >= UP_NZ, 1, np.where(z <= -UP_NZ, -1, 0)).astype(np.int8)
 
 
-def orient_core(
-    nb: Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None, rule: str = "outward"
-) -> tuple[np.ndarray, np.ndarray]:
-    """Signs (+1/-1) making ``normals`` (leaf order) consistent and facing as ``rule``
-    says, and the piece (connected part of the neighbour graph) of each point, both in
-    leaf order.
-
-    ``fixed`` ((n,) int8, leaf order, optional) prescribes the sign of some normals (0
-    elsewhere): the piece they join keeps those signs. Under ``rule="outward"`` the other
-    pieces face outwards (their top faces up); under ``"up"`` every normal with
-    ``|n_z| >= UP_NZ`` is prescribed up (``fixed`` is not used) and every piece faces up
-    on balance."""
+def _unit_rows(normals: np.ndarray) -> np.ndarray:
+    """The rows of ``normals`` (n, 3) at unit length (zero rows stay zero)."""
     length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
-    unit = normals / np.where(length > 0, length, 1.0)[:, None]
-    if rule == "up":
-        fixed = _up_signs(unit)
+    return normals / np.where(length > 0, length, 1.0)[:, None]
+
+
+def _spanning_signs(nb: Neighbours, unit: np.ndarray, workers: int, fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pieces and signs of the minimum spanning forest of the neighbour graph weighted
+    by the unit normals ``unit`` (leaf order), with the signs ``fixed`` prescribes ((n,)
+    int8, 0: free): (label (n,), sign (n,)), as :func:`kruskal_signs`."""
     n, kk = nb.index.shape
     key = np.empty((n, kk), dtype=np.uint16)
     agree = np.empty((n, kk), dtype=np.int8)
@@ -268,10 +262,28 @@ def orient_core(
     like = np.empty(0, np.int32 if n * kk < 2**31 else np.int64)
     order = sorted_edges(key, keep, like)
     del key, keep
+    return kruskal_signs(order, nb.index, agree, fixed)
+
+
+def orient_core(
+    nb: Neighbours, normals: np.ndarray, workers: int, fixed: np.ndarray | None = None, rule: str = "outward"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Signs (+1/-1) making ``normals`` (leaf order) consistent and facing as ``rule``
+    says, and the piece (connected part of the neighbour graph) of each point, both in
+    leaf order.
+
+    ``fixed`` ((n,) int8, leaf order, optional) prescribes the sign of some normals (0
+    elsewhere): the piece they join keeps those signs. Under ``rule="outward"`` the other
+    pieces face outwards (their top faces up); under ``"up"`` every normal with
+    ``|n_z| >= UP_NZ`` is prescribed up (``fixed`` is not used) and every piece faces up
+    on balance."""
+    unit = _unit_rows(normals)
+    if rule == "up":
+        fixed = _up_signs(unit)
+    n, kk = nb.index.shape
     if fixed is None:
         fixed = np.zeros(n, np.int8)
-    label, sign = kruskal_signs(order, nb.index, agree, fixed)
-    del order
+    label, sign = _spanning_signs(nb, unit, workers, fixed)
     oriented = unit * sign[:, None]
     if rule == "up":
         # the piece joining the prescribed normals faces up on balance too: one vote rule
@@ -289,20 +301,8 @@ def orient_core(
 def _continue_core(nb: Neighbours, normals: np.ndarray, kept: np.ndarray, workers: int) -> np.ndarray:
     """Signs (+1/-1, leaf order) spreading the orientation of the ``kept`` normals over
     the pieces they lie in; a piece with none keeps its orientation."""
-    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
-    unit = normals / np.where(length > 0, length, 1.0)[:, None]
-    n, kk = nb.index.shape
-    key = np.empty((n, kk), dtype=np.uint16)
-    agree = np.empty((n, kk), dtype=np.int8)
-    keep = np.empty((n, kk), dtype=np.bool_)
-    run_blocks(
-        lambda s, e: edge_keys(nb.points, unit, nb.index, _WEIGHT_LEVELS, s, e, key, agree, keep), n, workers
-    )
-    like = np.empty(0, np.int32 if n * kk < 2**31 else np.int64)
-    order = sorted_edges(key, keep, like)
-    del key, keep
-    label, sign = kruskal_signs(order, nb.index, agree, kept.astype(np.int8))
-    del order
+    n = len(nb.index)
+    label, sign = _spanning_signs(nb, _unit_rows(normals), workers, kept.astype(np.int8))
     # the kept rows are one piece whose signs are relative to its root: each of them keeps its own
     first = int(np.flatnonzero(kept)[0])
     joined = label == label[first]
@@ -347,18 +347,10 @@ def continue_orientation(
     Returns
     -------
     (n, 3) float64
-        ``normals`` with some rows negated; lengths are unchanged.
-
-    Raises
-    ------
-    InputError
-        ``points`` or ``normals`` have the wrong shape or non-finite values.
-    ConfigError
-        ``k`` is not a positive integer.
+        ``normals`` with some rows negated; lengths are unchanged. Raises as
+        :func:`orient_normals_mst`.
     """
-    p = as_points(points)
-    v = as_normals(normals, len(p))
-    k = check_k(k)
+    p, v, k = _checked(points, normals, k)
     kept = np.asarray(kept, bool)
     if rule == "up":
         length = np.sqrt(np.einsum("ij,ij->i", v, v))
@@ -418,14 +410,19 @@ def orient_normals_mst(
     ConfigError
         ``k`` is not a positive integer.
     """
-    p = as_points(points)
-    v = as_normals(normals, len(p))
-    k = check_k(k)
+    p, v, k = _checked(points, normals, k)
     if len(p) == 0:
         return v.copy()
     fixed = None if reference is None else prescribed_signs(v, np.asarray(reference[0], np.int64), reference[1])
     nb = Neighbours(p, k, workers)
     return _orient_with(nb, v, workers, None if fixed is None else fixed[nb.perm])
+
+
+def _checked(points, normals, k) -> tuple[np.ndarray, np.ndarray, int]:
+    """The arguments of the orientation functions, checked: points (n, 3), normals (n, 3)
+    float64 and the neighbour count."""
+    p = as_points(points)
+    return p, as_normals(normals, len(p)), check_k(k)
 
 
 def prescribed_signs(normals: np.ndarray, rows: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -471,18 +468,10 @@ def orient_normals_up(points: np.ndarray, normals: np.ndarray, k: int = 16, *, w
     Returns
     -------
     (n, 3) float64
-        ``normals`` with some rows negated; lengths are unchanged.
-
-    Raises
-    ------
-    InputError
-        ``points`` or ``normals`` have the wrong shape or non-finite values.
-    ConfigError
-        ``k`` is not a positive integer.
+        ``normals`` with some rows negated; lengths are unchanged. Raises as
+        :func:`orient_normals_mst`.
     """
-    p = as_points(points)
-    v = as_normals(normals, len(p))
-    k = check_k(k)
+    p, v, k = _checked(points, normals, k)
     if len(p) == 0:
         return v.copy()
     nb = Neighbours(p, k, workers)
