@@ -20,7 +20,7 @@ from .kernels import JIT_HELPER, JIT_KERNEL
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
            "faces_touching", "keep_rows_in_place", "copy_kept_rows", "boundary_edges", "boundary_loops",
-           "directed_keys", "undirected_keys", "is_oriented_manifold", "faces_within_a_ring", "rows_within_rings",
+           "directed_keys", "undirected_keys", "face_adjacency", "is_oriented_manifold", "faces_within_a_ring", "rows_within_rings",
            "replacement_keeps_manifold", "Boundary", "boundary_walk", "open_boundary_edges"]
 
 logger = logging.getLogger(__name__)
@@ -103,6 +103,32 @@ def open_half_edges(faces, n):
                     break
             open_edge[k * m + f] = not shared
     return open_edge
+
+
+def face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Face across each edge ``faces[f, k] -> faces[f, (k + 1) % 3]``, -1 for none.
+
+    Only edges shared by exactly two faces with opposite directions are linked; edges
+    of a non-manifold or inconsistently oriented spot count as boundary (as for
+    :func:`half_edge_twins`).
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+    n_vertices : int
+
+    Returns
+    -------
+    (m, 3) int32
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    m = len(f)
+    if m == 0:
+        return np.zeros((0, 3), np.int32)
+    a = f.ravel()  # half-edge 3 f + k
+    b = f[:, [1, 2, 0]].ravel()
+    twin = half_edge_twins(directed_keys(a, b, n_vertices), directed_keys(b, a, n_vertices))
+    return np.where(twin >= 0, twin // 3, -1).reshape(m, 3).astype(np.int32)
 
 
 def vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
