@@ -106,20 +106,12 @@ def open_half_edges(faces, n):
 
 
 def face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """Face across each edge ``faces[f, k] -> faces[f, (k + 1) % 3]``, -1 for none.
+    """(m, 3) int32: the face across each edge ``faces[f, k] -> faces[f, (k + 1) % 3]`` of
+    ``faces`` (m, 3) over ``n_vertices``, -1 for none.
 
     Only edges shared by exactly two faces with opposite directions are linked; edges
     of a non-manifold or inconsistently oriented spot count as boundary (as for
     :func:`half_edge_twins`).
-
-    Parameters
-    ----------
-    faces : (m, 3) int
-    n_vertices : int
-
-    Returns
-    -------
-    (m, 3) int32
     """
     f = np.asarray(faces, dtype=np.int64)
     m = len(f)
