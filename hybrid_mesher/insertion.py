@@ -31,6 +31,9 @@ logger = logging.getLogger(__name__)
 #: (0 lets spikes through: 0.05 % of the bunny's surface folded; 0.2 leaves 5 % of the
 #: points out)
 INSERT_MIN_COS = 0.1
+#: ... and one made by inserting a point left out under that rule, in a second pass: it need
+#: only face the point's side of the surface (a point just above or below a vertex)
+LAST_MIN_COS = 1e-3
 #: a flip must leave both new faces facing the inserted point's normal within about 70 degrees
 FLIP_MIN_COS = 0.35
 #: barycentric coordinate below which a point counts as lying on the opposite edge
@@ -69,9 +72,9 @@ class InsertResult:
     status : (c,) int8
         Outcome per candidate: ``INSERTED`` (1), or why not: ``OFF_SURFACE`` (2: farther
         than ``max_distance`` from the surface along its normal, or no face there faces
-        its way), ``NEAR_VERTEX`` (3: on an existing vertex), ``OUTSIDE`` (4: beyond the
-        mesh's boundary), ``FOLD`` (5: a new triangle would not face its normal),
-        ``NOT_TRIED`` (0: already a vertex).
+        its way), ``NEAR_VERTEX`` (3: on an existing vertex, seen along its normal),
+        ``OUTSIDE`` (4: beyond the mesh's boundary), ``FOLD`` (5: a new triangle would not
+        face its normal's side, or would have no area), ``NOT_TRIED`` (0: already a vertex).
     """
 
     faces: np.ndarray
@@ -390,19 +393,31 @@ def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
 
 @numba.njit(**JIT_KERNEL)
 def _insert_kernel(
-    P, N, cand, start, faces, nbr, nf0, table, fill, max_dist, min_cos, flip_cos, edge_eps, vertex_eps, outside, stack,
-    status,
+    P, N, cand, start, faces, nbr, nf0, table, fill, max_dist, min_cos, last_cos, flip_cos, edge_eps, vertex_eps,
+    outside, stack, status,
 ):
     """Insert the candidate points one by one; returns the new face count.
 
     Each point is located by walking from its start face towards it (across the edge
     whose barycentric coordinate is most negative), then splits the face it projects
     into (1 -> 3), or the edge it projects onto (2 -> 4, or 1 -> 2 on the boundary), and
-    the edges around it are flipped to Delaunay in their tangent plane."""
+    the edges around it are flipped to Delaunay in their tangent plane.
+
+    A second pass takes the points left out as on a vertex or folding a face again, once
+    every other point is in: each splits the face it projects into (or the inner edge it
+    projects onto), with new triangles that need only face its normal's side
+    (``last_cos``). Such a point lies just above or below a vertex (noise along the
+    normal): any triangulation that uses both joins them by an edge nearly along the
+    normal, and the triangles on that edge stand steep, but seen along the normal the
+    surface stays a sheet, not folded over."""
     n = np.int64(P.shape[0])
     nf = nf0
     cap = stack.shape[0]
-    for t in range(cand.shape[0]):
+    for it in range(2 * cand.shape[0]):
+        last = it >= cand.shape[0]  # the second pass
+        t = it - cand.shape[0] if last else it
+        if last and status[t] != FOLD and status[t] != NEAR_VERTEX:
+            continue
         q = cand[t]
         f = start[t]
         if f < 0:
@@ -441,19 +456,30 @@ def _insert_kernel(
             status[t] = OUTSIDE
             continue
         on_vertex = (1 if l0 < vertex_eps else 0) + (1 if l1 < vertex_eps else 0) + (1 if l2 < vertex_eps else 0)
-        if on_vertex >= 2:
+        if on_vertex >= 2 and not last:
             status[t] = NEAR_VERTEX
             continue
         lm = min(l0, min(l1, l2))
+        cos_new = last_cos if last else min_cos
         small = 1 if lm < edge_eps else 0
         a = faces[f, 0]
         b = faces[f, 1]
         c = faces[f, 2]
+        if small == 1 and last and lm > 0.0:
+            # the second pass splits the inner edge only when the face split would fold
+            # (it is the one that never splits the boundary)
+            jj = 0 if l0 == lm else (1 if l1 == lm else 2)
+            if nbr[f, (jj + 1) % 3] < 0 or (
+                _agrees(P, a, b, q, rx, ry, rz, cos_new)
+                and _agrees(P, b, c, q, rx, ry, rz, cos_new)
+                and _agrees(P, c, a, q, rx, ry, rz, cos_new)
+            ):
+                small = 0
         if small == 0:
             if not (
-                _agrees(P, a, b, q, rx, ry, rz, min_cos)
-                and _agrees(P, b, c, q, rx, ry, rz, min_cos)
-                and _agrees(P, c, a, q, rx, ry, rz, min_cos)
+                _agrees(P, a, b, q, rx, ry, rz, cos_new)
+                and _agrees(P, b, c, q, rx, ry, rz, cos_new)
+                and _agrees(P, c, a, q, rx, ry, rz, cos_new)
             ):
                 status[t] = FOLD
                 continue
@@ -496,10 +522,10 @@ def _insert_kernel(
                 C = nbr[g, (jg + 1) % 3]
                 D = nbr[g, (jg + 2) % 3]
                 if not (
-                    _agrees(P, u, q, x, rx, ry, rz, min_cos)
-                    and _agrees(P, q, w, x, rx, ry, rz, min_cos)
-                    and _agrees(P, w, q, y, rx, ry, rz, min_cos)
-                    and _agrees(P, q, u, y, rx, ry, rz, min_cos)
+                    _agrees(P, u, q, x, rx, ry, rz, cos_new)
+                    and _agrees(P, q, w, x, rx, ry, rz, cos_new)
+                    and _agrees(P, w, q, y, rx, ry, rz, cos_new)
+                    and _agrees(P, q, u, y, rx, ry, rz, cos_new)
                 ):
                     status[t] = FOLD
                     continue
@@ -522,6 +548,8 @@ def _insert_kernel(
                 if g < -1:
                     status[t] = OUTSIDE  # the edge of the indexed part: the mesh goes on beyond it
                     continue
+                if last:
+                    continue  # (the boundary is split only under the first pass's rule)
                 if not (_agrees(P, u, q, x, rx, ry, rz, min_cos) and _agrees(P, q, w, x, rx, ry, rz, min_cos)):
                     status[t] = FOLD
                     continue
@@ -567,7 +595,11 @@ def insert_points(
     few, the first facing the same way), then inserted by splitting the face it falls in,
     or the edge it falls on; the edges around it are then flipped until Delaunay in its
     tangent plane. Every new face must face the point's normal (within
-    ``acos(min_cos)``), so no insertion folds the surface over. Splits and flips never
+    ``acos(min_cos)``), so no insertion folds the surface over. The points left out by
+    that rule (just above or below a vertex, or beside an edge, as noise along the normal
+    puts them) are tried again once all others are in, by a split whose new faces need
+    only face the point's side of the surface (``LAST_MIN_COS``): they may stand steep,
+    but seen along the point's normal the surface still does not fold. Splits and flips never
     create an edge used by more than two faces or a reversed edge, so an edge-manifold,
     consistently oriented mesh stays so, and every inserted point adds two faces (one on
     a boundary edge).
@@ -652,6 +684,7 @@ def insert_points(
         fill,
         float(max_distance),
         float(min_cos),
+        LAST_MIN_COS,
         FLIP_MIN_COS,
         float(edge_fraction),
         VERTEX_FRACTION,

@@ -188,3 +188,43 @@ def test_points_far_from_every_face_are_not_inserted():
     result = insertion.insert_points(points, normals, pivoted.faces, candidates, max_distance=0.01)
     assert (result.status == insertion.OFF_SURFACE).all()
     np.testing.assert_array_equal(result.faces, pivoted.faces)
+
+
+def _flat_grid(k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """A k x k unit grid in the plane z = 0, two triangles per cell facing +z."""
+    g = np.arange(k, dtype=np.float64)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    points = np.column_stack([x.ravel(), y.ravel(), np.zeros(k * k)])
+    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1), indexing="ij")
+    v = (i * k + j).ravel()
+    faces = np.concatenate([np.column_stack([v, v + k, v + k + 1]), np.column_stack([v, v + k + 1, v + 1])])
+    return points, faces
+
+
+def test_a_point_just_below_a_vertex_is_inserted_without_folding_the_surface():
+    """Noise along the normal puts a point nearly straight under a vertex: no triangle through
+    it faces within 84 degrees of the normal, yet it must be used. It goes in last, with
+    steep triangles that still face its side (seen from +z the surface stays a sheet)."""
+    from hybrid_mesher import insertion
+
+    points, faces = _flat_grid()
+    centre = 3 * 8 + 3  # an inner vertex
+    extra = points[[centre, centre, centre]] + [[0.01, 0.004, -0.2], [0.5, 0.3, 0.05], [0.0, 0.0, 0.0]]
+    points = np.concatenate([points, extra])
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    below, inside, duplicate = len(points) - 3, len(points) - 2, len(points) - 1
+    result = insertion.insert_points(points, normals, faces, np.array([below, inside, duplicate]), max_distance=0.5)
+    # the duplicate of a vertex cannot be a vertex of any face of non-zero area: it stays out
+    assert result.status[:2].tolist() == [insertion.INSERTED, insertion.INSERTED]
+    assert result.status[2] in (insertion.NEAR_VERTEX, insertion.FOLD)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean and report.vertices_used == len(points) - 1, report
+    assert report.edges_boundary == 4 * 7  # the grid's border, unchanged
+    f = result.faces
+    up = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])[:, 2]
+    assert (up > 0).all()  # every face, the steep ones too, faces +z
+    steep = (f == below).any(axis=1)
+    cos = up[steep] / np.linalg.norm(
+        np.cross(points[f[steep, 1]] - points[f[steep, 0]], points[f[steep, 2]] - points[f[steep, 0]]), axis=1
+    )
+    assert cos.min() < insertion.INSERT_MIN_COS  # (which the first pass refused)
