@@ -1259,7 +1259,37 @@ RING_GROWTH = 3
 RING_ROUNDS = 2
 
 
-def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, max_width=None, near=None):
+def _with_enclosed_faces(faces, ring_ids, owner, removable, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ring faces ``ring_ids`` (with their loop ``owner``) and the faces they enclose:
+    a face whose three edges are all edges of ring faces of one loop (a loop folded around
+    it by noise) would be left as an island in the opened loop, which no patch can take."""
+    nk = np.int64(max(n, 1))
+    rf = faces[ring_ids].astype(np.int64)
+    d = directed_edges(rf)
+    keys = np.minimum(d[:, 0], d[:, 1]) * nk + np.maximum(d[:, 0], d[:, 1])
+    cand = np.flatnonzero(vertex_mask(n, rf)[faces].all(axis=1))
+    on_ring = np.zeros(len(faces), bool)
+    on_ring[ring_ids] = True
+    cand = cand[~on_ring[cand]]
+    if removable is not None:
+        cand = cand[removable[cand]]
+    if len(cand) == 0:
+        return ring_ids, owner
+    dc = directed_edges(faces[cand])
+    ck = np.minimum(dc[:, 0], dc[:, 1]) * nk + np.maximum(dc[:, 0], dc[:, 1])
+    order = np.argsort(keys, kind="stable")
+    pos = np.minimum(np.searchsorted(keys[order], ck), len(order) - 1)
+    found = keys[order][pos] == ck
+    edge_owner = np.where(found, np.tile(owner, 3)[order[pos]], -1).reshape(3, len(cand))
+    enclosed = (edge_owner[0] >= 0) & (edge_owner[0] == edge_owner[1]) & (edge_owner[0] == edge_owner[2])
+    if not enclosed.any():
+        return ring_ids, owner
+    return np.concatenate([ring_ids, cand[enclosed]]), np.concatenate([owner, edge_owner[0][enclosed]])
+
+
+def _ring_round(
+    points, normals, faces, removable, unreached, max_hole_edges, max_width=None, near=None, patch_faces=None
+):
     """Close small loops that no patch fits as they are (a diagonal the patch needs is already
     an edge elsewhere, a loop pinched or folded by noise) by opening them up: the faces around
     the loop's vertices are removed, and the larger loop left is filled with the loop's former
@@ -1277,6 +1307,9 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
 
     ``near``: as for :func:`_boundary`. With it, ``faces`` need only hold the faces within
     one ring of ``near`` (:func:`_within_a_ring`), and ``unreached`` must be exact.
+    ``patch_faces``: (m,) bool, the faces of patches made earlier (removable too): a loop
+    whose ring takes some of them is opened only if every point its faces used stays used
+    (not given when the points left out are inserted afterwards).
     """
     empty = np.zeros(0, np.int64)
     n = len(points)
@@ -1314,6 +1347,7 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     ring_local = np.flatnonzero(ring)
     ring_ids = rows[ring_local]
     owner = owner[ring_local]  # the loop of each ring face
+    ring_ids, owner = _with_enclosed_faces(faces, ring_ids, owner, removable, n)
     rf = faces[ring_ids]
     d = directed_edges(rf)
     reversed_keys = d[:, 1] * nk + d[:, 0]
@@ -1379,12 +1413,80 @@ def _ring_round(points, normals, faces, removable, unreached, max_hole_edges, ma
     # a ring whose patch did not survive (its loop was only joined) stays
     stay = removed_label < 0
     removed, removed_label = removed[~stay], removed_label[~stay]
+    # reopening a patch is worth it only if no point its faces used is left out (the tip
+    # of a fin far from the loop's plane, which no patch takes): such a loop stays as it was
+    if patch_faces is not None and patch_faces[removed].any():
+        keep = np.ones(len(faces), bool)
+        keep[removed] = False
+        at_removed = vertex_mask(n, faces[removed])
+        lost = at_removed & ~vertex_mask(n, faces[keep & faces_touching(at_removed, faces)], *patches)
+        dropped = np.zeros(len(patches), bool)
+        dropped[removed_label[lost[faces[removed]].any(axis=1)]] = True
+        reopens = np.zeros(len(patches), bool)
+        reopens[removed_label[patch_faces[removed]]] = True
+        dropped &= reopens
+    else:
+        dropped = np.zeros(len(patches), bool)
+    if dropped.any():
+        if dropped.all():
+            return empty, empty, []
+        new_label = np.cumsum(~dropped) - 1
+        goes = ~dropped[removed_label]
+        removed, removed_label = removed[goes], new_label[removed_label[goes]]
+        patches = [t for t, d in zip(patches, dropped.tolist()) if not d]
     if not _replacement_keeps_manifold(faces, removed, [], patches, n):
         logger.debug("opening up stubborn loops dropped: the patches would not form an oriented manifold")
         return empty, empty, []
     logger.debug("opened up %d stubborn loops: %d faces replaced by %d", len(label_of_comp), len(removed),
                  sum(len(t) for t in patches))
     return removed.astype(np.int64), removed_label, patches
+
+
+def _merge_patches(new, new3, taken, gone_label, in_patch, removed_label):
+    """Fold the patches that a ring round took faces from into the patches replacing them.
+
+    ``taken`` are positions in the concatenation of ``new`` (the patches so far), removed
+    for the patches ``gone_label[in_patch]`` of ``new3`` (``gone_label`` covers every face
+    the round removed, ``in_patch`` says which were patch faces). A patch of ``new`` that
+    loses faces is emptied and its remaining faces join the new patch (two new patches
+    that took from one old patch become one), so every patch still replaces a set of input
+    rows of its own: ``removed_label`` (input row -> patch) is relabelled accordingly.
+
+    Returns ``new``, ``new3``, ``gone_label`` of the faces not in a patch, ``removed_label``.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n_old, n_new = len(new), len(new3)
+    ends = np.cumsum([len(t) for t in new])
+    old_of = np.searchsorted(ends, taken, side="right")  # the patch of ``new`` of each taken face
+    keep = [np.ones(len(t), bool) for t in new]
+    for j, pos in zip(old_of.tolist(), taken.tolist()):
+        keep[j][pos - (ends[j] - len(new[j]))] = False
+    # old and new patches joined by a taken face form one patch
+    a, b = old_of, n_old + gone_label[in_patch]
+    _, comp = connected_components(
+        coo_matrix((np.ones(len(a)), (a, b)), shape=(n_old + n_new,) * 2), directed=False
+    )
+    touched = np.zeros(n_old, bool)
+    touched[old_of] = True
+    # each component holding a new patch becomes one patch, in the order of its first new patch
+    order = {}
+    for k in range(n_new):
+        order.setdefault(int(comp[n_old + k]), len(order))
+    merged = [[] for _ in order]
+    for j in np.flatnonzero(touched).tolist():
+        merged[order[int(comp[j])]].append(new[j][keep[j]])
+    for k in range(n_new):
+        merged[order[int(comp[n_old + k])]].append(new3[k])
+    label_of_new = np.array([order[int(comp[n_old + k])] for k in range(n_new)], np.int64)
+    relabel = np.arange(n_old, dtype=np.int64)
+    for j in np.flatnonzero(touched).tolist():
+        relabel[j] = n_old + order[int(comp[j])]
+    new = [t[:0] if touched[j] else t for j, t in enumerate(new)]
+    new3 = [np.concatenate(m) for m in merged]
+    removed_label = relabel[removed_label] if len(removed_label) else removed_label
+    return new, new3, label_of_new[gone_label[~in_patch]], removed_label
 
 
 def fill_holes(
@@ -1555,27 +1657,36 @@ def fill_holes(
         can_go[: len(local_rows)] = True if removable is None else removable[kept_rows[local_rows]]
         used = vertex_mask(n, faces, *new)
         unreached3 = ~used if unreached is None else (unreached | ~used)
+        # the patches so far may go too (a ring of a loop left open often takes a face of
+        # the patch beside it): a patch that loses faces merges with the one replacing them
+        patch_faces = np.zeros(len(current), bool)
+        patch_faces[len(local_rows) :] = True
         gone, gone_label, new3 = _ring_round(
-            points, normals, current, can_go, unreached3, max_hole_edges, max_width, near=near
+            points, normals, current, can_go | patch_faces, unreached3, max_hole_edges, max_width, near=near,
+            patch_faces=None if insert_later else patch_faces,
         )
-        del current, can_go
+        del current, can_go, patch_faces
         if not len(gone):
             break
-        gone = local_rows[gone]  # rows of ``faces``
-        near |= vertex_mask(n, faces[gone])
-        if len(gone):
-            used_before = used.copy()
-            keep = np.ones(len(faces), bool)
-            keep[gone] = False
-            removed = np.concatenate([removed, kept_rows[gone]])
-            removed_label = np.concatenate([removed_label, len(new) + gone_label])
-            # (compacted in place once it is this function's own copy)
-            faces = faces[keep] if faces is given else keep_rows_in_place(faces, keep)
-            new = new + new3
-            filled_count += len(new3)
-            inserted = np.zeros(n, bool)
-            inserted[np.concatenate(new3).ravel()] = True
-            points_added += int((inserted & ~used_before).sum())
+        in_patch = gone >= len(local_rows)
+        if in_patch.any():
+            new, new3, gone_label, removed_label = _merge_patches(
+                new, new3, gone[in_patch] - len(local_rows), gone_label, in_patch, removed_label
+            )
+        gone = local_rows[gone[~in_patch]]  # rows of ``faces``
+        near |= vertex_mask(n, faces[gone], *new3)
+        used_before = used.copy()
+        keep = np.ones(len(faces), bool)
+        keep[gone] = False
+        removed = np.concatenate([removed, kept_rows[gone]])
+        removed_label = np.concatenate([removed_label, len(new) + gone_label])
+        # (compacted in place once it is this function's own copy)
+        faces = faces[keep] if faces is given else keep_rows_in_place(faces, keep)
+        new = new + new3
+        filled_count += len(new3)
+        inserted = np.zeros(n, bool)
+        inserted[np.concatenate(new3).ravel()] = True
+        points_added += int((inserted & ~used_before).sum())
     # the output in one array, written from the input rows that stay: no third copy of a
     # large mesh beside the input and the output
     del faces
