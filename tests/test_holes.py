@@ -499,3 +499,37 @@ def test_open_half_edges_match_a_count_of_the_edge_keys():
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     assert 0 < opened.sum() < len(opened)
     np.testing.assert_array_equal(opened, counts[inverse] == 1)
+
+
+@pytest.mark.parametrize("insert_later", [True, False])
+def test_a_loop_pinched_beside_a_patch_is_opened_through_that_patch(insert_later):
+    """Noise of 0.1 spacings along the normal: the ring around one stubborn loop of this
+    random sphere holds faces of the patch just made for the loop beside it. The ring takes
+    them, the two patches merge into one, and the sphere comes out closed; every patch still
+    replaces input rows of its own (dropping it and restoring them gives a clean mesh back)."""
+    from conftest import random_sphere_cloud
+
+    from hybrid_mesher.pivot import ball_pivot
+    from hybrid_mesher.spacing import estimate_spacing_profile
+
+    points, normals = random_sphere_cloud(10000, noise=0.1, seed=1)
+    d = estimate_spacing_profile(points).diameter
+    faces = ball_pivot(points, normals, [d, 1.5 * d, 2.25 * d]).faces
+    n = len(points)
+    unreached = np.ones(n, bool)
+    unreached[faces.ravel()] = False
+    res = fill_holes(points, normals, faces, max_hole_edges=24, unreached=unreached, insert_later=insert_later,
+                     max_width=1.125 * d)
+    report = mesh_report(res.faces, n)
+    assert report.is_clean and report.edges_boundary == 0, report
+    stays = np.ones(len(faces), bool)
+    stays[res.faces_removed] = False
+    kept = int(stays.sum())
+    np.testing.assert_array_equal(res.faces[:kept], faces[stays])
+    patches = res.faces[kept:]
+    assert len(patches) == len(res.patch_labels) == res.faces_added
+    assert np.isin(res.removed_patch, res.patch_labels).all()
+    for label in np.unique(res.removed_patch):
+        restored = np.concatenate([res.faces[:kept], patches[res.patch_labels != label],
+                                   faces[res.faces_removed[res.removed_patch == label]]])
+        assert mesh_report(restored, n).is_clean, label

@@ -54,18 +54,19 @@ def test_random_closed_surfaces_come_out_watertight_with_default_options(name, g
     assert _components_and_euler(result.faces, len(points)) == (1, euler)
 
 
+@pytest.mark.parametrize("seed", [1, 2])
 @pytest.mark.parametrize("given_normals", [True, False], ids=["true-normals", "no-normals"])
-def test_random_sphere_with_noise_is_clean_and_nearly_closed(given_normals):
+def test_random_sphere_with_noise_comes_out_watertight_with_every_point_used(given_normals, seed):
     """Gaussian noise of 0.1 spacings along the normal: the ball rolls over the points the
-    noise pushed under the surface, and they are inserted into the faces above them. A few
-    points just beside an existing vertex, or whose insertion would fold a face, stay out, and
-    a loop pinched by the noise may stay open."""
-    points, normals = random_sphere_cloud(10000, noise=0.1, seed=1)
+    noise pushed under the surface, and they are inserted into the faces above them, those
+    just under a vertex too; the small loops the noise pinches or folds are closed."""
+    points, normals = random_sphere_cloud(10000, noise=0.1, seed=seed)
     result = reconstruct(points, normals if given_normals else None)
     report = mesh_report(result.faces, len(points))
     assert report.is_clean, report
-    assert report.boundary_loops <= 1 and report.edges_boundary <= 8, report
-    assert report.vertices_used >= 0.995 * len(points), report
+    assert report.edges_boundary == 0, report
+    assert report.vertices_used == len(points), report
+    assert _components_and_euler(result.faces, len(points)) == (1, 2)
     assert result.stats.points_inserted > 0.02 * len(points)
 
 
