@@ -1261,8 +1261,9 @@ RING_ROUNDS = 2
 
 def _with_enclosed_faces(faces, ring_ids, owner, removable, n: int) -> tuple[np.ndarray, np.ndarray]:
     """The ring faces ``ring_ids`` (with their loop ``owner``) and the faces they enclose:
-    a face whose three edges are all edges of ring faces of one loop (a loop folded around
-    it by noise) would be left as an island in the opened loop, which no patch can take."""
+    a face whose three edges are all edges of ring faces (a loop folded around it by noise)
+    would be left as an island in the opened loop, which no patch can take. It goes with
+    the ring across its first edge."""
     nk = np.int64(max(n, 1))
     rf = faces[ring_ids].astype(np.int64)
     d = directed_edges(rf)
@@ -1281,21 +1282,23 @@ def _with_enclosed_faces(faces, ring_ids, owner, removable, n: int) -> tuple[np.
     pos = np.minimum(np.searchsorted(keys[order], ck), len(order) - 1)
     found = keys[order][pos] == ck
     edge_owner = np.where(found, np.tile(owner, 3)[order[pos]], -1).reshape(3, len(cand))
-    enclosed = (edge_owner[0] >= 0) & (edge_owner[0] == edge_owner[1]) & (edge_owner[0] == edge_owner[2])
+    enclosed = (edge_owner >= 0).all(axis=0)
     if not enclosed.any():
         return ring_ids, owner
     return np.concatenate([ring_ids, cand[enclosed]]), np.concatenate([owner, edge_owner[0][enclosed]])
 
 
 def _ring_round(
-    points, normals, faces, removable, unreached, max_hole_edges, max_width=None, near=None, patch_faces=None
+    points, normals, faces, removable, unreached, max_hole_edges, max_width=None, near=None, patch_faces=None,
+    keep_points=True,
 ):
     """Close small loops that no patch fits as they are (a diagonal the patch needs is already
     an edge elsewhere, a loop pinched or folded by noise) by opening them up: the faces around
     the loop's vertices are removed, and the larger loop left is filled with the loop's former
-    vertices as points inside it. Faces around a loop go only if every loop opened by removing
-    them gets a patch; a loop merged by the removal with a loop that was too large (a real
-    opening) is never filled.
+    vertices as points inside it. Loops that share a vertex or a face around them are opened
+    together. Faces around a loop go only if every loop opened by removing them gets a patch;
+    a loop merged by the removal with a loop that was too large (a real opening) is never
+    filled.
 
     Returns
     -------
@@ -1307,9 +1310,9 @@ def _ring_round(
 
     ``near``: as for :func:`_boundary`. With it, ``faces`` need only hold the faces within
     one ring of ``near`` (:func:`_within_a_ring`), and ``unreached`` must be exact.
-    ``patch_faces``: (m,) bool, the faces of patches made earlier (removable too): a loop
-    whose ring takes some of them is opened only if every point its faces used stays used
-    (not given when the points left out are inserted afterwards).
+    ``patch_faces``: (m,) bool, the faces of patches made earlier (removable too). With
+    ``keep_points``, loops opened together or through such faces are opened only if every
+    point their faces used stays used (without, the points left out are inserted afterwards).
     """
     empty = np.zeros(0, np.int64)
     n = len(points)
@@ -1323,20 +1326,38 @@ def _ring_round(
         return empty, empty, []
     loop_of_edge = np.repeat(np.arange(len(sizes)), sizes)
     on_small = small[loop_of_edge]
-    # each vertex of a small loop, labelled with its loop (-2: on two loops, left alone)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    # each vertex of a small loop, labelled with its loop
     label = np.full(n, -1, np.int64)
     v, lid = b.b_from[b.cycle_edges[on_small]], loop_of_edge[on_small]
     first = np.full(n, -1, np.int64)
     first[v[::-1]] = lid[::-1]
     label[v] = lid
-    label[v[label[v] != first[v]]] = -2
     # only faces at a loop vertex can be on a ring (all of them lie at ``near`` vertices)
     rows = np.flatnonzero((label[faces] != -1).any(axis=1)) if near is None else np.flatnonzero(faces_touching(near, faces))
     corner = label[faces[rows]]
+    # loops that share a vertex or a face of their rings (pinched by noise) are opened
+    # together: their vertices are labelled with the first loop of the group
+    pa = np.concatenate([first[v], corner[:, 0], corner[:, 0], corner[:, 1]])
+    pb = np.concatenate([lid, corner[:, 1], corner[:, 2], corner[:, 2]])
+    pair = (pa >= 0) & (pb >= 0) & (pa != pb)
+    merges = np.zeros(len(sizes), bool)  # (the groups of more than one loop)
+    if pair.any():
+        n_loops = len(sizes)
+        _, group = connected_components(
+            coo_matrix((np.ones(int(pair.sum())), (pa[pair], pb[pair])), shape=(n_loops, n_loops)), directed=False
+        )
+        lead = np.full(group.max() + 1, n_loops, np.int64)
+        np.minimum.at(lead, group, np.arange(n_loops))
+        merges[lead[group[pa[pair]]]] = True
+        label[v] = lead[group[lid]]
+        corner = label[faces[rows]]
     ring = (corner >= 0).any(axis=1)
     owner = np.where(ring, corner.max(axis=1), -1)
-    # a face touching two loops, a shared vertex, or a face that must stay: skip the loops involved
-    bad_face = ring & (((corner >= 0) & (corner != owner[:, None])).any(axis=1) | (corner == -2).any(axis=1))
+    # a face that must stay: skip the loops involved
+    bad_face = np.zeros(len(rows), bool)
     if removable is not None:
         bad_face |= ring & ~removable[rows]
     bad_loop = np.zeros(len(sizes), bool)
@@ -1385,9 +1406,6 @@ def _ring_round(
     closed2[list(patches2)] = True
     closed2[list(joined2)] = True
     # groups: small loops and the opened loops their rings border, joined through shared edges
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     n_small, n_open = len(sizes), len(closed2)
     link = edge_opened >= 0
     g = coo_matrix(
@@ -1413,20 +1431,22 @@ def _ring_round(
     # a ring whose patch did not survive (its loop was only joined) stays
     stay = removed_label < 0
     removed, removed_label = removed[~stay], removed_label[~stay]
-    # reopening a patch is worth it only if no point its faces used is left out (the tip
-    # of a fin far from the loop's plane, which no patch takes): such a loop stays as it was
-    if patch_faces is not None and patch_faces[removed].any():
-        keep = np.ones(len(faces), bool)
-        keep[removed] = False
-        at_removed = vertex_mask(n, faces[removed])
-        lost = at_removed & ~vertex_mask(n, faces[keep & faces_touching(at_removed, faces)], *patches)
-        dropped = np.zeros(len(patches), bool)
-        dropped[removed_label[lost[faces[removed]].any(axis=1)]] = True
-        reopens = np.zeros(len(patches), bool)
-        reopens[removed_label[patch_faces[removed]]] = True
-        dropped &= reopens
-    else:
-        dropped = np.zeros(len(patches), bool)
+    # reopening a patch or opening several loops together is worth it only if no point their
+    # faces used is left out (the tip of a fin far from the loops' plane, which no patch
+    # takes): such loops stay as they were, unless the points left out are inserted later
+    dropped = np.zeros(len(patches), bool)
+    if keep_points:
+        risky = np.zeros(len(patches), bool)
+        risky[removed_label[merges[owner[gone][~stay]]]] = True
+        if patch_faces is not None:
+            risky[removed_label[patch_faces[removed]]] = True
+        if risky.any():
+            keep = np.ones(len(faces), bool)
+            keep[removed] = False
+            at_removed = vertex_mask(n, faces[removed])
+            lost = at_removed & ~vertex_mask(n, faces[keep & faces_touching(at_removed, faces)], *patches)
+            dropped[removed_label[lost[faces[removed]].any(axis=1)]] = True
+            dropped &= risky
     if dropped.any():
         if dropped.all():
             return empty, empty, []
@@ -1435,8 +1455,21 @@ def _ring_round(
         removed, removed_label = removed[goes], new_label[removed_label[goes]]
         patches = [t for t, d in zip(patches, dropped.tolist()) if not d]
     if not _replacement_keeps_manifold(faces, removed, [], patches, n):
-        logger.debug("opening up stubborn loops dropped: the patches would not form an oriented manifold")
-        return empty, empty, []
+        # one patch may clash with the mesh or with another one: keep those that fit, in order
+        fits = []
+        for j, t in enumerate(patches):
+            trial = removed[np.isin(removed_label, fits + [j])]
+            if _replacement_keeps_manifold(faces, trial, [patches[i] for i in fits], [t], n):
+                fits.append(j)
+        logger.debug("opening up stubborn loops: %d of %d patches would not form an oriented manifold",
+                     len(patches) - len(fits), len(patches))
+        if not fits:
+            return empty, empty, []
+        new_label = np.full(len(patches), -1, np.int64)
+        new_label[fits] = np.arange(len(fits))
+        goes = new_label[removed_label] >= 0
+        removed, removed_label = removed[goes], new_label[removed_label[goes]]
+        patches = [patches[i] for i in fits]
     logger.debug("opened up %d stubborn loops: %d faces replaced by %d", len(label_of_comp), len(removed),
                  sum(len(t) for t in patches))
     return removed.astype(np.int64), removed_label, patches
@@ -1663,7 +1696,7 @@ def fill_holes(
         patch_faces[len(local_rows) :] = True
         gone, gone_label, new3 = _ring_round(
             points, normals, current, can_go | patch_faces, unreached3, max_hole_edges, max_width, near=near,
-            patch_faces=None if insert_later else patch_faces,
+            patch_faces=patch_faces, keep_points=not insert_later,
         )
         del current, can_go, patch_faces
         if not len(gone):
