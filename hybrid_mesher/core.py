@@ -252,17 +252,50 @@ def hole_width_limit(settings: Settings, largest_diameter: float) -> float:
 INSERT_DISTANCE = 0.25
 
 
-def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float) -> tuple[np.ndarray, int]:
-    """Insert the points no face uses into the faces they lie on, and those of small
-    fragments (:mod:`hybrid_mesher.fragments`) into the surface beside them.
+def _take_fragments(faces: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Take the small fragments (:mod:`hybrid_mesher.fragments`) out of the mesh.
+
+    They go before hole filling: a fragment lying in a hole (often a lone triangle the
+    noise turned over) would keep the hole's patch out, while its points are inserted
+    afterwards anyway.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+        Overwritten (the caller's own array: a large mesh is not copied to drop a few rows).
+    n_points : int
+
+    Returns
+    -------
+    faces : (m - k, 3) int
+        The mesh without them.
+    fragments : (k, 3) int
+        Their faces.
+    """
+    from .fragments import fragment_faces
+    from .topology import keep_rows_in_place
+
+    in_fragment = fragment_faces(faces, n_points)
+    fragments = faces[in_fragment]
+    if len(fragments):
+        faces = keep_rows_in_place(faces, ~in_fragment)
+    return faces, fragments
+
+
+def _insert_unreached(
+    points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float, fragments: np.ndarray
+) -> tuple[np.ndarray, int]:
+    """Insert the points no face uses into the faces they lie on, those of the fragments
+    taken out (:func:`_take_fragments`) among them.
 
     Parameters
     ----------
     points, normals : (n, 3) float64
     faces : (m, 3) int
-        Overwritten (the caller's own array: a large mesh is not copied to drop a few rows).
     max_distance : float
         Largest distance from a point to its face along the point's normal.
+    fragments : (k, 3) int
+        The fragments' faces: those whose points all stay out of the surface are added back.
 
     Returns
     -------
@@ -270,15 +303,8 @@ def _insert_unreached(points: np.ndarray, normals: np.ndarray, faces: np.ndarray
         ``faces`` with the faces split by the inserted points (two more per point).
     inserted : int
     """
-    from .fragments import fragment_faces
-    from .topology import faces_touching, keep_rows_in_place, vertex_mask
+    from .topology import faces_touching, vertex_mask
 
-    # fragments are dissolved: their points go into the surface they lie on, if any
-    in_fragment = fragment_faces(faces, len(points))
-    fragments = faces[in_fragment]
-    if len(fragments):
-        faces = keep_rows_in_place(faces, ~in_fragment)
-    del in_fragment
     unreached = np.flatnonzero(~vertex_mask(len(points), faces))
     inserted = 0
     if len(unreached):
@@ -463,6 +489,9 @@ def reconstruct(
     del pivoted
 
     t0 = time.perf_counter()
+    fragments = faces_local[:0]
+    if settings.insert_unreached and len(faces_local):
+        faces_local, fragments = _take_fragments(faces_local, len(local))
     # a closed surface has no hole to fill: skip the boundary search over all edges
     if settings.max_hole > 0 and pivoted_boundary != 0:
         from .holes import fill_holes  # (and scipy.spatial: only when there are holes)
@@ -485,8 +514,11 @@ def reconstruct(
     stats.fill_time_s = time.perf_counter() - t0
     if progress:
         progress("holes", 1, 1)
-    if settings.insert_unreached and len(faces_local):
-        faces_local, stats.points_inserted = _insert_unreached(local, pivot_normals, faces_local, INSERT_DISTANCE * d0)
+    if settings.insert_unreached and (len(faces_local) or len(fragments)):
+        faces_local, stats.points_inserted = _insert_unreached(
+            local, pivot_normals, faces_local, INSERT_DISTANCE * d0, fragments
+        )
+    del fragments
     del local
 
     if every:

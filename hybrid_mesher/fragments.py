@@ -2,9 +2,10 @@
 
 A ball resting on three points of a random sample can close a small pouch or a lone
 triangle that its front never joins to the rest: the surface then passes over those
-points with larger faces. Such pieces are dissolved into unreached points before point
-insertion, which puts their points into the surface when they lie on it; the faces of a
-piece whose points stay unused are kept.
+points with larger faces. Such pieces are taken out before hole filling (a lone triangle
+turned over by noise inside a hole would keep the hole's patch out) and their points
+handed to point insertion, which puts them into the surface when they lie on it; the faces
+of a piece whose points stay unused are kept.
 """
 
 from __future__ import annotations
