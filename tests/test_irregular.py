@@ -54,7 +54,7 @@ def test_random_closed_surfaces_come_out_watertight_with_default_options(name, g
     assert _components_and_euler(result.faces, len(points)) == (1, euler)
 
 
-@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("seed", [1, 2, 5])
 @pytest.mark.parametrize("given_normals", [True, False], ids=["true-normals", "no-normals"])
 def test_random_sphere_with_noise_comes_out_watertight_with_every_point_used(given_normals, seed):
     """Gaussian noise of 0.1 spacings along the normal: the ball rolls over the points the
