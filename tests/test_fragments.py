@@ -7,7 +7,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from hybrid_mesher.core import _insert_unreached
+from hybrid_mesher.core import _insert_unreached, _take_fragments
 from hybrid_mesher.fragments import FRAGMENT_MAX_FACES, fragment_faces
 from hybrid_mesher.topology import mesh_report
 
@@ -59,7 +59,9 @@ def test_a_fragment_on_the_surface_is_dissolved_into_it_and_one_off_it_is_kept()
     pts, f = _with_triangle(points, faces, on)
     pts, f = _with_triangle(pts, f, off)
     nrm = np.vstack([normals, np.tile([0.0, 0.0, 1.0], (6, 1))])
-    out, inserted = _insert_unreached(pts, nrm, f, max_distance=0.5 * spacing)
+    rest, fragments = _take_fragments(f.copy(), len(pts))
+    assert len(fragments) == 2
+    out, inserted = _insert_unreached(pts, nrm, rest, 0.5 * spacing, fragments)
     n = len(points)
     report = mesh_report(out, len(pts))
     assert report.is_clean, report
