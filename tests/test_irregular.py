@@ -54,18 +54,19 @@ def test_random_closed_surfaces_come_out_watertight_with_default_options(name, g
     assert _components_and_euler(result.faces, len(points)) == (1, euler)
 
 
+@pytest.mark.parametrize("seed", [1, 2, 5])
 @pytest.mark.parametrize("given_normals", [True, False], ids=["true-normals", "no-normals"])
-def test_random_sphere_with_noise_is_clean_and_nearly_closed(given_normals):
+def test_random_sphere_with_noise_comes_out_watertight_with_every_point_used(given_normals, seed):
     """Gaussian noise of 0.1 spacings along the normal: the ball rolls over the points the
-    noise pushed under the surface, and they are inserted into the faces above them. A few
-    points just beside an existing vertex, or whose insertion would fold a face, stay out, and
-    a loop pinched by the noise may stay open."""
-    points, normals = random_sphere_cloud(10000, noise=0.1, seed=1)
+    noise pushed under the surface, and they are inserted into the faces above them, those
+    just under a vertex too; the small loops the noise pinches or folds are closed."""
+    points, normals = random_sphere_cloud(10000, noise=0.1, seed=seed)
     result = reconstruct(points, normals if given_normals else None)
     report = mesh_report(result.faces, len(points))
     assert report.is_clean, report
-    assert report.boundary_loops <= 1 and report.edges_boundary <= 8, report
-    assert report.vertices_used >= 0.995 * len(points), report
+    assert report.edges_boundary == 0, report
+    assert report.vertices_used == len(points), report
+    assert _components_and_euler(result.faces, len(points)) == (1, 2)
     assert result.stats.points_inserted > 0.02 * len(points)
 
 
@@ -188,3 +189,43 @@ def test_points_far_from_every_face_are_not_inserted():
     result = insertion.insert_points(points, normals, pivoted.faces, candidates, max_distance=0.01)
     assert (result.status == insertion.OFF_SURFACE).all()
     np.testing.assert_array_equal(result.faces, pivoted.faces)
+
+
+def _flat_grid(k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """A k x k unit grid in the plane z = 0, two triangles per cell facing +z."""
+    g = np.arange(k, dtype=np.float64)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    points = np.column_stack([x.ravel(), y.ravel(), np.zeros(k * k)])
+    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1), indexing="ij")
+    v = (i * k + j).ravel()
+    faces = np.concatenate([np.column_stack([v, v + k, v + k + 1]), np.column_stack([v, v + k + 1, v + 1])])
+    return points, faces
+
+
+def test_a_point_just_below_a_vertex_is_inserted_without_folding_the_surface():
+    """Noise along the normal puts a point nearly straight under a vertex: no triangle through
+    it faces within 84 degrees of the normal, yet it must be used. It goes in last, with
+    steep triangles that still face its side (seen from +z the surface stays a sheet)."""
+    from hybrid_mesher import insertion
+
+    points, faces = _flat_grid()
+    centre = 3 * 8 + 3  # an inner vertex
+    extra = points[[centre, centre, centre]] + [[0.01, 0.004, -0.2], [0.5, 0.3, 0.05], [0.0, 0.0, 0.0]]
+    points = np.concatenate([points, extra])
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    below, inside, duplicate = len(points) - 3, len(points) - 2, len(points) - 1
+    result = insertion.insert_points(points, normals, faces, np.array([below, inside, duplicate]), max_distance=0.5)
+    # the duplicate of a vertex cannot be a vertex of any face of non-zero area: it stays out
+    assert result.status[:2].tolist() == [insertion.INSERTED, insertion.INSERTED]
+    assert result.status[2] in (insertion.NEAR_VERTEX, insertion.FOLD)
+    report = mesh_report(result.faces, len(points))
+    assert report.is_clean and report.vertices_used == len(points) - 1, report
+    assert report.edges_boundary == 4 * 7  # the grid's border, unchanged
+    f = result.faces
+    up = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])[:, 2]
+    assert (up > 0).all()  # every face, the steep ones too, faces +z
+    steep = (f == below).any(axis=1)
+    cos = up[steep] / np.linalg.norm(
+        np.cross(points[f[steep, 1]] - points[f[steep, 0]], points[f[steep, 2]] - points[f[steep, 0]]), axis=1
+    )
+    assert cos.min() < insertion.INSERT_MIN_COS  # (which the first pass refused)

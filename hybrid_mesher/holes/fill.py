@@ -188,7 +188,7 @@ def fill_holes(
     if failed:
         remove_flaps(points, normals, s, b, failed, max_hole_edges, insert_later)
     for _ in range(RING_ROUNDS if failed else 0):
-        if not open_up_round(points, normals, s, max_hole_edges, max_width):
+        if not open_up_round(points, normals, s, max_hole_edges, max_width, insert_later):
             break
     unreached_out = _unreached_after(s) if unreached is not None else None
     out, removed = _output_faces(faces, region_rows, s)
