@@ -54,13 +54,14 @@ def half_edge_twins(keys, reversed_keys):
         size *= 2
     table = np.full(size, -1, np.int64)
     first = np.empty(size, np.int64)
-    count = np.zeros(size, np.int64)
+    count = np.zeros(size, np.int8)  # 0, 1, or 2 for "more than one" (a byte, not eight)
     for h in range(m):
         s = table_slot(table, keys[h])
         if table[s] == -1:
             table[s] = keys[h]
             first[s] = h
-        count[s] += 1
+        if count[s] < 2:
+            count[s] += 1
     twin = np.full(m, -1, np.int64)
     for h in range(m):
         if count[table_slot(table, keys[h])] != 1:
@@ -521,15 +522,16 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
     is_boundary = open_half_edges(faces, max(n, 1)).reshape(3, m)  # half-edge k * m + j
     lo = np.minimum(faces, np.roll(faces, -1, axis=1)).T  # (3, m): edge k of face j
     hi = np.maximum(faces, np.roll(faces, -1, axis=1)).T
+    # (sorted, not made unique: they are only searched, and the sort is most of a unique)
     if near is None:
-        ukeys = np.unique(lo * nk + hi)
+        ukeys = np.sort((lo * nk + hi).ravel())
     else:
         # faces touching ``near`` only: an edge away from it may have its other face left
         # out; the edges indexed are those between two ``near`` vertices (the only ones a
         # patch between loop vertices could repeat)
         both = near[lo] & near[hi]
         is_boundary &= both
-        ukeys = np.unique(lo[both] * nk + hi[both])
+        ukeys = np.sort(lo[both] * nk + hi[both])
     del lo, hi
     if not is_boundary.any():
         empty = np.zeros(0, np.int64)
@@ -554,7 +556,7 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
     b_to = ds[b_he, 1]
     b_face = sel[b_he % ms]
     f = faces[b_face]
-    b_area = np.cross(points[f[:, 1]] - points[f[:, 0]], points[f[:, 2]] - points[f[:, 0]])
+    b_area = _face_cross(points, f)
 
     verts, local = np.unique(np.concatenate([b_from, b_to]), return_inverse=True)
     lf, lt = local[: len(b_he)].astype(np.int64), local[len(b_he) :].astype(np.int64)
@@ -570,6 +572,20 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
         np.ascontiguousarray(points[verts]), b_area,
     )
     return Boundary(n, ukeys, b_from, b_to, b_face, b_area, seq, starts, closed)
+
+
+def _face_cross(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) float64: ``(p1 - p0) x (p2 - p0)`` of each face, as ``np.cross`` computes it
+    (the same products and differences, so the same values) without its axis shuffles."""
+    p0 = points[faces[:, 0]]
+    a = points[faces[:, 1]] - p0
+    c = points[faces[:, 2]] - p0
+    del p0
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * c[:, 2] - a[:, 2] * c[:, 1]
+    out[:, 1] = a[:, 2] * c[:, 0] - a[:, 0] * c[:, 2]
+    out[:, 2] = a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]
+    return out
 
 
 def directed_keys(a: np.ndarray, b: np.ndarray, n) -> np.ndarray:
