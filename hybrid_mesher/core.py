@@ -1,34 +1,43 @@
-"""In-core reconstruction: normals, ball-pivoting passes with growing diameter, Delaunay hole filling."""
+"""In-core reconstruction, as stages: prepare the points, resolve the normals, choose the
+ball diameters, pivot, fill the holes, insert the points left out.
+
+:func:`reconstruct` composes the stages for one cloud; a streamed slice
+(:func:`hybrid_mesher.streaming.tasks.mesh_slice`) and a scan set's one layer
+(:func:`hybrid_mesher.scans.reconstruct_scans`) compose the same ones (see
+``docs/architecture.md``).
+"""
 
 from __future__ import annotations
 
 import logging
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Any
 
 import numpy as np
 
 from .config import Settings
 from .errors import ConfigError, InputError
+from .normals_policy import NormalsPolicy, ResolvedNormals, meshing_normals, resolve_normals
+from .stats import PassStats, ProgressCallback
 
-__all__ = ["PassStats", "ReconstructionStats", "ReconstructionResult", "reconstruct", "estimate_spacing"]
+__all__ = [
+    "PassStats",
+    "PreparedPoints",
+    "ReconstructionStats",
+    "ReconstructionResult",
+    "check_diameter",
+    "choose_diameters",
+    "close_holes",
+    "estimate_spacing",
+    "insert_unreached",
+    "mesh_points",
+    "pivot_surface",
+    "prepare_points",
+    "reconstruct",
+]
 
 logger = logging.getLogger(__name__)
-
-#: progress callback: (stage name, done, total)
-ProgressCallback = Callable[[str, int, int], None]
-
-
-@dataclass
-class PassStats:
-    """One ball-pivoting pass."""
-
-    diameter: float
-    triangles_added: int
-    seeds: int
-    #: points this pass gave their first face
-    points_reached: int = 0
 
 
 @dataclass
@@ -178,64 +187,6 @@ def _as_float(a: np.ndarray) -> np.ndarray:
     return a if a.dtype == np.float32 or a.dtype == np.float64 else np.asarray(a, dtype=np.float64)
 
 
-def _prepare_normals(
-    points: np.ndarray, normals: np.ndarray | None, settings: Settings, centre: np.ndarray | None = None
-) -> tuple[np.ndarray, str, str, float | None]:
-    """The normals to pivot with, where they came from and which way they face.
-
-    Parameters
-    ----------
-    points : (n, 3) float64
-        The points, less ``centre``.
-    normals : (n, 3) float64, optional
-        The reconstruction's own copy of the input normals (normalised in place when
-        used), or ``None`` to estimate them.
-    settings : Settings
-        ``settings.viewpoint`` is in the input's coordinates.
-    centre : (3,) float64, optional
-        What was subtracted from the input's coordinates to make ``points``; the
-        viewpoint is moved alike.
-
-    Returns
-    -------
-    normals : (n, 3) float64
-        C-contiguous unit normals, not shared with anything outside the reconstruction.
-    source : str
-        ``"input"`` or ``"estimated"``.
-    orientation : str
-        ``"input"`` (given normals as given), ``"viewpoint"``, ``"up"`` or ``"outward"``.
-    steep_share : float or None
-        :func:`~hybrid_mesher.normals.steep_share` of the points, when measured on the way.
-    """
-    if settings.normals == "input" and normals is None:
-        raise InputError("--normals input was given but the input has no normals (nx, ny, nz)")
-    eye = None
-    if settings.viewpoint is not None:
-        eye = np.asarray(settings.viewpoint, np.float64)
-        if centre is not None:
-            eye = eye - centre
-    use_given = normals is not None and settings.normals in ("auto", "input")
-    if use_given:
-        length = np.linalg.norm(normals, axis=1)
-        good = np.isfinite(length) & (length > 1e-12)
-        if good.all():
-            normals /= length[:, None]
-            if eye is None:
-                return normals, "input", "input", None
-            from . import normals as normals_module
-
-            return normals_module.orient_normals_towards(points, normals, eye), "input", "viewpoint", None
-        logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
-    from . import normals as normals_module  # (and scipy.spatial: only when estimating)
-
-    estimated = normals_module.estimate_oriented_normals(
-        points, k=settings.normal_neighbors, orient=settings.orient, viewpoint=eye
-    )
-    if estimated.balance is not None:
-        logger.info("normals face %s (surface balance %.2f)", estimated.rule, estimated.balance)
-    return estimated.normals, "estimated", estimated.rule, estimated.steep_share
-
-
 #: with the default ``max_hole``, holes wider than this many radii of the largest ball stay
 #: open (point-free openings of the object: a scan's base or border), see
 #: :func:`~hybrid_mesher.holes.fill_holes`; the limit grows with a larger ``max_hole``
@@ -254,7 +205,7 @@ def hole_width_limit(settings: Settings, largest_diameter: float) -> float:
 INSERT_DISTANCE = 0.25
 
 
-def _insert_unreached(
+def insert_unreached(
     points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float, unreached: np.ndarray | None = None
 ) -> tuple[np.ndarray, int]:
     """Insert the points no face uses into the faces they lie on, and those of small
@@ -323,6 +274,306 @@ def _facing_up(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return faces if up.all() else faces[up]
 
 
+
+
+# --------------------------------------------------------------------------- stages
+
+
+@dataclass
+class PreparedPoints:
+    """The points a reconstruction meshes (see :func:`prepare_points`).
+
+    Attributes
+    ----------
+    points : (k, 3) float64
+        The reconstruction's own C-contiguous copy of the usable rows (finite, first
+        occurrences), less ``centre``; the pivot reorders it in place.
+    normals : (k, 3) float64 or None
+        Its own copy of the given normals of those rows (taken by :func:`resolve_normals`).
+    rows : (k,) int64 or None
+        The input rows meshed, increasing; ``None``: every row.
+    n_input : int
+        Rows of the input.
+    centre : (3,) float64
+        Subtracted from the input's coordinates (0 unless they are large).
+    diagonal : float
+        Of the points' bounding box.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    rows: np.ndarray | None
+    n_input: int
+    centre: np.ndarray
+    diagonal: float
+
+    def take_normals(self) -> np.ndarray | None:
+        """The given normals, no longer held here (they become the run's normals)."""
+        normals, self.normals = self.normals, None
+        return normals
+
+    def local_faces(self, faces: np.ndarray | None) -> np.ndarray | None:
+        """Input faces (f, 3) as rows of :attr:`points`, those on a row not meshed left out."""
+        if faces is None or not len(faces):
+            return None
+        if self.rows is None:
+            local = np.array(faces, np.int64)
+        else:
+            remap = np.full(self.n_input, -1, np.int64)
+            remap[self.rows] = np.arange(len(self.rows))
+            local = remap[np.asarray(faces, np.int64)]
+        return local[(local >= 0).all(axis=1)]
+
+    def input_faces(self, faces: np.ndarray) -> np.ndarray:
+        """Faces (m, 3) over :attr:`points` as input rows, int32."""
+        if self.rows is None:
+            return faces.astype(np.int32, copy=False)  # every point kept: indices unchanged
+        return self.rows.astype(np.int32)[faces]
+
+    def input_normals(self, normals: np.ndarray) -> np.ndarray:
+        """Normals (k, 3) of :attr:`points` as (n, 3) over the input rows, NaN in the others."""
+        if self.rows is None:
+            return normals
+        out = np.full((self.n_input, 3), np.nan)
+        out[self.rows] = normals
+        return out
+
+
+def prepare_points(points: np.ndarray, normals: np.ndarray | None = None, *, copy: bool = True) -> PreparedPoints:
+    """The first stage: the usable points, in the reconstruction's own float64 copy.
+
+    Rows with a non-finite coordinate are left out, exact duplicates are meshed once (the
+    first occurrence), and coordinates far from the origin are centred (which keeps full
+    precision for projected coordinates with large offsets).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Only read (float32 too: the checks come out as in float64).
+    normals : (n, 3) float, optional
+        Given normals to copy alike (``None``: none given, or not to be used).
+    copy : bool
+        False: writeable C-contiguous float64 arrays are worked on directly.
+
+    Returns
+    -------
+    PreparedPoints
+
+    Raises
+    ------
+    InputError
+        Bad shape, fewer than 3 usable points, or all points identical or collinear.
+    """
+    pts = _as_float(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"points must have shape (n, 3), got {pts.shape}")
+    n_total = len(pts)
+    finite = np.isfinite(pts).all(axis=1)
+    keep_idx = first_occurrences(pts, np.flatnonzero(finite))
+    del finite
+    if len(keep_idx) < 3:
+        raise InputError(f"too few usable points: {len(keep_idx)} (at least 3 are needed)")
+    rows = None if len(keep_idx) == n_total else keep_idx
+    del keep_idx  # (not held through the pivot when every row is meshed)
+    local = _own_float64(pts, rows, copy)
+    del pts
+    # (max(max, -min): |local| without an (n, 3) temporary)
+    centre = np.round(local.mean(axis=0), 0) if max(local.max(), -local.min()) > 1e3 else np.zeros(3)
+    if centre.any():
+        local -= centre
+    extent = local.max(axis=0) - local.min(axis=0)
+    if extent.max() == 0.0:
+        raise InputError("all points are identical")
+    s = np.linalg.svd(local - local.mean(axis=0), compute_uv=False)
+    if s[1] <= 1e-12 * s[0]:
+        raise InputError("all points are collinear")
+    given = None if normals is None else _own_float64(_as_float(normals), rows, copy)  # normalised in place
+    return PreparedPoints(local, given, rows, n_total, centre, float(np.linalg.norm(extent)))
+
+
+def choose_diameters(points: np.ndarray, settings: Settings) -> list[float]:
+    """The ball diameters of the passes: from ``settings.diameter``, else from the spacing.
+
+    Raises
+    ------
+    ConfigError
+        A chosen diameter above ``settings.max_diameter``.
+    """
+    if settings.diameter is not None:
+        return settings.diameters(settings.diameter)
+    from .spacing import estimate_spacing_profile, log_chosen_diameter
+
+    measured = estimate_spacing_profile(points)
+    settings.with_chosen_diameter(measured.diameter)  # (checks it against --max-diameter)
+    log_chosen_diameter(measured)
+    return settings.diameters(measured.diameter)
+
+
+def pivot_surface(
+    points: np.ndarray,
+    normals: np.ndarray,
+    diameters: list[float],
+    settings: Settings,
+    *,
+    initial_faces: np.ndarray | None = None,
+    rotate_ball: bool | None = None,
+    workers: int = 1,
+    progress: ProgressCallback | None = None,
+) -> Any:
+    """The pivoting stage: :func:`~hybrid_mesher.pivot.ball_pivot` with the passes of
+    ``diameters``, on arrays the caller owns (reordered, then restored, in place).
+
+    ``rotate_ball`` (default ``settings.rotate_ball``) is the caller's to decide: normals
+    oriented towards scanners do not want it.
+
+    Returns
+    -------
+    hybrid_mesher.pivot.PivotResult
+    """
+    # imported only now (numba with it): a caller may be loading it in the background
+    # meanwhile (see files.mesh_file), and the checks before need not wait for it
+    from .pivot import ball_pivot
+
+    on_pass = (lambda done, total: progress("pivot", done, total)) if progress else None
+    return ball_pivot(
+        points, normals, diameters, initial_faces=initial_faces,
+        rotate_ball=settings.rotate_ball if rotate_ball is None else rotate_ball,
+        on_pass=on_pass, region_points=settings.region_points, workers=workers, in_place=True,
+    )
+
+
+def close_holes(
+    points: np.ndarray,
+    normals: np.ndarray,
+    faces: np.ndarray,
+    settings: Settings,
+    largest_diameter: float,
+    *,
+    unreached: np.ndarray,
+    insert_later: bool,
+    boundary_vertices: np.ndarray | None = None,
+    removable: np.ndarray | None = None,
+) -> Any:
+    """The hole-filling stage: :func:`~hybrid_mesher.holes.fill_holes` with the loops and
+    widths ``settings`` allow (see :func:`hole_width_limit`).
+
+    Returns
+    -------
+    hybrid_mesher.holes.HoleFillResult
+    """
+    from .holes import fill_holes  # (and scipy.spatial: only when there are holes)
+
+    return fill_holes(
+        points, normals, faces, max_hole_edges=settings.max_hole, unreached=unreached, removable=removable,
+        insert_later=insert_later, max_width=hole_width_limit(settings, largest_diameter),
+        boundary_vertices=boundary_vertices,
+    )
+
+
+def _pivot_and_fill(
+    prepared: PreparedPoints, along: np.ndarray, diameters: list[float], settings: Settings, stats: ReconstructionStats,
+    *, rotate_ball: bool | None, initial_faces: np.ndarray | None, workers: int, progress: ProgressCallback | None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pivot, then fill the holes (of a surface that has any); fills ``stats``. Returns the
+    faces over ``prepared.points`` and the points no face uses (``None``: not known)."""
+    local = prepared.points
+    t0 = time.perf_counter()
+    pivoted = pivot_surface(local, along, diameters, settings, initial_faces=prepared.local_faces(initial_faces),
+                            rotate_ball=rotate_ball, workers=workers, progress=progress)
+    stats.pivot_time_s = time.perf_counter() - t0
+    stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds, p.points_reached) for p in pivoted.passes]
+    faces, n_boundary, boundary_vertices = pivoted.faces, pivoted.boundary_edges, pivoted.boundary_vertices
+    del pivoted
+    t0 = time.perf_counter()
+    unreached = None
+    # a closed surface has no hole to fill: skip the boundary search over all edges
+    if settings.max_hole > 0 and n_boundary != 0:
+        unreached = np.ones(len(local), bool)
+        unreached[faces.ravel()] = False
+        # points no ball reached are inserted afterwards anyway: small loops need not take
+        # them (which keeps nearly every loop on the compiled path)
+        filled = close_holes(local, along, faces, settings, diameters[-1], unreached=unreached,
+                             insert_later=settings.insert_unreached, boundary_vertices=boundary_vertices)
+        faces, unreached = np.asarray(filled.faces), filled.unreached
+        if stats.height_field:
+            kept = len(faces)
+            faces = _facing_up(local, faces)
+            if len(faces) < kept:
+                unreached = None  # (faces were dropped: found again)
+        stats.holes_found, stats.holes_filled = filled.holes_found, filled.holes_filled
+        stats.points_added_by_filling = filled.points_added
+    stats.fill_time_s = time.perf_counter() - t0
+    if progress:
+        progress("holes", 1, 1)
+    return faces, unreached
+
+
+def mesh_points(
+    prepared: PreparedPoints,
+    settings: Settings,
+    policy: NormalsPolicy,
+    *,
+    rotate_ball: bool | None = None,
+    initial_faces: np.ndarray | None = None,
+    workers: int = 1,
+    progress: ProgressCallback | None = None,
+) -> ReconstructionResult:
+    """The stages after :func:`prepare_points`: resolve the normals (``policy``), choose the
+    diameters, pivot, fill the holes, insert the points left out.
+
+    Parameters
+    ----------
+    prepared : PreparedPoints
+        Its arrays are worked on (their contents are undefined afterwards).
+    settings : Settings
+    policy : NormalsPolicy
+    rotate_ball : bool, optional
+        Overrides ``settings.rotate_ball``.
+    initial_faces : (f, 3) int, optional
+        Input faces already decided.
+    workers : int
+    progress : callable(stage, done, total), optional
+
+    Returns
+    -------
+    ReconstructionResult
+    """
+    stats = ReconstructionStats(points=prepared.n_input)
+    t0 = time.perf_counter()
+    resolved = resolve_normals(prepared.points, prepared.take_normals(), policy, prepared.centre)
+    stats.normals_source, stats.orientation = resolved.source, resolved.orientation
+    stats.normals_time_s = time.perf_counter() - t0
+    if progress:
+        progress("normals", 1, 1)
+    along, stats.height_field = meshing_normals(prepared.points, resolved, policy)
+    diameters = choose_diameters(prepared.points, settings)
+    stats.diameter = diameters[0]
+    faces, unreached = _pivot_and_fill(prepared, along, diameters, settings, stats, rotate_ball=rotate_ball,
+                                       initial_faces=initial_faces, workers=workers, progress=progress)
+    if settings.insert_unreached and len(faces):
+        faces, stats.points_inserted = insert_unreached(
+            prepared.points, along, faces, INSERT_DISTANCE * diameters[0], unreached
+        )
+    del unreached, along
+    return _result(prepared, faces, resolved, stats)
+
+
+def _result(prepared: PreparedPoints, faces: np.ndarray, resolved: ResolvedNormals,
+            stats: ReconstructionStats) -> ReconstructionResult:
+    """The last stage: faces and normals over the input rows, and the counts."""
+    prepared.points = None  # (the reconstruction's copy is not held with the result)
+    faces = prepared.input_faces(faces)
+    out_normals = prepared.input_normals(resolved.normals)  # a new array, not the caller's
+    stats.triangles = len(faces)
+    # a flag per point (np.bincount would first copy the indices as int64: 8 bytes each)
+    used = np.zeros(prepared.n_input, bool)
+    used[faces.ravel()] = True
+    stats.points_used = int(np.count_nonzero(used))
+    del used
+    logger.info("%d triangles, %d of %d points used", stats.triangles, stats.points_used, prepared.n_input)
+    return ReconstructionResult(faces=faces, normals=out_normals, stats=stats)
+
+
 def reconstruct(
     points: np.ndarray,
     normals: np.ndarray | None = None,
@@ -374,159 +625,7 @@ def reconstruct(
     settings = settings or Settings()
     if diameter is not None:
         settings = replace(settings, diameter=float(diameter))
-    # The caller's arrays are only read (float32 ones too: their checks below come out
-    # as in float64); the work is done on one float64 copy of each, made here.
-    pts = _as_float(points)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"points must have shape (n, 3), got {pts.shape}")
-    n_total = len(pts)
-    stats = ReconstructionStats(points=n_total)
-    finite = np.isfinite(pts).all(axis=1)
-    # exact duplicates are meshed once: only the first occurrence takes part
-    keep_idx = first_occurrences(pts, np.flatnonzero(finite))
-    del finite
-    if len(keep_idx) < 3:
-        raise InputError(f"too few usable points: {len(keep_idx)} (at least 3 are needed)")
-    every = len(keep_idx) == n_total
-    rows = None if every else keep_idx  # the rows meshed; None: all of them
-    # our own copy: the pivot reorders it in place, and no caller's array is ever changed
-    local = _own_float64(pts, rows, copy)
-    del pts
-    # centring keeps full precision for projected coordinates with large offsets
-    # (max(max, -min): |local| without an (n, 3) temporary)
-    centre = np.round(local.mean(axis=0), 0) if max(local.max(), -local.min()) > 1e3 else np.zeros(3)
-    if centre.any():
-        local -= centre
-    extent = local.max(axis=0) - local.min(axis=0)
-    if extent.max() == 0.0:
-        raise InputError("all points are identical")
-    s = np.linalg.svd(local - local.mean(axis=0), compute_uv=False)
-    if s[1] <= 1e-12 * s[0]:
-        raise InputError("all points are collinear")
-    check_diameter(settings.diameter, float(np.linalg.norm(extent)))
-
-    t0 = time.perf_counter()
-    given = None
-    if normals is not None and settings.normals in ("auto", "input"):
-        given = _own_float64(_as_float(normals), rows, copy)  # normalised in place
-    local_normals, stats.normals_source, stats.orientation, steep = _prepare_normals(local, given, settings, centre)
-    del given
-    # reordered in place by the pivot: float64 and C-contiguous (already so, then no copy)
-    local_normals = np.ascontiguousarray(local_normals, dtype=np.float64)
-    stats.normals_time_s = time.perf_counter() - t0
-    if progress:
-        progress("normals", 1, 1)
-    # The normals the ball, the hole filler and the insertion agree with. A height field
-    # is meshed as seen from above: with every normal +z, a triangle is made only where its
-    # normal has z > 0 (the ball rests on top of the surface), a point is located straight
-    # below or above its face, and canopies become sheets over the ground rather than
-    # closed blobs half of which face down. (Asked for, or decided under the up rule; a
-    # streamed slice is told.)
-    pivot_normals = local_normals
-    if settings.height_field or (settings.height_field is None and stats.orientation == "up"):
-        from . import normals as normals_module
-
-        stats.height_field = settings.height_field or normals_module.is_height_field(
-            local, settings.normal_neighbors, steep=steep
-        )
-        if stats.height_field:
-            pivot_normals = np.zeros_like(local_normals)
-            pivot_normals[:, 2] = 1.0
-            logger.info("meshed as a height field seen from above (every face facing up)")
-
-    if settings.diameter is None:
-        from .spacing import estimate_spacing_profile, log_chosen_diameter
-
-        measured = estimate_spacing_profile(local)
-        d0 = measured.diameter
-        settings.with_chosen_diameter(d0)  # (checks it against --max-diameter)
-        log_chosen_diameter(measured)
-    else:
-        d0 = settings.diameter
-    stats.diameter = d0
-    diameters = settings.diameters(d0)
-
-    init_local = None
-    if initial_faces is not None and len(initial_faces):
-        remap = np.full(n_total, -1, np.int64)
-        remap[keep_idx] = np.arange(len(keep_idx))
-        init_local = remap[np.asarray(initial_faces, np.int64)]
-        init_local = init_local[(init_local >= 0).all(axis=1)]
-        del remap
-    del keep_idx  # not held through the pivot when every row is meshed
-    # imported only now (numba with it): a caller may be loading it in the background
-    # meanwhile (see files.mesh_file), and the checks above need not wait for it
-    from .pivot import ball_pivot
-
-    t0 = time.perf_counter()
-    on_pass = (lambda done, total: progress("pivot", done, total)) if progress else None
-    pivoted = ball_pivot(
-        local,
-        pivot_normals,
-        diameters,
-        initial_faces=init_local,
-        rotate_ball=settings.rotate_ball,
-        on_pass=on_pass,
-        region_points=settings.region_points,
-        workers=workers,
-        in_place=True,  # both arrays are this function's own (sorted by cell, then restored)
-    )
-    stats.pivot_time_s = time.perf_counter() - t0
-    stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds, p.points_reached) for p in pivoted.passes]
-    faces_local = pivoted.faces
-    pivoted_boundary = pivoted.boundary_edges
-    boundary_vertices = pivoted.boundary_vertices
-    del pivoted
-
-    t0 = time.perf_counter()
-    unreached = None  # (n,) bool: the points no face uses, once known
-    # a closed surface has no hole to fill: skip the boundary search over all edges
-    if settings.max_hole > 0 and pivoted_boundary != 0:
-        from .holes import fill_holes  # (and scipy.spatial: only when there are holes)
-
-        unreached = np.ones(len(local), bool)
-        unreached[faces_local.ravel()] = False
-        # points no ball reached are inserted afterwards anyway: small loops need not take them
-        # (which keeps nearly every loop on the compiled path)
-        filled = fill_holes(
-            local, pivot_normals, faces_local, max_hole_edges=settings.max_hole, unreached=unreached,
-            insert_later=settings.insert_unreached, max_width=hole_width_limit(settings, diameters[-1]),
-            boundary_vertices=boundary_vertices,
-        )
-        faces_local = np.asarray(filled.faces)
-        unreached = filled.unreached
-        if stats.height_field:
-            kept = len(faces_local)
-            faces_local = _facing_up(local, faces_local)
-            if len(faces_local) < kept:
-                unreached = None  # (faces were dropped: found again)
-        stats.holes_found = filled.holes_found
-        stats.holes_filled = filled.holes_filled
-        stats.points_added_by_filling = filled.points_added
-    stats.fill_time_s = time.perf_counter() - t0
-    if progress:
-        progress("holes", 1, 1)
-    if settings.insert_unreached and len(faces_local):
-        faces_local, stats.points_inserted = _insert_unreached(
-            local, pivot_normals, faces_local, INSERT_DISTANCE * d0, unreached
-        )
-    del unreached
-    del local
-
-    if every:
-        faces = faces_local.astype(np.int32, copy=False)  # every point kept: indices unchanged
-    else:
-        faces = rows.astype(np.int32)[faces_local]
-    if every:
-        out_normals = local_normals  # a new array (normalised or estimated), not the caller's
-    else:
-        out_normals = np.full((n_total, 3), np.nan)
-        out_normals[rows] = local_normals
-    stats.triangles = len(faces)
-    # a flag per point (np.bincount would first copy the indices as int64: 8 bytes each)
-    used = np.zeros(n_total, bool)
-    used[faces.ravel()] = True
-    stats.points_used = int(np.count_nonzero(used))
-    del used
-    logger.info("%d triangles, %d of %d points used", stats.triangles, stats.points_used, n_total)
-    return ReconstructionResult(faces=faces, normals=out_normals, stats=stats)
+    policy = NormalsPolicy.from_settings(settings)
+    prepared = prepare_points(points, normals if policy.mode != "estimate" else None, copy=copy)
+    check_diameter(settings.diameter, prepared.diagonal)
+    return mesh_points(prepared, settings, policy, initial_faces=initial_faces, workers=workers, progress=progress)

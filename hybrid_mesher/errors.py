@@ -11,13 +11,48 @@ __all__ = [
     "ConfigError",
     "ReconstructionError",
     "OutputError",
+    "OutputIsInputError",
     "read_error",
     "check_regular_input",
 ]
 
 
 class HybridMesherError(Exception):
-    """Root of all errors raised by hybrid_mesher on purpose."""
+    """Root of all errors raised by hybrid_mesher on purpose.
+
+    The message is one line; where they are known, its parts are fields too, so that
+    no caller needs to read them out of the text.
+
+    Attributes
+    ----------
+    path : str or None
+        The file concerned (``None``: an error about arrays, or not recorded).
+    problem : str
+        What is wrong (the message less the file's name).
+    element : str or None
+        The PLY element concerned, when known.
+    row : int or None
+        Its row (0-based), when known.
+    """
+
+    def __init__(self, message: str = "", *, path: str | None = None, problem: str | None = None,
+                 element: str | None = None, row: int | None = None) -> None:
+        super().__init__(message)
+        self.path, self.element, self.row = path, element, row
+        self.problem = message if problem is None else problem
+
+    @classmethod
+    def of(cls, path: str | os.PathLike, problem: str, *, element: str | None = None,
+           row: int | None = None) -> HybridMesherError:
+        """The error ``PATH: PROBLEM``, with its fields."""
+        path = os.fspath(path)
+        return cls(f"{path}: {problem}", path=path, problem=problem, element=element, row=row)
+
+    def at(self, path: str | os.PathLike) -> HybridMesherError:
+        """This error said of the file ``path`` the arrays came from (itself when it names a file)."""
+        if self.path is not None:
+            return self
+        return type(self).of(path, str(self), element=self.element, row=self.row)
 
 
 class InputError(HybridMesherError, ValueError):
@@ -37,6 +72,16 @@ class ReconstructionError(HybridMesherError, RuntimeError):
 
 class OutputError(HybridMesherError, OSError):
     """The output file cannot be written (unwritable folder, full disk, same path as input)."""
+
+    def __init__(self, message: str = "", **fields) -> None:
+        HybridMesherError.__init__(self, message, **fields)
+
+    def __str__(self) -> str:  # (OSError's own would show its errno fields)
+        return HybridMesherError.__str__(self)
+
+
+class OutputIsInputError(OutputError):
+    """The output path names the input file."""
 
 
 def read_error(name: str, e: OSError) -> InputError:

@@ -6,25 +6,23 @@ import logging
 import os
 import threading
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from . import __version__
 from .config import Settings
-from .errors import InputError, OutputError, ReconstructionError
+from .errors import InputError, OutputError, OutputIsInputError, ReconstructionError
 from .io.filters import PointFilter
 from .io.inputs import read_input
 from .io.ply_reader import NORMAL_PROPERTIES, point_arrays
 from .io.ply_writer import PlyMeshWriter, output_target
-from .stats import PeakMemoryMonitor, RunStats, RunTimer
+from .normals_policy import NormalsPolicy, unusable_normals
+from .stats import PeakMemoryMonitor, ProgressCallback, RunStats, RunTimer
 
-__all__ = ["MeshFileStats", "mesh_file", "check_output_path", "output_vertices"]
+__all__ = ["MeshFileStats", "mesh_file", "check_output_path", "output_vertices", "unusable_normals"]
 
 logger = logging.getLogger(__name__)
-
-#: progress callback: (stage name, done, total)
-ProgressCallback = Callable[[str, int, int], None]
 
 
 @dataclass
@@ -117,7 +115,7 @@ def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathL
     """
     out = os.fspath(output_path)
     if out != "" and _same_file(os.fspath(input_path), out):
-        raise OutputError(f"{out}: output path is the input file")
+        raise OutputIsInputError.of(out, "output path is the input file")
     target = output_target(out)
     folder = os.path.dirname(os.path.abspath(target))
     if not os.path.isdir(folder):
@@ -126,25 +124,23 @@ def check_output_path(input_path: str | os.PathLike, output_path: str | os.PathL
         raise OutputError(f"{out}: cannot write: permission denied")
 
 
-def unusable_normals(normals: np.ndarray) -> np.ndarray:
-    """Which input normals cannot be used: zero (length at most 1e-12) or not finite.
+def output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, bool]:
+    """The output vertex layout of every path: the input's vertex properties, plus float32
+    ``nx, ny, nz`` when it had none (and the computed normals in its own ``nx``/``ny``/``nz``
+    when it had only some).
 
     Parameters
     ----------
-    normals : (n, 3) float32 or float64
+    vertex : (n,) structured ndarray
+        The input's vertex rows written.
+    normals : (n', 3) float, optional
+        The computed normals of those rows (n' >= n); ``None``: the input's are kept.
 
     Returns
     -------
-    (n,) bool
+    vertex : (n,) structured ndarray
+    normals_added : bool
     """
-    with np.errstate(over="ignore", invalid="ignore"):
-        length = np.sqrt(np.einsum("ij,ij->i", normals, normals, dtype=np.float64))
-    return ~(np.isfinite(length) & (length > 1e-12))
-
-
-def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, bool]:
-    """The input's vertex properties, plus float32 ``nx, ny, nz`` when it had none (and
-    the computed normals in its own ``nx``/``ny``/``nz`` when it had only some)."""
     names = vertex.dtype.names
     if normals is None or all(n in names for n in NORMAL_PROPERTIES):
         return vertex, False
@@ -163,32 +159,6 @@ def _output_vertices(vertex: np.ndarray, normals: np.ndarray | None) -> tuple[np
             column = np.rint(column)  # an integer property: -1, 0 or 1 at best
         out[name] = column
     return out, True
-
-
-#: the output vertex layout, for the other file-to-file paths
-output_vertices = _output_vertices
-
-
-def _added_vertices(dtype: np.dtype, n: int, points: np.ndarray | None, normals: np.ndarray | None) -> np.ndarray:
-    """Vertex rows of ``dtype`` for the points the reconstruction added after the ``n``
-    input ones (other properties 0)."""
-    if points is None or len(points) <= n:
-        return np.zeros(0, dtype)
-    added = np.zeros(len(points) - n, dtype=dtype)
-    for k, name in enumerate(("x", "y", "z")):
-        added[name] = points[n:, k]
-    if normals is not None and len(normals) == len(points):
-        for k, name in enumerate(NORMAL_PROPERTIES):
-            if name in dtype.names:
-                added[name] = np.nan_to_num(normals[n:, k], nan=0.0)
-    logger.info("%d points added by the reconstruction are written after the input points", len(added))
-    return added
-
-
-def _append_new_points(vertex: np.ndarray, points: np.ndarray | None, normals: np.ndarray) -> np.ndarray:
-    """Vertices for points the reconstruction added after the input ones (other properties 0)."""
-    added = _added_vertices(vertex.dtype, len(vertex), points, normals)
-    return np.concatenate([vertex, added]) if len(added) else vertex
 
 
 @dataclass(frozen=True)
@@ -218,8 +188,6 @@ def _write_from_source(
     vertex_dtype: np.dtype,
     n_used: int,
     added_normals: np.ndarray | None,
-    new_points: np.ndarray | None,
-    result_normals: np.ndarray | None,
     faces: np.ndarray,
     ascii: bool,
     comments: list[str],
@@ -228,27 +196,120 @@ def _write_from_source(
     (the same bytes as from the vertex element in memory). Returns (vertices written,
     normals added)."""
     st = os.stat(source.reader.path)
+    changed = InputError.of(source.reader.name, "the file changed while it was being meshed")
     if (st.st_size, st.st_mtime_ns) != (source.size, source.mtime_ns):
-        raise InputError(f"{source.reader.name}: the file changed while it was being meshed")
-    empty, normals_added = _output_vertices(np.zeros(0, vertex_dtype), None if added_normals is None else added_normals[:0])
-    n_added = 0 if new_points is None else max(0, len(new_points) - n_used)
+        raise changed
+    empty, normals_added = output_vertices(np.zeros(0, vertex_dtype), None if added_normals is None else added_normals[:0])
     written = 0
-    with PlyMeshWriter(out_path, empty.dtype, n_used + n_added, ascii=ascii, comments=comments) as w:
+    with PlyMeshWriter(out_path, empty.dtype, n_used, ascii=ascii, comments=comments) as w:
         for _, chunk in source.reader.iter_chunks(warn=False):  # (read_cloud has warned)
             ok = np.isfinite(chunk["x"]) & np.isfinite(chunk["y"]) & np.isfinite(chunk["z"])
             if not ok.all():
                 chunk = chunk[ok]
             rows = None if added_normals is None else added_normals[written : written + len(chunk)]
-            w.write_vertices(_output_vertices(chunk, rows)[0])
+            w.write_vertices(output_vertices(chunk, rows)[0])
             written += len(chunk)
         if written != n_used:
-            raise InputError(f"{source.reader.name}: the file changed while it was being meshed")
-        if n_added:
-            added = _added_vertices(empty.dtype, n_used, new_points, result_normals)
-            w.write_vertices(added)
-            written += len(added)
+            raise changed
         w.write_faces(faces)
     return written, normals_added
+
+
+@dataclass
+class _Arrays:
+    """What an in-core run meshes and writes.
+
+    ``vertex`` is ``None`` when the rows are read again from ``source`` for the output
+    (then ``points`` and ``normals`` are the only copy, and ``copy`` is False)."""
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    vertex: np.ndarray | None
+    vertex_dtype: np.dtype
+    source: _VertexSource | None
+    has_normals: bool
+    copy: bool = True
+
+
+def _read(in_path: str, point_filter: PointFilter | None, stats: MeshFileStats) -> tuple[Any, bool]:
+    """Read the input (and apply the filter); returns the cloud and whether it was filtered."""
+    cloud = read_input(in_path)
+    stats.points = len(cloud)
+    filtered = point_filter is not None and point_filter.active
+    if filtered:
+        kept = point_filter.apply(cloud.vertex, in_path)
+        cloud = replace(cloud, vertex=kept, points=None, normals=None)
+        cloud.points, cloud.normals = point_arrays(kept)
+    stats.points_filtered = stats.points - len(cloud.points)
+    return cloud, filtered
+
+
+def _meshed_arrays(cloud: Any, filtered: bool, in_path: str, settings: Settings, stats: MeshFileStats) -> _Arrays:
+    """The finite rows of the cloud, and the normals to mesh with (counts in ``stats``)."""
+    # points and normals are views of the vertex rows (for the usual layouts): the
+    # vertex element is the only copy of the cloud held here (reconstruct makes its
+    # own float64 one)
+    points, normals, vertex = cloud.points, cloud.normals, cloud.vertex
+    # a binary file's vertex rows are read again, chunk by chunk, when the output is
+    # written: the reconstruction then works on the only copy of the cloud in memory
+    # (filtered rows are not the file's rows, and LAS/LAZ are not read twice)
+    source = _vertex_source(in_path) if cloud.format.startswith("binary") and not filtered else None
+    finite = np.isfinite(points).all(axis=1)
+    stats.points_dropped = int(len(finite) - np.count_nonzero(finite))
+    if stats.points_dropped:
+        logger.warning("%s: %d points with non-finite coordinates are not meshed and not written",
+                       in_path, stats.points_dropped)
+        vertex = vertex[finite]
+        points, normals = point_arrays(vertex)
+    del finite
+    stats.points_used = len(points)
+    has_normals = normals is not None
+    policy = NormalsPolicy.from_settings(settings)
+    if has_normals and policy.mode != "estimate":
+        if not policy.input_usable(int(np.count_nonzero(unusable_normals(normals))), in_path):
+            normals = None  # the output keeps them as read; the mesh uses estimated ones
+    elif has_normals:
+        normals = None  # (not meshed with)
+    arrays = _Arrays(points, normals, vertex, vertex.dtype, source, has_normals)
+    if source is not None:
+        arrays.points = np.array(points, dtype=np.float64, order="C")
+        arrays.normals = None if normals is None else np.array(normals, np.float64, order="C")
+        arrays.vertex, arrays.copy = None, False
+    return arrays
+
+
+def _write_mesh(arrays: _Arrays, result: Any, out_path: str, ascii: bool, stats: MeshFileStats) -> None:
+    """Write the input's vertex rows (plus the computed normals where it had none) and the faces."""
+    faces = np.asarray(result.faces)
+    # the result's normals are written only where the input has none
+    added_normals = None if arrays.has_normals else np.asarray(result.normals)
+    comments = [f"generated by hybrid_mesher {__version__}"]
+    if arrays.source is None:
+        out_vertex, stats.normals_added = output_vertices(arrays.vertex, added_normals)
+        with PlyMeshWriter(out_path, out_vertex.dtype, len(out_vertex), ascii=ascii, comments=comments) as w:
+            w.write_vertices(out_vertex)
+            w.write_faces(faces)
+        stats.vertices_written = len(out_vertex)
+    else:
+        stats.vertices_written, stats.normals_added = _write_from_source(
+            arrays.source, out_path, arrays.vertex_dtype, stats.points_used, added_normals, faces, ascii, comments
+        )
+    stats.triangles = int(len(faces))
+
+
+def _record(stats: MeshFileStats, timer: RunTimer, monitor: PeakMemoryMonitor, rstats: Any) -> None:
+    """The run's times, memory and the reconstruction's own statistics, in ``stats``."""
+    stats.record(timer, monitor)
+    stats.reconstruct_time_s = timer.phases.get("reconstruct", 0.0)
+    stats.reconstruction = asdict(rstats)
+    stats.diameters = [float(p.diameter) for p in rstats.passes]
+    stats.points_reached = [int(p.points_reached) for p in rstats.passes]
+    stats.points_inserted = int(rstats.points_inserted)
+    stats.holes_filled = int(rstats.holes_filled)
+    stats.normals_source = str(rstats.normals_source)
+    stats.orientation = str(rstats.orientation)
+    stats.height_field = bool(rstats.height_field)
+    stats.points_used = int(rstats.points_used)
 
 
 def mesh_file(
@@ -309,7 +370,7 @@ def mesh_file(
     daemon thread once the input is read, so that this fixed cost overlaps the work
     before the pivot.
     """
-    from .core import reconstruct
+    from .core import no_triangle_message, reconstruct
 
     settings = settings if settings is not None else Settings()
     in_path, out_path = os.fspath(input_path), os.fspath(output_path)
@@ -318,112 +379,27 @@ def mesh_file(
     timer = RunTimer()
     with PeakMemoryMonitor() as monitor:
         with timer.phase("read"):
-            cloud = read_input(in_path)
-            n_read = len(cloud)
-            filtered = point_filter is not None and point_filter.active
-            if filtered:
-                kept = point_filter.apply(cloud.vertex, in_path)
-                cloud = replace(cloud, vertex=kept, points=None, normals=None)
-                cloud.points, cloud.normals = point_arrays(kept)
-                del kept
+            cloud, filtered = _read(in_path, point_filter, stats)
         # only now: an unreadable input is reported without waiting on it, and the
         # short read itself gains little (both need the interpreter lock)
         _start_warm_up()
-        # points and normals are views of the vertex rows (for the usual layouts): the
-        # vertex element is the only copy of the cloud held here (reconstruct makes its
-        # own float64 one)
-        points, normals, vertex = cloud.points, cloud.normals, cloud.vertex
-        # a binary file's vertex rows are read again, chunk by chunk, when the output is
-        # written: the reconstruction then works on the only copy of the cloud in memory
-        # (filtered rows are not the file's rows, and LAS/LAZ are not read twice)
-        source = _vertex_source(in_path) if cloud.format.startswith("binary") and not filtered else None
+        arrays = _meshed_arrays(cloud, filtered, in_path, settings, stats)
         del cloud
-        stats.points = n_read
-        stats.points_filtered = n_read - len(points)
-        finite = np.isfinite(points).all(axis=1)
-        stats.points_dropped = int(len(finite) - np.count_nonzero(finite))
-        if stats.points_dropped:
-            logger.warning(
-                "%s: %d points with non-finite coordinates are not meshed and not written",
-                in_path,
-                stats.points_dropped,
-            )
-            vertex = vertex[finite]
-            points, normals = point_arrays(vertex)
-        del finite
-        stats.points_used = len(points)
-        has_normals = normals is not None
-        if has_normals and settings.normals != "estimate":
-            bad = int(np.count_nonzero(unusable_normals(normals)))
-            if bad:
-                problem = f"{bad} input normals are zero or not finite"
-                if settings.normals == "input":
-                    raise InputError(f"{in_path}: --normals input was given but {problem}")
-                logger.warning("%s: %s; estimating all normals", in_path, problem)
-                normals = None  # the output keeps them as read; the mesh uses estimated ones
-        vertex_dtype = vertex.dtype
-        copy = True
-        if source is not None:
-            points = np.array(points, dtype=np.float64, order="C")
-            normals = None if normals is None or settings.normals == "estimate" else np.array(normals, np.float64, order="C")
-            vertex, copy = None, False
-
         with timer.phase("reconstruct"):
             try:
-                result = reconstruct(points, normals, settings=settings, progress=progress, workers=workers, copy=copy)
+                result = reconstruct(arrays.points, arrays.normals, settings=settings, progress=progress,
+                                     workers=workers, copy=arrays.copy)
             except (InputError, ReconstructionError) as e:
-                # The library speaks of arrays; name the file the arrays came from.
-                msg = str(e)
-                raise type(e)(msg if msg.startswith(f"{in_path}:") else f"{in_path}: {msg}") from None
-            del points, normals
-
+                raise e.at(in_path) from None  # the library speaks of arrays: name their file
+            arrays.points = arrays.normals = None
         if len(result.faces) == 0:
-            from .core import no_triangle_message
-
-            passes = getattr(getattr(result, "stats", None), "passes", [])
-            raise ReconstructionError(f"{in_path}: {no_triangle_message([float(p.diameter) for p in passes])}")
+            raise ReconstructionError.of(in_path, no_triangle_message([float(p.diameter) for p in result.stats.passes]))
         with timer.phase("write"):
-            faces = np.asarray(result.faces)
-            new_points = getattr(result, "points", None)
-            rstats = getattr(result, "stats", None)
-            # the result's normals are written only where the input has none (or for added points)
-            result_normals = np.asarray(result.normals) if not has_normals or new_points is not None else None
-            del result
-            comments = [f"generated by hybrid_mesher {__version__}"]
-            added_normals = None if has_normals else result_normals
-            if source is None:
-                out_vertex, stats.normals_added = _output_vertices(vertex, added_normals)
-                out_vertex = _append_new_points(out_vertex, new_points, result_normals)
-                del result_normals, new_points
-                with PlyMeshWriter(out_path, out_vertex.dtype, len(out_vertex), ascii=ascii, comments=comments) as w:
-                    w.write_vertices(out_vertex)
-                    w.write_faces(faces)
-                stats.vertices_written = len(out_vertex)
-            else:
-                stats.vertices_written, stats.normals_added = _write_from_source(
-                    source, out_path, vertex_dtype, stats.points_used, added_normals, new_points, result_normals,
-                    faces, ascii, comments,
-                )
-    stats.record(timer, monitor)
-    stats.reconstruct_time_s = timer.phases.get("reconstruct", 0.0)
-    stats.triangles = int(len(faces))
-    if rstats is not None:
-        stats.reconstruction = asdict(rstats)
-        stats.diameters = [float(p.diameter) for p in getattr(rstats, "passes", [])]
-        stats.points_reached = [int(p.points_reached) for p in getattr(rstats, "passes", [])]
-        stats.points_inserted = int(getattr(rstats, "points_inserted", 0))
-        stats.holes_filled = int(getattr(rstats, "holes_filled", 0))
-        stats.normals_source = str(getattr(rstats, "normals_source", ""))
-        stats.orientation = str(getattr(rstats, "orientation", ""))
-        stats.height_field = bool(getattr(rstats, "height_field", False))
-        stats.points_used = int(getattr(rstats, "points_used", stats.points_used))
+            _write_mesh(arrays, result, out_path, ascii, stats)
+    _record(stats, timer, monitor, result.stats)
     logger.info(
-        "%s: %d vertices, %d triangles (read %.2f s, reconstruct %.2f s, write %.2f s)",
-        out_path,
-        stats.vertices_written,
-        stats.triangles,
-        stats.io_time_s["read"],
-        stats.reconstruct_time_s,
+        "%s: %d vertices, %d triangles (read %.2f s, reconstruct %.2f s, write %.2f s)", out_path,
+        stats.vertices_written, stats.triangles, stats.io_time_s["read"], stats.reconstruct_time_s,
         stats.io_time_s["write"],
     )
     return stats

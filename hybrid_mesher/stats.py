@@ -23,7 +23,9 @@ except ImportError:  # pragma: no cover
     resource = None  # type: ignore[assignment]
 
 __all__ = [
+    "PassStats",
     "PeakMemoryMonitor",
+    "ProgressCallback",
     "ProgressLine",
     "RunTimer",
     "RunStats",
@@ -36,6 +38,21 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _MIB = 2**20
+
+
+#: progress callback: (stage name, done, total)
+ProgressCallback = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class PassStats:
+    """One ball-pivoting pass."""
+
+    diameter: float
+    triangles_added: int
+    seeds: int
+    #: points this pass gave their first face
+    points_reached: int = 0
 
 
 def tree_rss_bytes(process: psutil.Process) -> int:

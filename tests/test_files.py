@@ -180,28 +180,6 @@ def test_failed_reconstruction_writes_nothing(tmp_path, monkeypatch):
     assert sorted(os.listdir(tmp_path)) == ["in.ply"]
 
 
-def test_points_added_by_reconstruction_are_appended(tmp_path, monkeypatch):
-    points, _ = sphere_cloud(10)
-    extra_point = np.array([[5.0, 6.0, 7.0]])
-
-    def adding(points, normals=None, diameter=None, *, settings=None, progress=None, workers=1, copy=True):
-        class Result:
-            faces = np.array([[0, 1, 10]], np.int32)
-            normals = np.tile([0.0, 0.0, 1.0], (11, 1))
-            stats = ReconstructionStats()
-
-        Result.points = np.vstack([points, extra_point])
-        return Result()
-
-    monkeypatch.setattr(reconstruct_module, "reconstruct", adding)
-    src = write_ply_file(tmp_path / "in.ply", vertex_array(points, extra={"id": np.arange(1, 11, dtype="i4")}))
-    stats = mesh_file(src, tmp_path / "out.ply")
-    out, faces = read_output(tmp_path / "out.ply")
-    assert len(out) == stats.vertices_written == 11
-    assert (out["x"][10], out["y"][10], out["z"][10], out["id"][10]) == (5.0, 6.0, 7.0, 0)
-    np.testing.assert_array_equal(faces, [[0, 1, 10]])
-
-
 def test_workers_are_passed_to_the_reconstruction(tmp_path, stub):
     points, _ = sphere_cloud(30)
     src = write_ply_file(tmp_path / "in.ply", vertex_array(points))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import enum
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -25,6 +25,7 @@ from .. import core
 from .. import normals as normals_module
 from ..config import Settings
 from ..errors import InputError
+from ..normals_policy import NormalsPolicy, meshing_normals, resolve_normals
 from .orientation import Band, TopPoints, below_top
 from .plan import SlicePlan
 from .workspace import Seam, SliceData, SliceFile, Workspace, load_slice
@@ -210,33 +211,44 @@ def mesh_slice(
     -------
     SliceMesh
     """
-    from ..holes import fill_holes
-
-    given = replace(settings, max_hole=0, normals="auto", viewpoint=None, orient="auto", insert_unreached=False)
-    result = core.reconstruct(points, normals, settings=given, initial_faces=initial_faces)
-    faces = result.faces.astype(np.int64)
+    prepared = core.prepare_points(points, normals)
+    core.check_diameter(settings.diameter, prepared.diagonal)
+    policy = NormalsPolicy.as_given(settings)
+    resolved = resolve_normals(prepared.points, prepared.take_normals(), policy, prepared.centre)
+    along, height_field = meshing_normals(prepared.points, resolved, policy)
+    diameters = core.choose_diameters(prepared.points, settings)
     n_init = len(initial_faces)
+    pivoted = core.pivot_surface(prepared.points, along, diameters, settings,
+                                 initial_faces=prepared.local_faces(initial_faces))
+    del along
+    faces = prepared.input_faces(pivoted.faces).astype(np.int64)
+    del pivoted
     if n_init and not np.array_equal(faces[:n_init], initial_faces):
         raise AssertionError("initial faces were not kept in front of the result")
     empty = np.zeros((0, 3), np.int64)
     none = np.zeros(0, np.int64)
     if settings.max_hole == 0 or len(faces) == 0:
         return SliceMesh(faces[n_init:], empty, none, none, none)
+    return _slice_patches(points, prepared.input_normals(resolved.normals), faces, n_init, height_field,
+                          settings, diameters[-1])
+
+
+def _slice_patches(points: np.ndarray, normals: np.ndarray, faces: np.ndarray, n_init: int, height_field: bool,
+                   settings: Settings, largest_diameter: float) -> SliceMesh:
+    """The hole-filling stage of a slice: its patches, labelled by hole, and the pivoted
+    faces they replace (the initial ``n_init`` faces are never removed)."""
     used = np.zeros(len(points), bool)
     used[faces.ravel()] = True
-    along = result.normals
-    if result.stats.height_field:  # (as in core: the hole filler agrees with +z)
+    along = normals
+    if height_field:  # (as in core: the hole filler agrees with +z)
         along = np.zeros_like(along)
         along[:, 2] = 1.0
-    filled = fill_holes(
-        points, along, faces, max_hole_edges=settings.max_hole, unreached=~used,
-        removable=np.arange(len(faces)) >= n_init,
-        max_width=core.hole_width_limit(settings, settings.diameters(settings.diameter)[-1]),
-    )
+    filled = core.close_holes(points, along, faces, settings, largest_diameter, unreached=~used,
+                              insert_later=False, removable=np.arange(len(faces)) >= n_init)
     kept = len(faces) - len(filled.faces_removed)
     patches = np.asarray(filled.faces[kept:], np.int64)
     labels = np.asarray(filled.patch_labels, np.int64)
-    if result.stats.height_field and len(patches):
+    if height_field and len(patches):
         up = core.faces_up(points, patches)
         patches, labels = patches[up], labels[up]
     return SliceMesh(
