@@ -16,19 +16,21 @@ import sys
 import threading
 import warnings
 from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
 
 import click
 
 from . import __version__, kernels
 from .config import NORMAL_MODES, ORIENT_MODES, Settings, parse_size
-from .errors import ConfigError, HybridMesherError
+from .errors import ConfigError, HybridMesherError, OutputIsInputError
 from .files import check_output_path, mesh_file
 from .io.ply_writer import output_target
 from .io.filters import RETURN_MODES, PointFilter
 from .io.inputs import is_scan_set_file
 from .kernels import CompileReport, compile_report
 from .distributed import parse_cluster
-from .stats import ProgressLine, RunStats, release_freed_memory_promptly, write_json
+from .stats import ProgressCallback, ProgressLine, RunStats, release_freed_memory_promptly, write_json
 from .streaming import mesh_file_streaming, needs_streaming
 
 __all__ = ["main", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_MEMORY", "EXIT_SIGINT", "EXIT_SIGTERM"]
@@ -325,128 +327,184 @@ def _one_line(message: str) -> str:
 @click.option("-q", "--quiet", count=True, help="Less log output: -q hides warnings, progress and the report.")
 @click.version_option(__version__, "--version", prog_name="hybrid-mesh", message="%(prog)s %(version)s")
 @click.pass_context
-def main(
-    ctx: click.Context,
-    input_paths: tuple[str, ...],
-    output_path: str,
-    diameter: float | None,
-    max_diameter: float | None,
-    normals: str,
-    viewpoint: tuple[float, float, float] | None,
-    orient: str,
-    height_field: str,
-    max_hole: int,
-    no_rotate: bool,
-    ascii_out: bool,
-    warm_up: bool,
-    n_slices: int | None,
-    memory_limit: str | None,
-    stats_json: str | None,
-    workers: int,
-    scheduler: str | None,
-    cluster: str | None,
-    workspace: str | None,
-    classes: str | None,
-    returns: str,
-    verbose: int,
-    quiet: int,
-) -> None:
+def main(ctx: click.Context, **options: Any) -> None:
     """Exit codes: 0 success, 1 bad input or failed run, 2 usage error, 3 memory limit exceeded,
     130 interrupted, 143 terminated."""
-    verbosity = verbose - quiet
+    o = _Options(**options)
+    verbosity = o.verbose - o.quiet
     handler = _configure_logging(verbosity)
     release_freed_memory_promptly()
-    if warm_up:
-        if input_paths or output_path is not None:
+    if o.warm_up:
+        if o.input_paths or o.output_path is not None:
             raise click.UsageError("--warm-up takes no INPUT or -o", ctx)
-        _warm_up_kernels(quiet)
+        _warm_up_kernels(o.quiet)
         return
-    for name, given in (("input_paths", input_paths or None), ("output_path", output_path)):
-        if given is None:  # (an empty -o "" is given, and refused below in one line)
-            raise click.MissingParameter(ctx=ctx, param=next(p for p in ctx.command.params if p.name == name))
-    input_path = input_paths[0]  # names the run in messages
-    scan_set = len(input_paths) > 1 or is_scan_set_file(input_path)
-    if scan_set and n_slices is not None:
-        raise click.UsageError("--slices needs a single input cloud; scan sets are meshed in core", ctx)
-    if scheduler is not None and cluster is not None:
-        raise click.UsageError("--scheduler and --cluster exclude each other", ctx)
-    on_dask = "--scheduler" if scheduler is not None else "--cluster" if cluster is not None else None
-    if scan_set and on_dask:
-        raise click.UsageError(f"{on_dask} needs a single input cloud; scan sets are meshed in core", ctx)
-    before = _file_identity(output_path)
+    run = _check_usage(ctx, o)
+    before = _file_identity(o.output_path)
     try:
-        point_filter = PointFilter.from_options(classes, returns)
-        if scan_set and point_filter is not None:
-            raise ConfigError("--classes and --returns need a single input cloud, not a scan set")
-        settings = Settings(
-            diameter=diameter,
-            max_diameter=max_diameter,
-            normals=normals,
-            viewpoint=viewpoint,
-            orient=orient,
-            height_field={"auto": None, "on": True, "off": False}[height_field],
-            max_hole=max_hole,
-            rotate_ball=not no_rotate,
-        )
-        limit = parse_size(memory_limit) if memory_limit is not None else None
-        local_workers = parse_cluster(cluster) if cluster is not None else None
-        if scheduler is not None and not scheduler.strip():
-            raise ConfigError("--scheduler needs an address such as tcp://HOST:PORT")
+        run.parse(o)
     except ConfigError as e:
         raise click.UsageError(_one_line(e), ctx) from None
+    stats = _run_guarded(ctx, o, run, handler, before)
+    if verbosity >= 0:
+        click.echo(_report(stats, ", ".join(o.input_paths), o.output_path, run.limit), err=True)
+    global _quick_exit
+    _quick_exit = not run.streamed  # (worker processes have their own clean-up to finish)
+    if run.limit is not None and stats.peak_memory_mb * _MIB > run.limit:
+        raise _Failure(
+            f"{o.output_path}: peak memory {stats.peak_memory_mb:.1f} MiB exceeded the limit of "
+            f"{run.limit / _MIB:.1f} MiB (--memory-limit {o.memory_limit})",
+            EXIT_MEMORY,
+        )
 
-    # the progress line only where someone watches it, and never with -q
-    line = ProgressLine(sys.stderr) if quiet == 0 and _stderr_is_terminal() else None
-    progress = _progress_logger(line)
+
+@dataclass
+class _Options:
+    """The command line, as click parsed it."""
+
+    input_paths: tuple[str, ...]
+    output_path: str | None
+    diameter: float | None
+    max_diameter: float | None
+    normals: str
+    viewpoint: tuple[float, float, float] | None
+    orient: str
+    height_field: str
+    max_hole: int
+    no_rotate: bool
+    ascii_out: bool
+    warm_up: bool
+    n_slices: int | None
+    memory_limit: str | None
+    stats_json: str | None
+    workers: int
+    scheduler: str | None
+    cluster: str | None
+    workspace: str | None
+    classes: str | None
+    returns: str
+    verbose: int
+    quiet: int
+
+
+@dataclass
+class _Run:
+    """What the options decide: the strategy (scan set, sliced or in core) and its inputs."""
+
+    input_path: str
+    scan_set: bool
+    on_dask: str | None
+    settings: Settings | None = None
+    point_filter: PointFilter | None = None
+    limit: int | None = None
+    local_workers: int | None = None
+    streamed: bool = False
+
+    def parse(self, o: _Options) -> None:
+        """The settings, filter and limits of the options.
+
+        Raises
+        ------
+        ConfigError
+        """
+        self.point_filter = PointFilter.from_options(o.classes, o.returns)
+        if self.scan_set and self.point_filter is not None:
+            raise ConfigError("--classes and --returns need a single input cloud, not a scan set")
+        self.settings = Settings(
+            diameter=o.diameter,
+            max_diameter=o.max_diameter,
+            normals=o.normals,
+            viewpoint=o.viewpoint,
+            orient=o.orient,
+            height_field={"auto": None, "on": True, "off": False}[o.height_field],
+            max_hole=o.max_hole,
+            rotate_ball=not o.no_rotate,
+        )
+        self.limit = parse_size(o.memory_limit) if o.memory_limit is not None else None
+        self.local_workers = parse_cluster(o.cluster) if o.cluster is not None else None
+        if o.scheduler is not None and not o.scheduler.strip():
+            raise ConfigError("--scheduler needs an address such as tcp://HOST:PORT")
+
+
+def _check_usage(ctx: click.Context, o: _Options) -> _Run:
+    """The inputs and the options that exclude each other (click.UsageError)."""
+    for name, given in (("input_paths", o.input_paths or None), ("output_path", o.output_path)):
+        if given is None:  # (an empty -o "" is given, and refused below in one line)
+            raise click.MissingParameter(ctx=ctx, param=next(p for p in ctx.command.params if p.name == name))
+    input_path = o.input_paths[0]  # names the run in messages
+    scan_set = len(o.input_paths) > 1 or is_scan_set_file(input_path)
+    if scan_set and o.n_slices is not None:
+        raise click.UsageError("--slices needs a single input cloud; scan sets are meshed in core", ctx)
+    if o.scheduler is not None and o.cluster is not None:
+        raise click.UsageError("--scheduler and --cluster exclude each other", ctx)
+    on_dask = "--scheduler" if o.scheduler is not None else "--cluster" if o.cluster is not None else None
+    if scan_set and on_dask:
+        raise click.UsageError(f"{on_dask} needs a single input cloud; scan sets are meshed in core", ctx)
+    return _Run(input_path, scan_set, on_dask)
+
+
+def _mesh(o: _Options, run: _Run, progress: ProgressCallback | None) -> RunStats:
+    """The run, by the strategy the options chose: a scan set, sliced (streamed), or in core."""
+    if run.scan_set:
+        from .scans import mesh_scans  # numba kernels of its own: loaded only for scan sets
+
+        return mesh_scans(list(o.input_paths), o.output_path, run.settings, ascii=o.ascii_out, progress=progress)
+    if run.on_dask or o.n_slices is not None or run.limit is not None or needs_streaming(run.input_path):
+        run.streamed = True
+        executor = None
+        if run.on_dask:
+            from .distributed import DaskSliceExecutor, require_distributed
+
+            require_distributed(run.on_dask)
+            executor = DaskSliceExecutor(o.scheduler, run.local_workers, memory_limit=run.limit, name=run.input_path)
+        return mesh_file_streaming(
+            run.input_path, o.output_path, run.settings, n_slices=o.n_slices, memory_limit=run.limit,
+            ascii=o.ascii_out, progress=progress, workers=o.workers, point_filter=run.point_filter,
+            executor=executor, workspace=o.workspace,
+        )
+    return mesh_file(
+        run.input_path, o.output_path, run.settings, ascii=o.ascii_out, progress=progress, workers=o.workers,
+        point_filter=run.point_filter,
+    )
+
+
+def _mesh_and_record(o: _Options, run: _Run, handler: Any, line: ProgressLine | None) -> RunStats:
+    """The run with its progress ``line``, then the ``--stats-json`` record."""
     if line is not None:
         handler.before_emit = line.clear
+    try:
+        if o.stats_json is not None:
+            for path in o.input_paths:
+                _check_stats_path(o.stats_json, path, o.output_path)
+        stats = _mesh(o, run, _progress_logger(line))
+    finally:
+        if line is not None:
+            line.clear()
+            handler.before_emit = None
+    if o.stats_json is not None:
+        try:
+            write_json(o.stats_json, _stats_record(stats, ", ".join(o.input_paths), o.output_path, run.streamed,
+                                                   run.limit))
+        except HybridMesherError:
+            # a failed run leaves no output: the mesh goes with the report it lacks
+            with contextlib.suppress(OSError, HybridMesherError):
+                os.unlink(output_target(o.output_path))
+            raise
+    return stats
+
+
+def _run_guarded(ctx: click.Context, o: _Options, run: _Run, handler: Any,
+                 before: tuple[int, int] | None) -> RunStats:
+    """:func:`_mesh_and_record`, every error it can end in turned into its one line and exit code."""
+    input_path, output_path = run.input_path, o.output_path
+    # the progress line only where someone watches it, and never with -q
+    line = ProgressLine(sys.stderr) if o.quiet == 0 and _stderr_is_terminal() else None
     # first run: one line while the kernels compile (nothing when they come from the cache)
-    report = CompileReport(sys.stderr, show=None if line is None else line.show) if quiet == 0 else None
-    streamed = False
+    report = CompileReport(sys.stderr, show=None if line is None else line.show) if o.quiet == 0 else None
     try:
         with _sigterm_as_interrupt(), warnings.catch_warnings(), compile_report(report):
             warnings.showwarning = _log_warning
-            try:
-                if stats_json is not None:
-                    for path in input_paths:
-                        _check_stats_path(stats_json, path, output_path)
-                if scan_set:
-                    from .scans import mesh_scans  # numba kernels of its own: loaded only for scan sets
-
-                    stats = mesh_scans(list(input_paths), output_path, settings, ascii=ascii_out, progress=progress)
-                elif on_dask or n_slices is not None or limit is not None or needs_streaming(input_path):
-                    streamed = True
-                    executor = None
-                    if on_dask:
-                        from .distributed import DaskSliceExecutor, require_distributed
-
-                        require_distributed(on_dask)
-                        executor = DaskSliceExecutor(
-                            scheduler, local_workers, memory_limit=limit, name=input_path,
-                        )
-                    stats = mesh_file_streaming(
-                        input_path, output_path, settings, n_slices=n_slices, memory_limit=limit, ascii=ascii_out,
-                        progress=progress, workers=workers, point_filter=point_filter, executor=executor,
-                        workspace=workspace,
-                    )
-                else:
-                    stats = mesh_file(
-                        input_path, output_path, settings, ascii=ascii_out, progress=progress, workers=workers,
-                        point_filter=point_filter,
-                    )
-            finally:
-                if line is not None:
-                    line.clear()
-                    handler.before_emit = None
-            exceeded = limit is not None and stats.peak_memory_mb * _MIB > limit
-            if stats_json is not None:
-                try:
-                    write_json(stats_json, _stats_record(stats, ", ".join(input_paths), output_path, streamed, limit))
-                except HybridMesherError:
-                    # a failed run leaves no output: the mesh goes with the report it lacks
-                    with contextlib.suppress(OSError, HybridMesherError):
-                        os.unlink(output_target(output_path))
-                    raise
+            return _mesh_and_record(o, run, handler, line)
     except ConfigError as e:
         raise click.UsageError(_one_line(e), ctx) from None
     except HybridMesherError as e:
@@ -463,17 +521,6 @@ def main(
         # library code turns the I/O errors it expects into OutputError/InputError;
         # this is the last line of defence for the rest (temporary folders, ...)
         raise _Failure(_os_error_message(e, output_path)) from None
-
-    if verbosity >= 0:
-        click.echo(_report(stats, ", ".join(input_paths), output_path, limit), err=True)
-    global _quick_exit
-    _quick_exit = not streamed  # (worker processes have their own clean-up to finish)
-    if exceeded:
-        raise _Failure(
-            f"{output_path}: peak memory {stats.peak_memory_mb:.1f} MiB exceeded the limit of "
-            f"{limit / _MIB:.1f} MiB (--memory-limit {memory_limit})",
-            EXIT_MEMORY,
-        )
 
 
 def _warm_up_kernels(quiet: int) -> None:
@@ -519,16 +566,12 @@ def _stderr_is_terminal() -> bool:
 
 def _check_stats_path(stats_json: str, input_path: str, output_path: str) -> None:
     """Before any work: the JSON file must be writable and be neither the input nor the output."""
-    from .errors import OutputError
-
     if os.path.abspath(stats_json) == os.path.abspath(output_path):
         raise ConfigError(f"--stats-json {stats_json}: is the output mesh")
     try:
         check_output_path(input_path, stats_json)
-    except OutputError as e:
-        if str(e).endswith("output path is the input file"):
-            raise ConfigError(f"--stats-json {stats_json}: is the input file") from None
-        raise
+    except OutputIsInputError:
+        raise ConfigError(f"--stats-json {stats_json}: is the input file") from None
 
 
 def _stats_record(stats: RunStats, input_path: str, output_path: str, streamed: bool, limit: int | None) -> dict:

@@ -38,8 +38,12 @@ class HybridMesherError(Exception):
     def __init__(self, message: str = "", *, path: str | None = None, problem: str | None = None,
                  element: str | None = None, row: int | None = None) -> None:
         super().__init__(message)
-        self.path, self.element, self.row = path, element, row
-        self.problem = message if problem is None else problem
+        # (a subclass may have set its own fields first)
+        for name, value in (("path", path), ("element", element), ("row", row), ("problem", problem)):
+            if value is not None or not hasattr(self, name):
+                setattr(self, name, value)
+        if self.problem is None:
+            self.problem = message
 
     @classmethod
     def of(cls, path: str | os.PathLike, problem: str, *, element: str | None = None,

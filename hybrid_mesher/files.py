@@ -278,6 +278,23 @@ def _meshed_arrays(cloud: Any, filtered: bool, in_path: str, settings: Settings,
     return arrays
 
 
+def _reconstruct(arrays: _Arrays, in_path: str, settings: Settings, progress: ProgressCallback | None,
+                 workers: int) -> Any:
+    """:func:`~hybrid_mesher.core.reconstruct` of the arrays (given up here), its errors said
+    of the file; a run that made no triangle fails."""
+    from .core import no_triangle_message, reconstruct
+
+    try:
+        result = reconstruct(arrays.points, arrays.normals, settings=settings, progress=progress, workers=workers,
+                             copy=arrays.copy)
+    except (InputError, ReconstructionError) as e:
+        raise e.at(in_path) from None  # the library speaks of arrays: name their file
+    arrays.points = arrays.normals = None
+    if len(result.faces) == 0:
+        raise ReconstructionError.of(in_path, no_triangle_message([float(p.diameter) for p in result.stats.passes]))
+    return result
+
+
 def _write_mesh(arrays: _Arrays, result: Any, out_path: str, ascii: bool, stats: MeshFileStats) -> None:
     """Write the input's vertex rows (plus the computed normals where it had none) and the faces."""
     faces = np.asarray(result.faces)
@@ -364,14 +381,9 @@ def mesh_file(
         Contradictory settings found by the reconstruction.
 
     All messages are one line; input and reconstruction errors start with the
-    input path, output errors with the output path.
-
-    The first call in a process also starts loading the pivot's compiled kernels in a
-    daemon thread once the input is read, so that this fixed cost overlaps the work
-    before the pivot.
+    input path, output errors with the output path. The first call in a process also
+    loads the pivot's compiled kernels in a daemon thread once the input is read.
     """
-    from .core import no_triangle_message, reconstruct
-
     settings = settings if settings is not None else Settings()
     in_path, out_path = os.fspath(input_path), os.fspath(output_path)
     stats = MeshFileStats(input=in_path, output=out_path)
@@ -386,14 +398,7 @@ def mesh_file(
         arrays = _meshed_arrays(cloud, filtered, in_path, settings, stats)
         del cloud
         with timer.phase("reconstruct"):
-            try:
-                result = reconstruct(arrays.points, arrays.normals, settings=settings, progress=progress,
-                                     workers=workers, copy=arrays.copy)
-            except (InputError, ReconstructionError) as e:
-                raise e.at(in_path) from None  # the library speaks of arrays: name their file
-            arrays.points = arrays.normals = None
-        if len(result.faces) == 0:
-            raise ReconstructionError.of(in_path, no_triangle_message([float(p.diameter) for p in result.stats.passes]))
+            result = _reconstruct(arrays, in_path, settings, progress, workers)
         with timer.phase("write"):
             _write_mesh(arrays, result, out_path, ascii, stats)
     _record(stats, timer, monitor, result.stats)

@@ -207,15 +207,8 @@ def reconstruct_scans(
     if progress:
         progress("selection", 1, 1)
     t0 = time.perf_counter()
-    kept = np.flatnonzero(keep)
-    # the one layer goes through the in-core stages with the normals resolved here
-    prepared = core.prepare_points(p[kept], nrm[kept])
-    core.check_diameter(settings.diameter, prepared.diagonal)
-    layer = core.mesh_points(prepared, settings, NormalsPolicy.as_given(settings), progress=progress,
-                             rotate_ball=settings.rotate_ball and stats.normals_source != "scanner")
+    faces = _mesh_one_layer(p, nrm, np.flatnonzero(keep), settings, stats, progress)
     stats.reconstruct_time_s = time.perf_counter() - t0
-    stats.reconstruction = layer.stats
-    faces = kept[np.asarray(layer.faces, dtype=np.int64)]
     t0 = time.perf_counter()
     faces = _insert_rest(p, nrm, idx, len(s), faces, np.flatnonzero(~keep), stats)
     stats.insert_time_s = time.perf_counter() - t0
@@ -227,6 +220,18 @@ def reconstruct_scans(
         len(faces), stats.points_one_layer, stats.points_inserted, sum(stats.not_inserted.values()),
     )
     return ScanReconstruction(np.asarray(faces, dtype=np.int32), nrm, stats)
+
+
+def _mesh_one_layer(p: np.ndarray, nrm: np.ndarray, kept: np.ndarray, settings: Settings,
+                    stats: ScanReconstructionStats, progress: ProgressCallback | None) -> np.ndarray:
+    """The one layer through the in-core stages, with the normals resolved for the whole
+    set; returns its faces (m, 3) int64 as rows of ``p``."""
+    prepared = core.prepare_points(p[kept], nrm[kept])
+    core.check_diameter(settings.diameter, prepared.diagonal)
+    layer = core.mesh_points(prepared, settings, NormalsPolicy.as_given(settings), progress=progress,
+                             rotate_ball=settings.rotate_ball and stats.normals_source != "scanner")
+    stats.reconstruction = layer.stats
+    return kept[np.asarray(layer.faces, dtype=np.int64)]
 
 
 def _insert_rest(p: np.ndarray, nrm: np.ndarray, idx: np.ndarray, n_scans: int, faces: np.ndarray,
@@ -308,6 +313,21 @@ def _check_output(sources: list[str], out_path: str) -> None:
         if is_conf(source) and os.path.isfile(source):
             for pose in read_conf(source, warn=False):  # (read_scans warns)
                 check_output_path(pose.path, out_path)
+
+
+def _reconstruct_set(scan_set: ScanSet, normals: np.ndarray | None, name: str, settings: Settings,
+                     progress: ProgressCallback | None) -> ScanReconstruction:
+    """:func:`reconstruct_scans` of the set, its errors said of ``name``; a run that made
+    no triangle fails."""
+    try:
+        result = reconstruct_scans(scan_set.points, scan_set.scan_index, scan_set.scanners, normals,
+                                   settings=settings, progress=progress)
+    except (InputError, ReconstructionError) as e:
+        raise e.at(name) from None  # the library speaks of arrays: name their file
+    if len(result.faces) == 0:
+        passes = result.stats.reconstruction.passes
+        raise ReconstructionError.of(name, core.no_triangle_message([float(p.diameter) for p in passes]))
+    return result
 
 
 def _write_scan_mesh(scan_set: ScanSet, result: ScanReconstruction, out_path: str, ascii: bool,
@@ -406,14 +426,7 @@ def mesh_scans(
         stats.points_used = len(scan_set)
         normals = _usable_scan_normals(scan_set, settings)
         with timer.phase("reconstruct"):
-            try:
-                result = reconstruct_scans(scan_set.points, scan_set.scan_index, scan_set.scanners, normals,
-                                           settings=settings, progress=progress)
-            except (InputError, ReconstructionError) as e:
-                raise e.at(sources[0]) from None  # the library speaks of arrays: name their file
-        if len(result.faces) == 0:
-            passes = result.stats.reconstruction.passes
-            raise ReconstructionError.of(sources[0], core.no_triangle_message([float(p.diameter) for p in passes]))
+            result = _reconstruct_set(scan_set, normals, sources[0], settings, progress)
         with timer.phase("write"):
             _write_scan_mesh(scan_set, result, out_path, ascii, stats)
     _record_scans(stats, timer, monitor, result)

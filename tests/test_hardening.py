@@ -758,21 +758,21 @@ def test_a_memory_limit_too_small_is_named_as_given(tmp_path, out_dir):
 
 
 def test_one_layer_of_many_overlapping_scans_costs_lookups_linear_in_the_scans(monkeypatch):
-    import hybrid_mesher.scans as scans
+    import hybrid_mesher.views as views
 
     lookups = []
 
-    class CountingTree(scans.cKDTree):
+    class CountingTree(views.cKDTree):
         def query(self, x, *a, **k):
             lookups.append(len(x))
             return super().query(x, *a, **k)
 
-    monkeypatch.setattr(scans, "cKDTree", CountingTree)
+    monkeypatch.setattr(views, "cKDTree", CountingTree)
     points, normals = sphere_cloud(200)
     k = 40  # one scan listed k times
     p, n = np.tile(points, (k, 1)), np.tile(normals, (k, 1))
     index = np.repeat(np.arange(k), len(points))
-    keep = scans.select_best_views(p, n, index, np.full((k, 4), np.nan))
+    keep = views.select_best_views(p, n, index, np.full((k, 4), np.nan))
     # ties go to the scan listed first: it alone is kept
     assert np.array_equal(keep, index == 0)
     # each scan's points are looked up until they are left out, not once per other scan

@@ -22,7 +22,8 @@ import numpy as np
 import plyfile
 
 from ..errors import InputError, check_regular_input, read_error
-from .ply_reader import COORDINATE_LIMIT, check_header_size, sanitize_vertex
+from .ply_header import read_header
+from .ply_reader import COORDINATE_LIMIT, sanitize_vertex
 
 __all__ = ["PlyVertexSource", "xyz", "normals", "DEFAULT_CHUNK_POINTS"]
 
@@ -170,21 +171,7 @@ class PlyVertexSource:
                 file_size = os.fstat(f.fileno()).st_size
                 if file_size == 0:
                     raise InputError(f"{self.name}: file is empty")
-                head = f.read(4)
-                if head[:3] != b"ply" or head[3:4] not in (b"\n", b"\r"):
-                    raise InputError(f"{self.name}: not a PLY file")
-                check_header_size(self.name, f)
-                # plyfile has no public header-only entry point; PlyData._parse_header is
-                # what PlyData.read calls first, and it leaves the stream at the first
-                # data byte, whereas PlyData.read would go on to read every element.
-                try:
-                    header = plyfile.PlyData._parse_header(f)
-                except plyfile.PlyHeaderParseError as e:
-                    raise InputError(f"{self.name}: malformed header: {e}") from None
-                except UnicodeDecodeError:
-                    raise InputError(f"{self.name}: malformed header: non-ASCII characters") from None
-                except ValueError as e:  # e.g. an unknown property type
-                    raise InputError(f"{self.name}: malformed header: {' '.join(str(e).split())}") from None
+                header = read_header(self.name, f)
                 header_end = f.tell()
         except OSError as e:
             raise read_error(self.name, e) from None

@@ -14,6 +14,7 @@ import plyfile
 from numpy.lib.recfunctions import structured_to_unstructured
 
 from ..errors import InputError, check_regular_input, read_error
+from .ply_header import HEADER_LIMIT, PlyHeader, check_header_size, read_header
 
 __all__ = [
     "PointCloud",
@@ -163,42 +164,7 @@ def _open(path: str) -> BinaryIO:
         raise read_error(path, e) from None
 
 
-#: bytes a header may take: real ones take a few hundred; the header parser's time
-#: grows faster than its size, and a file of megabytes of "header" is no PLY file
-HEADER_LIMIT = 256 * 1024
-
-
-def check_header_size(name: str, stream: BinaryIO) -> None:
-    """Refuse a header longer than :data:`HEADER_LIMIT` (no ``end_header`` line in it)
-    before parsing it; ``stream`` is left at the start of the file."""
-    stream.seek(0)
-    head = stream.read(HEADER_LIMIT + len(b"end_header\n"))
-    stream.seek(0)
-    if len(head) > HEADER_LIMIT and b"end_header" not in head:
-        raise InputError(f"{name}: malformed header: no end_header in the first {HEADER_LIMIT // 1024} KiB "
-                         "(header size limit)")
-
-
-def _parse_header(path: str, stream: BinaryIO) -> plyfile.PlyData:
-    """Header only, leaving ``stream`` at the first data byte."""
-    head = stream.read(4)
-    if head[:3] != b"ply" or head[3:4] not in (b"\n", b"\r"):
-        raise _fail(path, "not a PLY file")
-    check_header_size(path, stream)
-    try:
-        # plyfile has no public header-only entry point; _parse_header is what
-        # PlyData.read calls first, and reading only the header lets us skip
-        # the (often much larger) face element entirely.
-        return plyfile.PlyData._parse_header(stream)
-    except plyfile.PlyHeaderParseError as e:
-        raise _fail(path, f"malformed header: {e}") from None
-    except UnicodeDecodeError:
-        raise _fail(path, "malformed header: non-ASCII characters") from None
-    except ValueError as e:  # e.g. two properties with the same name
-        raise _fail(path, f"malformed header: {e}") from None
-
-
-def _check_vertex_element(path: str, ply: plyfile.PlyData) -> plyfile.PlyElement:
+def _check_vertex_element(path: str, ply: PlyHeader) -> plyfile.PlyElement:
     names = [e.name for e in ply.elements]
     if "vertex" not in names:
         raise _fail(path, "no vertex element")
@@ -242,7 +208,7 @@ def _cut_in_last_line(e: Exception, stream: BinaryIO, start: int) -> bool:
     return not line.endswith(b"\n") and not stream.read(1)
 
 
-def _read_element_plyfile(elt: plyfile.PlyElement, stream: BinaryIO, ply: plyfile.PlyData) -> np.ndarray:
+def _read_element_plyfile(elt: plyfile.PlyElement, stream: BinaryIO, ply: PlyHeader) -> np.ndarray:
     data_stream = io.TextIOWrapper(stream, "ascii") if ply.text else stream
     try:
         # (binary elements without list properties do not come here: they are read by
@@ -254,7 +220,7 @@ def _read_element_plyfile(elt: plyfile.PlyElement, stream: BinaryIO, ply: plyfil
             data_stream.detach()
 
 
-def _skip_element(elt: plyfile.PlyElement, stream: BinaryIO, ply: plyfile.PlyData) -> None:
+def _skip_element(elt: plyfile.PlyElement, stream: BinaryIO, ply: PlyHeader) -> None:
     if ply.text:
         # One row per line; read on the binary stream so its position stays exact.
         for k in range(elt.count):
@@ -366,7 +332,7 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
     """
     path = os.fspath(path)
     with _open(path) as stream:
-        ply = _parse_header(path, stream)
+        ply = read_header(path, stream)
         elt = _check_vertex_element(path, ply)
         start = stream.tell()
         try:

@@ -19,7 +19,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from .. import __version__, core
-from ..core import ProgressCallback
+from ..stats import ProgressCallback
 from ..config import Settings
 from ..errors import ConfigError, InputError, OutputError, ReconstructionError
 from ..files import check_output_path, output_vertices
