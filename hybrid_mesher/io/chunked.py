@@ -22,7 +22,7 @@ import numpy as np
 import plyfile
 
 from ..errors import InputError, check_regular_input, read_error
-from .ply_header import read_header
+from .ply_header import PlyHeader, read_header, vertex_element
 from .ply_reader import COORDINATE_LIMIT, sanitize_vertex
 
 __all__ = ["PlyVertexSource", "xyz", "normals", "DEFAULT_CHUNK_POINTS"]
@@ -176,6 +176,24 @@ class PlyVertexSource:
         except OSError as e:
             raise read_error(self.name, e) from None
 
+        vertex, vi, byte_order = self._read_vertex_header(header)
+        self._data_offset = self._vertex_offset(header, vi, header_end, byte_order)
+        # the rows as stored: list properties of the first row's length (rows of other
+        # lengths are read one by one, see _iter_binary and _parse_ascii_block)
+        self._lengths = self._first_lengths(vertex, byte_order) if self.list_properties else {}
+        self._row_dtype = self._stored_dtype(vertex, byte_order, self._lengths)
+        self._layout = self._row_layout(vertex, byte_order) if self.list_properties else None
+
+        if not self._text:
+            self._check_size(vertex, byte_order, file_size)
+        logger.debug(
+            "%s: %s, %d vertices, row %d bytes, data at byte %d",
+            self.path, self.format, self.n_vertices, self.vertex_dtype.itemsize, self._data_offset,
+        )
+
+    def _read_vertex_header(self, header: PlyHeader) -> tuple:
+        """The format, comments and vertex properties of the header; returns the vertex
+        element, its position and the rows' byte order."""
         self.format = "ascii" if header.text else (
             "binary_little_endian" if header.byte_order == "<" else "binary_big_endian"
         )
@@ -183,18 +201,8 @@ class PlyVertexSource:
         self._text = bool(header.text)
         byte_order = "=" if header.text else header.byte_order
 
-        names = [e.name for e in header.elements]
-        if "vertex" not in names:
-            raise InputError(f"{self.name}: no vertex element")
-        vi = names.index("vertex")
-        vertex = header.elements[vi]
-        props = {p.name: p for p in vertex.properties}
-        # coordinates first, with read_cloud's messages: the same file gets the same words
-        for axis in ("x", "y", "z"):
-            if axis not in props:
-                raise InputError(f"{self.name}: vertex element has no {axis!r} property")
-            if isinstance(props[axis], plyfile.PlyListProperty):
-                raise InputError(f"{self.name}: vertex property {axis!r} is a list, expected a scalar")
+        vertex = vertex_element(self.name, header)  # (read_cloud's checks: the same file gets the same words)
+        vi = header.elements.index(vertex)
         #: list properties of the vertex element: read past (their lengths may change
         #: from row to row) but not part of ``vertex_dtype``, as in read_cloud
         self.list_properties = [p.name for p in vertex.properties if isinstance(p, plyfile.PlyListProperty)]
@@ -211,7 +219,10 @@ class PlyVertexSource:
                 raise InputError(f"{self.name}: malformed header: element {e.name!r} has negative count {e.count}")
         self.has_normals = all(n in self.vertex_dtype.names for n in _NORMAL_NAMES)  # (scalars only)
         self.property_names = prop_names
+        return vertex, vi, byte_order
 
+    def _vertex_offset(self, header: PlyHeader, vi: int, header_end: int, byte_order: str) -> int:
+        """Where the vertex rows start (sets the ASCII lines to skip)."""
         # Where the vertex rows start: binary needs byte offsets of fixed-size rows of
         # the preceding elements; ASCII skips one line per preceding row.
         self._skip_lines = 0
@@ -234,28 +245,20 @@ class PlyVertexSource:
                 offset += int(e.count) * row.itemsize
                 continue
             offset += int(e.count) * np.dtype([(p.name, p.dtype(byte_order)) for p in e.properties]).itemsize
-        self._data_offset = offset
-        # the rows as stored: list properties of the first row's length (rows of other
-        # lengths are read one by one, see _iter_binary and _parse_ascii_block)
-        self._lengths = self._first_lengths(vertex, byte_order) if self.list_properties else {}
-        self._row_dtype = self._stored_dtype(vertex, byte_order, self._lengths)
-        self._layout = self._row_layout(vertex, byte_order) if self.list_properties else None
+        return offset
 
-        if not self._text:
-            # every row holds at least its scalars and list lengths (empty lists)
-            shortest = self._stored_dtype(vertex, byte_order, {name: 0 for name in self.list_properties}).itemsize
-            need = self.n_vertices * shortest
-            have = max(file_size - offset, 0)
-            if have < need:
-                rows = have // shortest
-                raise InputError(
-                    f"{self.name}: truncated data: element 'vertex': row {rows}: early end-of-file "
-                    f"({need - have} bytes missing)"
-                )
-        logger.debug(
-            "%s: %s, %d vertices, row %d bytes, data at byte %d",
-            self.path, self.format, self.n_vertices, self.vertex_dtype.itemsize, self._data_offset,
-        )
+    def _check_size(self, vertex, byte_order: str, file_size: int) -> None:
+        """A binary file must hold every declared vertex row."""
+        # every row holds at least its scalars and list lengths (empty lists)
+        shortest = self._stored_dtype(vertex, byte_order, {name: 0 for name in self.list_properties}).itemsize
+        need = self.n_vertices * shortest
+        have = max(file_size - self._data_offset, 0)
+        if have < need:
+            rows = have // shortest
+            raise InputError(
+                f"{self.name}: truncated data: element 'vertex': row {rows}: early end-of-file "
+                f"({need - have} bytes missing)"
+            )
 
     def _stored_dtype(self, element, byte_order: str, lengths: dict[str, int]) -> np.dtype:
         """One stored row of ``element`` with its lists of ``lengths`` (binary: packed,

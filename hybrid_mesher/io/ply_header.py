@@ -18,7 +18,7 @@ import plyfile
 
 from ..errors import InputError
 
-__all__ = ["HEADER_LIMIT", "PlyHeader", "check_header_size", "read_header"]
+__all__ = ["HEADER_LIMIT", "PlyHeader", "check_header_size", "read_header", "vertex_element"]
 
 logger = logging.getLogger(__name__)
 
@@ -232,3 +232,24 @@ def read_header(name: str, stream: BinaryIO) -> PlyHeader:
         raise InputError.of(name, f"malformed header: {' '.join(str(e).split())}") from None
     header.data_offset = stream.tell()
     return header
+
+
+def vertex_element(name: str, header: PlyHeader) -> plyfile.PlyElement:
+    """The header's vertex element, with scalar ``x``, ``y``, ``z``.
+
+    Raises
+    ------
+    InputError
+        No vertex element, or a coordinate missing or list-typed (``element`` field: vertex).
+    """
+    names = [e.name for e in header.elements]
+    if "vertex" not in names:
+        raise InputError.of(name, "no vertex element")
+    vertex = header["vertex"]
+    props = {p.name: p for p in vertex.properties}
+    for axis in ("x", "y", "z"):
+        if axis not in props:
+            raise InputError.of(name, f"vertex element has no {axis!r} property", element="vertex")
+        if isinstance(props[axis], plyfile.PlyListProperty):
+            raise InputError.of(name, f"vertex property {axis!r} is a list, expected a scalar", element="vertex")
+    return vertex

@@ -14,7 +14,7 @@ import plyfile
 from numpy.lib.recfunctions import structured_to_unstructured
 
 from ..errors import InputError, check_regular_input, read_error
-from .ply_header import HEADER_LIMIT, PlyHeader, check_header_size, read_header
+from .ply_header import HEADER_LIMIT, PlyHeader, check_header_size, read_header, vertex_element
 
 __all__ = [
     "PointCloud",
@@ -165,18 +165,9 @@ def _open(path: str) -> BinaryIO:
 
 
 def _check_vertex_element(path: str, ply: PlyHeader) -> plyfile.PlyElement:
-    names = [e.name for e in ply.elements]
-    if "vertex" not in names:
-        raise _fail(path, "no vertex element")
-    vertex = ply["vertex"]
+    vertex = vertex_element(path, ply)
     if vertex.count < 0:
         raise _fail(path, f"malformed header: element 'vertex' has negative count {vertex.count}")
-    props = {p.name: p for p in vertex.properties}
-    for name in COORDINATE_PROPERTIES:
-        if name not in props:
-            raise _fail(path, f"vertex element has no '{name}' property")
-        if isinstance(props[name], plyfile.PlyListProperty):
-            raise _fail(path, f"vertex property '{name}' is a list, expected a scalar")
     for p in vertex.properties:
         if p.name not in COORDINATE_PROPERTIES and isinstance(p, plyfile.PlyListProperty):
             logger.warning("%s: vertex list property '%s' is not carried over to the output", path, p.name)

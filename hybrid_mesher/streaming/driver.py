@@ -19,7 +19,6 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from .. import __version__, core
-from ..stats import ProgressCallback
 from ..config import Settings
 from ..errors import ConfigError, InputError, OutputError, ReconstructionError
 from ..files import check_output_path, output_vertices
@@ -27,8 +26,9 @@ from ..io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource
 from ..io.filters import PointFilter
 from ..io.inputs import open_source
 from ..io.ply_writer import PlyMeshWriter, output_target
+from ..normals_policy import NormalsPolicy
 from ..spacing import log_chosen_diameter
-from ..stats import PeakMemoryMonitor, RunStats, RunTimer
+from ..stats import PeakMemoryMonitor, ProgressCallback, RunStats, RunTimer
 from .bounds import Bounds, scan_bounds
 from .executors import ProcessSliceExecutor, SliceExecutor
 from .orientation import OrientationVotes, orientation_rule
@@ -449,15 +449,13 @@ def _read_bounds(input_path: str | Path, settings: Settings, stats: StreamStats,
         for name in getattr(source, "list_properties", ()):  # (as read_cloud says it in core)
             logger.warning("%s: vertex list property '%s' is not carried over to the output", source.name, name)
         bounds = scan_bounds(source, options.chunk_points)
-    if settings.normals == "input" and not source.has_normals:
-        raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
-    use_normals = source.has_normals and settings.normals != "estimate"
-    if use_normals and bounds.bad_normals:
-        problem = f"{bounds.bad_normals} input normals are zero or not finite"
-        if settings.normals == "input":
-            raise InputError(f"{source.name}: --normals input was given but {problem}")
-        logger.warning("%s: %s; estimating all normals", source.name, problem)
-        use_normals = False  # as in core: all of them estimated
+    policy = NormalsPolicy.from_settings(settings)
+    try:
+        use_normals = policy.uses_input(source.has_normals)
+    except InputError as e:
+        raise e.at(source.name) from None
+    # as in core: all of them estimated when some are unusable
+    use_normals = use_normals and policy.input_usable(bounds.bad_normals, source.name)
     stats.points = bounds.n_points
     stats.points_filtered = getattr(source, "n_filtered", 0)
     stats.points_dropped = bounds.n_nonfinite
