@@ -378,10 +378,6 @@ class RunStats:
         d["faces_per_point"] = self.faces_per_point
         return d
 
-    def to_json(self, indent: int | None = 2) -> str:
-        """JSON text of :meth:`to_dict`, keys in field order."""
-        return json.dumps(self.to_dict(), indent=indent)
-
     def format_report(self, extra: Sequence[tuple[str, str]] = (), memory_limit_bytes: int | None = None) -> str:
         """A compact two-column text table, one quantity per line.
 

@@ -22,7 +22,7 @@ import numpy as np
 import plyfile
 import pytest
 from click.testing import CliRunner
-from conftest import sphere_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, vertex_array, write_ply_file
 
 from hybrid_mesher.cli import main
 from hybrid_mesher.io import ply_writer

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import plyfile
 import pytest
-from conftest import REPO_ROOT, sphere_cloud, torus_cloud, vertex_array, write_ply_file
+from helpers import REPO_ROOT, sphere_cloud, torus_cloud, vertex_array, write_ply_file
 
 SCRIPT = REPO_ROOT / "examples" / "batch_mesh.sh"
 
-pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")]
 
 
 def batch(*args, timeout: float = 300) -> subprocess.CompletedProcess:

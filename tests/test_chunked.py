@@ -9,7 +9,7 @@ import plyfile
 import pytest
 
 from hybrid_mesher.errors import InputError
-from hybrid_mesher.io.chunked import PlyVertexSource, normals, xyz
+from hybrid_mesher.io.chunked import PlyVertexSource, xyz
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -94,17 +94,13 @@ def test_vertex_dtype_is_on_disk_layout(tmp_path, fmt, order):
     assert src.vertex_dtype["x"] == np.dtype(order + "f4")
 
 
-def test_xyz_and_normals_helpers(tmp_path):
+def test_xyz_helper(tmp_path):
     v = make_vertices(10)
     src = PlyVertexSource(write_ply(tmp_path / "c.ply", v, "binary_big_endian"))
     (_, chunk), = src.iter_chunks(100)
     p = xyz(chunk)
     assert p.shape == (10, 3) and p.dtype == np.float64 and p.flags.c_contiguous
     np.testing.assert_array_equal(p, np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64))
-    nrm = normals(chunk)
-    assert nrm.shape == (10, 3) and nrm.dtype == np.float32 and nrm.dtype.isnative
-    np.testing.assert_array_equal(nrm, np.column_stack([v["nx"], v["ny"], v["nz"]]))
-    assert normals(make_vertices(4, with_normals=False)) is None
 
 
 @pytest.mark.parametrize("fmt", list(FORMATS))

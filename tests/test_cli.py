@@ -19,7 +19,7 @@ import numpy as np
 import plyfile
 import pytest
 from click.testing import CliRunner
-from conftest import sphere_cloud, torus_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, torus_cloud, vertex_array, write_ply_file
 
 from hybrid_mesher import __version__, cli
 from hybrid_mesher.cli import main

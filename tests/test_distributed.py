@@ -21,7 +21,7 @@ import psutil
 import pytest
 from click.testing import CliRunner
 
-from conftest import torus_cloud, vertex_array, write_ply_file
+from helpers import torus_cloud, vertex_array, write_ply_file
 from hybrid_mesher import cli
 from hybrid_mesher.streaming import driver as streaming_driver
 from hybrid_mesher.config import Settings

@@ -10,7 +10,7 @@ import os
 import numpy as np
 import plyfile
 import pytest
-from conftest import sphere_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, vertex_array, write_ply_file
 
 from hybrid_mesher.config import Settings
 from hybrid_mesher.errors import InputError, OutputError, ReconstructionError

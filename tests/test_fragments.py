@@ -7,7 +7,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from hybrid_mesher.core import _insert_unreached
+from hybrid_mesher.core import insert_unreached as _insert_unreached
 from hybrid_mesher.fragments import FRAGMENT_MAX_FACES, fragment_faces
 from hybrid_mesher.topology import mesh_report
 

@@ -24,10 +24,12 @@ import numpy as np
 import plyfile
 import pytest
 from click.testing import CliRunner
-from conftest import sphere_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, vertex_array, write_ply_file
 
 from hybrid_mesher.cli import main
 from hybrid_mesher.topology import mesh_report
+
+pytestmark = pytest.mark.slow
 
 CASES = 2000
 SEED = 20240613

@@ -15,7 +15,7 @@ import numpy as np
 import plyfile
 import pytest
 from click.testing import CliRunner
-from conftest import sphere_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, vertex_array, write_ply_file
 
 from hybrid_mesher.cli import main
 from hybrid_mesher.topology import mesh_report
@@ -214,7 +214,7 @@ def test_sigkill_of_the_parent_ends_its_workers_and_a_later_run_cleans_up(tmp_pa
     import time
 
     import psutil
-    from conftest import torus_cloud
+    from helpers import torus_cloud
 
     points, _ = torus_cloud(290, 48, major=3.0, minor=0.5)
     src = write_ply_file(tmp_path / "t.ply", vertex_array(points))

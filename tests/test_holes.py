@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 from scipy.spatial import ConvexHull, Delaunay
 
 from hybrid_mesher.errors import ConfigError, InputError

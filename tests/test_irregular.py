@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import random_sphere_cloud, random_torus_cloud, sphere_cloud
+from helpers import random_sphere_cloud, random_torus_cloud, sphere_cloud
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 

@@ -25,7 +25,7 @@ import plyfile
 import pytest
 from click.testing import CliRunner
 
-from conftest import EXAMPLE_CLOUD
+from helpers import EXAMPLE_CLOUD
 
 import hybrid_mesher
 from hybrid_mesher.cli import main

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import plyfile
 import pytest
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 
 from hybrid_mesher.errors import ConfigError, InputError
 from hybrid_mesher.normals import (

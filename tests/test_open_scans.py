@@ -13,7 +13,7 @@ import numpy as np
 import plyfile
 import pytest
 from click.testing import CliRunner
-from conftest import random_sphere_cloud, vertex_array, write_ply_file
+from helpers import random_sphere_cloud, vertex_array, write_ply_file
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree

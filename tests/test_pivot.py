@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import plane_grid_cloud, sphere_cloud, torus_cloud
+from helpers import plane_grid_cloud, sphere_cloud, torus_cloud
 from scipy.spatial import cKDTree
 
 from hybrid_mesher.pivot import ball_pivot

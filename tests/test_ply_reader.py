@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import plyfile
 import pytest
-from conftest import sphere_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, vertex_array, write_ply_file
 
 from hybrid_mesher.errors import HybridMesherError, InputError
 from hybrid_mesher.io.ply_reader import PointCloud, read_cloud

@@ -8,7 +8,7 @@ import os
 import numpy as np
 import plyfile
 import pytest
-from conftest import sphere_cloud, vertex_array
+from helpers import sphere_cloud, vertex_array
 
 from hybrid_mesher.errors import HybridMesherError, OutputError
 from hybrid_mesher.io.ply_reader import read_cloud

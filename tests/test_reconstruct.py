@@ -6,7 +6,7 @@ import logging
 
 import numpy as np
 import pytest
-from conftest import plane_grid_cloud, sphere_cloud, torus_cloud
+from helpers import plane_grid_cloud, sphere_cloud, torus_cloud
 from numpy.lib.recfunctions import structured_to_unstructured
 from scipy.spatial import cKDTree
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import plyfile
 import pytest
-from conftest import plane_grid_cloud, vertex_array, write_ply_file
+from helpers import plane_grid_cloud, vertex_array, write_ply_file
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree

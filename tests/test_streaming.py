@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import plane_grid_cloud, sphere_cloud, torus_cloud, vertex_array, write_ply_file
+from helpers import plane_grid_cloud, sphere_cloud, torus_cloud, vertex_array, write_ply_file
 from plyfile import PlyData
 
 from hybrid_mesher import Settings
@@ -81,7 +81,7 @@ def test_spacing_estimate_from_a_sample_matches_full_cloud(tmp_path):
 def test_streamed_ball_estimate_is_the_in_core_one(tmp_path):
     """The streamed path measures the same sampled points with the same neighbours (collected
     chunk by chunk), so it chooses the same initial diameter as the in-core path."""
-    from conftest import random_sphere_cloud
+    from helpers import random_sphere_cloud
 
     from hybrid_mesher.spacing import estimate_spacing_profile
 

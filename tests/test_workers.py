@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from conftest import sphere_cloud, torus_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, torus_cloud, vertex_array, write_ply_file
 from plyfile import PlyData
 
 from hybrid_mesher import Settings
@@ -25,6 +25,8 @@ from hybrid_mesher.streaming import driver, orientation, workspace
 from hybrid_mesher.streaming.tasks import NormalsMode, SliceTask, normals_task
 from hybrid_mesher.streaming import mesh_file_streaming
 from hybrid_mesher.topology import mesh_report
+
+pytestmark = pytest.mark.slow
 
 _MIB = 2**20
 

@@ -25,7 +25,7 @@ from ..errors import InputError, check_regular_input, read_error
 from .ply_header import PlyHeader, read_header, vertex_element
 from .ply_reader import COORDINATE_LIMIT, sanitize_vertex
 
-__all__ = ["PlyVertexSource", "xyz", "normals", "DEFAULT_CHUNK_POINTS"]
+__all__ = ["PlyVertexSource", "xyz", "DEFAULT_CHUNK_POINTS"]
 
 logger = logging.getLogger(__name__)
 
@@ -622,25 +622,4 @@ def xyz(chunk: np.ndarray) -> np.ndarray:
     out[:, 0] = chunk["x"]
     out[:, 1] = chunk["y"]
     out[:, 2] = chunk["z"]
-    return out
-
-
-def normals(chunk: np.ndarray) -> np.ndarray | None:
-    """Normals of a chunk of vertex rows, or ``None`` when it has no ``nx``, ``ny``, ``nz``.
-
-    Parameters
-    ----------
-    chunk : (k,) structured ndarray
-
-    Returns
-    -------
-    (k, 3) float32 or None
-        As stored (not normalised); C-contiguous, native byte order.
-    """
-    names = chunk.dtype.names or ()
-    if not all(n in names for n in _NORMAL_NAMES):
-        return None
-    out = np.empty((len(chunk), 3), dtype=np.float32)
-    for j, n in enumerate(_NORMAL_NAMES):
-        out[:, j] = chunk[n]
     return out
