@@ -45,16 +45,8 @@ from .plan import (
 from .sampling import estimate_spacing_streaming
 from .scheduler import TaskGraph
 from .tasks import MeshResult, NormalsMode, NormalsResult, SliceTask, mesh_task, normals_task
-from .workspace import (
-    FACE_CHUNK,
-    FaceSpool,
-    SliceFile,
-    Workspace,
-    WorkspaceError,
-    bucket_points,
-    check_free_space,
-    slice_workspace,
-)
+from .workspace import FACE_CHUNK, FaceSpool, SliceFile, Workspace, WorkspaceError, bucket_points, check_free_space
+from .workspace import slice_workspace
 
 __all__ = ["ProgressCallback", "StreamStats", "mesh_file_streaming", "needs_streaming"]
 
