@@ -176,6 +176,16 @@ def _one_line(message: str) -> str:
     return " ".join(str(message).split())
 
 
+def _flag(name: str) -> str:
+    """The command line's flag of an option the library names (``max_diameter``: ``--max-diameter``)."""
+    return "--" + name.replace("_", "-")
+
+
+def _said(e: HybridMesherError) -> str:
+    """An error's one line, the options it names said as this command's flags."""
+    return _one_line(e.said_with(_flag))
+
+
 @click.command(
     name="hybrid-mesh",
     context_settings={"help_option_names": ["-h", "--help"]},
@@ -344,7 +354,7 @@ def main(ctx: click.Context, **options: Any) -> None:
     try:
         run.parse(o)
     except ConfigError as e:
-        raise click.UsageError(_one_line(e), ctx) from None
+        raise click.UsageError(_said(e), ctx) from None
     stats = _run_guarded(ctx, o, run, handler, before)
     if verbosity >= 0:
         click.echo(_report(stats, ", ".join(o.input_paths), o.output_path, run.limit), err=True)
@@ -506,9 +516,9 @@ def _run_guarded(ctx: click.Context, o: _Options, run: _Run, handler: Any,
             warnings.showwarning = _log_warning
             return _mesh_and_record(o, run, handler, line)
     except ConfigError as e:
-        raise click.UsageError(_one_line(e), ctx) from None
+        raise click.UsageError(_said(e), ctx) from None
     except HybridMesherError as e:
-        raise _Failure(_one_line(e)) from None
+        raise _Failure(_said(e)) from None
     except MemoryError:
         raise _Failure(f"{input_path}: out of memory") from None
     except _Terminated:

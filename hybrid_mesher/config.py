@@ -7,7 +7,7 @@ import numbers
 import re
 from dataclasses import dataclass, replace
 
-from .errors import ConfigError
+from .errors import ConfigError, literal
 
 __all__ = ["Settings", "Tolerances", "TOLERANCES", "NORMAL_MODES", "ORIENT_MODES", "parse_size"]
 
@@ -97,33 +97,33 @@ class Settings:
 
     def __post_init__(self) -> None:
         if self.diameter is not None and not (math.isfinite(self.diameter) and self.diameter > 0):
-            raise ConfigError(f"--diameter must be a positive number, got {self.diameter!r}")
+            raise ConfigError.naming(f"$diameter must be a positive number, got {literal(repr(self.diameter))}")
         if self.max_diameter is not None:
             if not (math.isfinite(self.max_diameter) and self.max_diameter > 0):
-                raise ConfigError(f"--max-diameter must be a positive number, got {self.max_diameter!r}")
+                raise ConfigError.naming(f"$max_diameter must be a positive number, got {literal(repr(self.max_diameter))}")
             if self.diameter is not None and self.max_diameter < self.diameter:
-                raise ConfigError(
-                    f"--max-diameter ({self.max_diameter:g}) is smaller than --diameter ({self.diameter:g})"
+                raise ConfigError.naming(
+                    f"$max_diameter ({self.max_diameter:g}) is smaller than $diameter ({self.diameter:g})"
                 )
         if not (math.isfinite(self.growth) and self.growth > 1.0):
             raise ConfigError(f"growth factor must be greater than 1, got {self.growth!r}")
         if self.normals not in NORMAL_MODES:
-            raise ConfigError(f"--normals must be one of {', '.join(NORMAL_MODES)}, got {self.normals!r}")
+            raise ConfigError.naming(f"$normals must be one of {', '.join(NORMAL_MODES)}, got {literal(repr(self.normals))}")
         if self.viewpoint is not None:
             if len(self.viewpoint) != 3 or not all(math.isfinite(float(v)) for v in self.viewpoint):
-                raise ConfigError(f"--viewpoint must be three finite numbers X,Y,Z, got {self.viewpoint!r}")
+                raise ConfigError.naming(f"$viewpoint must be three finite numbers X,Y,Z, got {literal(repr(self.viewpoint))}")
         if self.orient not in ORIENT_MODES:
-            raise ConfigError(f"--orient must be one of {', '.join(ORIENT_MODES)}, got {self.orient!r}")
+            raise ConfigError.naming(f"$orient must be one of {', '.join(ORIENT_MODES)}, got {literal(repr(self.orient))}")
         if self.viewpoint is not None and self.orient not in ("auto", "viewpoint"):
-            raise ConfigError(f"--orient {self.orient} contradicts --viewpoint (which orients towards the viewpoint)")
+            raise ConfigError.naming(f"$orient {literal(self.orient)} contradicts $viewpoint (which orients towards the viewpoint)")
         if self.viewpoint is None and self.orient == "viewpoint":
-            raise ConfigError("--orient viewpoint needs --viewpoint X,Y,Z")
+            raise ConfigError.naming("$orient viewpoint needs $viewpoint X,Y,Z")
         if self.normal_neighbors < 3:
             raise ConfigError(f"normal_neighbors must be at least 3, got {self.normal_neighbors}")
         if self.region_points < 0:
             raise ConfigError(f"region_points must be 0 or more, got {self.region_points}")
         if self.max_hole < 0:
-            raise ConfigError(f"--max-hole must be 0 or more, got {self.max_hole}")
+            raise ConfigError.naming(f"$max_hole must be 0 or more, got {literal(self.max_hole)}")
 
     def with_chosen_diameter(self, diameter: float) -> Settings:
         """These settings with the first ball ``diameter`` chosen from the point spacing.
@@ -135,9 +135,9 @@ class Settings:
             the diameter was chosen).
         """
         if self.max_diameter is not None and self.max_diameter < diameter:
-            raise ConfigError(
-                f"--max-diameter ({self.max_diameter:g}) is smaller than the ball diameter {diameter:g} chosen "
-                "from the point spacing (give --diameter too, or a larger --max-diameter)"
+            raise ConfigError.naming(
+                f"$max_diameter ({self.max_diameter:g}) is smaller than the ball diameter {diameter:g} chosen "
+                "from the point spacing (give $diameter too, or a larger $max_diameter)"
             )
         return replace(self, diameter=float(diameter))
 
@@ -174,7 +174,7 @@ _UNITS = {
 _SIZE_RE = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*([a-zA-Z]*)\s*$")
 
 
-def parse_size(text: str | int, *, option: str = "--memory-limit") -> int:
+def parse_size(text: str | int, *, option: str = "memory_limit") -> int:
     """Parse a memory size such as ``"512MB"``, ``"1.5GiB"`` or ``"1000000"``.
 
     Units are case-insensitive: ``B``; decimal ``KB``, ``MB``, ``GB``, ``TB``
@@ -186,7 +186,7 @@ def parse_size(text: str | int, *, option: str = "--memory-limit") -> int:
     text : str or int
         The size; an int is taken as bytes.
     option : str
-        Name used in error messages.
+        The option named in error messages (a keyword: the command line says its flag).
 
     Returns
     -------
@@ -200,20 +200,21 @@ def parse_size(text: str | int, *, option: str = "--memory-limit") -> int:
     """
     if isinstance(text, numbers.Integral) and not isinstance(text, bool):  # (numpy integers too)
         if text < 1:
-            raise ConfigError(f"{option} must be positive, got {text}")
+            raise ConfigError.naming(f"${option} must be positive, got {literal(text)}")
         return int(text)
     m = _SIZE_RE.match(str(text))
     if not m:
-        raise ConfigError(
-            f"{option}: cannot read {text!r} as a size; expected a number with an optional unit, "
+        raise ConfigError.naming(
+            f"${option}: cannot read {literal(repr(text))} as a size; expected a number with an optional unit, "
             "e.g. 512MB, 2GB, 1.5GiB or 1000000 (bytes)"
         )
     value, unit = float(m.group(1)), m.group(2).lower()
     if unit not in _UNITS:
-        raise ConfigError(
-            f"{option}: unknown unit {m.group(2)!r} in {text!r}; use B, KB, MB, GB, TB, KiB, MiB, GiB or TiB"
+        raise ConfigError.naming(
+            f"${option}: unknown unit {literal(repr(m.group(2)))} in {literal(repr(text))}; use B, KB, MB, GB, TB, "
+            "KiB, MiB, GiB or TiB"
         )
     size = round(value * _UNITS[unit])
     if size < 1:
-        raise ConfigError(f"{option} must be positive, got {text!r}")
+        raise ConfigError.naming(f"${option} must be positive, got {literal(repr(text))}")
     return int(size)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from .config import Settings
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, ReconstructionError
 from .normals_policy import NormalsPolicy, ResolvedNormals, meshing_normals, resolve_normals
 from .stats import PassStats, ProgressCallback
 
@@ -157,18 +157,18 @@ def check_diameter(diameter: float | None, diagonal: float) -> None:
     ConfigError
     """
     if diameter is not None and diagonal > 0 and diameter > MAX_DIAMETER_DIAGONALS * diagonal:
-        raise ConfigError(
-            f"--diameter {diameter:g} is more than {MAX_DIAMETER_DIAGONALS:g} times the size of the cloud "
+        raise ConfigError.naming(
+            f"$diameter {diameter:g} is more than {MAX_DIAMETER_DIAGONALS:g} times the size of the cloud "
             f"(bounding box diagonal {diagonal:.6g})"
         )
 
 
-def no_triangle_message(diameters: list[float]) -> str:
-    """The problem of a run that made no triangle (it fails: an empty mesh is no output)."""
+def no_triangle_error(path: str, diameters: list[float]) -> ReconstructionError:
+    """The error of a run on ``path`` that made no triangle (it fails: an empty mesh is no output)."""
     if not diameters:
-        return "no triangle could be made"
+        return ReconstructionError.of(path, "no triangle could be made")
     span = f"{diameters[0]:.6g}" if len(diameters) == 1 else f"{diameters[0]:.6g} to {diameters[-1]:.6g}"
-    return f"no triangle could be made with ball diameters {span} (see --diameter)"
+    return ReconstructionError.naming(f"no triangle could be made with ball diameters {span} (see $diameter)", path)
 
 
 def _own_float64(a: np.ndarray, rows: np.ndarray | None = None, copy: bool = True) -> np.ndarray:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import stat
+from collections.abc import Callable
+from string import Template
 
 __all__ = [
     "HybridMesherError",
@@ -12,6 +14,7 @@ __all__ = [
     "ReconstructionError",
     "OutputError",
     "OutputIsInputError",
+    "literal",
     "read_error",
     "check_regular_input",
 ]
@@ -45,6 +48,9 @@ class HybridMesherError(Exception):
         if self.problem is None:
             self.problem = message
 
+    #: the problem with ``$name`` where it names an option (see :meth:`naming`), or None
+    template: str | None = None
+
     @classmethod
     def of(cls, path: str | os.PathLike, problem: str, *, element: str | None = None,
            row: int | None = None) -> HybridMesherError:
@@ -52,11 +58,60 @@ class HybridMesherError(Exception):
         path = os.fspath(path)
         return cls(f"{path}: {problem}", path=path, problem=problem, element=element, row=row)
 
+    @classmethod
+    def naming(cls, template: str, path: str | os.PathLike | None = None) -> HybridMesherError:
+        """An error whose problem names options: ``$name`` in ``template`` stands for the
+        option ``name`` (a :class:`~hybrid_mesher.config.Settings` field or another
+        keyword of the library), said so by the library and as its flag by the command
+        line (:meth:`said_with`)."""
+        problem = Template(template).safe_substitute(_AsNamed())
+        e = cls(problem, problem=problem) if path is None else cls.of(path, problem)
+        e.template = template
+        return e
+
+    def said_with(self, option_name: Callable[[str], str]) -> str:
+        """The message with each option it names said as ``option_name(name)`` (the
+        command line's flags, say); the message itself when it names none."""
+        if self.template is None:
+            return str(self)
+        problem = Template(self.template).safe_substitute(_AsNamed(option_name))
+        return problem if self.path is None else f"{self.path}: {problem}"
+
     def at(self, path: str | os.PathLike) -> HybridMesherError:
         """This error said of the file ``path`` the arrays came from (itself when it names a file)."""
         if self.path is not None:
             return self
-        return type(self).of(path, str(self), element=self.element, row=self.row)
+        e = type(self).of(path, str(self), element=self.element, row=self.row)
+        e.template = self.template
+        return e
+
+    def __reduce__(self):
+        # (errors of a worker process travel pickled: the fields go with them)
+        return _rebuild_error, (type(self), self.args, dict(self.__dict__))
+
+
+class _AsNamed(dict):
+    """``$name`` -> ``said(name)`` for every name (the name itself by default)."""
+
+    def __init__(self, said: Callable[[str], str] | None = None) -> None:
+        super().__init__()
+        self.said = said or (lambda name: name)
+
+    def __missing__(self, name: str) -> str:
+        return self.said(name)
+
+
+def literal(value: object) -> str:
+    """``value`` as text to put in a :meth:`HybridMesherError.naming` template (a ``$`` in it
+    stays a ``$``)."""
+    return str(value).replace("$", "$$")
+
+
+def _rebuild_error(cls: type, args: tuple, fields: dict) -> HybridMesherError:
+    e = cls.__new__(cls, *args)
+    Exception.__init__(e, *args)
+    e.__dict__.update(fields)
+    return e
 
 
 class InputError(HybridMesherError, ValueError):

@@ -282,7 +282,7 @@ def _reconstruct(arrays: _Arrays, in_path: str, settings: Settings, progress: Pr
                  workers: int) -> Any:
     """:func:`~hybrid_mesher.core.reconstruct` of the arrays (given up here), its errors said
     of the file; a run that made no triangle fails."""
-    from .core import no_triangle_message, reconstruct
+    from .core import no_triangle_error, reconstruct
 
     try:
         result = reconstruct(arrays.points, arrays.normals, settings=settings, progress=progress, workers=workers,
@@ -291,7 +291,7 @@ def _reconstruct(arrays: _Arrays, in_path: str, settings: Settings, progress: Pr
         raise e.at(in_path) from None  # the library speaks of arrays: name their file
     arrays.points = arrays.normals = None
     if len(result.faces) == 0:
-        raise ReconstructionError.of(in_path, no_triangle_message([float(p.diameter) for p in result.stats.passes]))
+        raise no_triangle_error(in_path, [float(p.diameter) for p in result.stats.passes])
     return result
 
 

@@ -80,7 +80,7 @@ class NormalsPolicy:
             ``mode == "input"`` and ``has_normals`` is false (``what``: the input, and its verb).
         """
         if self.mode == "input" and not has_normals:
-            raise InputError(f"--normals input was given but {what} no normals (nx, ny, nz)")
+            raise InputError.naming(f"$normals input was given but {what} no normals (nx, ny, nz)")
         return has_normals and self.mode != "estimate"
 
     def input_usable(self, bad: int, where: str) -> bool:
@@ -96,7 +96,7 @@ class NormalsPolicy:
             return True
         problem = f"{bad} input normals are zero or not finite"
         if self.mode == "input":
-            raise InputError(f"{where}: --normals input was given but {problem}")
+            raise InputError.naming(f"$normals input was given but {problem}", where)
         logger.warning("%s: %s; estimating all normals", where, problem)
         return False
 

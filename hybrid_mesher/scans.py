@@ -326,7 +326,7 @@ def _reconstruct_set(scan_set: ScanSet, normals: np.ndarray | None, name: str, s
         raise e.at(name) from None  # the library speaks of arrays: name their file
     if len(result.faces) == 0:
         passes = result.stats.reconstruction.passes
-        raise ReconstructionError.of(name, core.no_triangle_message([float(p.diameter) for p in passes]))
+        raise core.no_triangle_error(name, [float(p.diameter) for p in passes])
     return result
 
 

@@ -211,11 +211,12 @@ def test_parse_classes_numbers_names_and_errors():
     assert parse_classes("ground, Water,2") == (2, 9)
     assert parse_classes("low-vegetation,vegetation") == (3, 4, 5)
     assert parse_classes("noise") == (7, 18)
-    with pytest.raises(ConfigError, match=r"^--classes: unknown class 'grund'"):
+    with pytest.raises(ConfigError, match=r"^classes: unknown class 'grund'") as e:
         parse_classes("grund")
-    with pytest.raises(ConfigError, match=r"^--classes: class 256 is out of range \(0-255\)$"):
+    assert e.value.said_with(lambda name: "--" + name).startswith("--classes: unknown class 'grund'")
+    with pytest.raises(ConfigError, match=r"^classes: class 256 is out of range \(0-255\)$"):
         parse_classes("256")
-    with pytest.raises(ConfigError, match=r"^--classes: no class given"):
+    with pytest.raises(ConfigError, match=r"^classes: no class given"):
         parse_classes(" , ")
     assert PointFilter.from_options(None, "all") is None
 
@@ -226,8 +227,10 @@ def test_return_filters():
     v["number_of_returns"] = [1, 2, 3, 3, 0]
     assert PointFilter(returns="first").mask(v).tolist() == [True, False, True, False, True]
     assert PointFilter(returns="last").mask(v).tolist() == [True, True, False, True, True]
-    with pytest.raises(InputError, match=r"^c\.ply: no point is left after --classes 9 \(5 points read\)$"):
+    with pytest.raises(InputError, match=r"^c\.ply: no point is left after classes 9 \(5 points read\)$") as e:
         PointFilter(classes=(9,)).apply(v, "c.ply")
+    assert e.value.path == "c.ply"
+    assert e.value.said_with(lambda name: "--" + name) == "c.ply: no point is left after --classes 9 (5 points read)"
     with pytest.raises(InputError, match="needs the vertex property classification"):
         PointFilter(classes=(2,)).apply(v[["return_number"]], "c.ply")
 

@@ -193,11 +193,12 @@ def test_the_report_says_which_rule_was_used():
 
 
 def test_orient_and_viewpoint_must_agree():
-    with pytest.raises(ConfigError, match="contradicts --viewpoint"):
+    with pytest.raises(ConfigError, match="^orient up contradicts viewpoint") as e:
         Settings(orient="up", viewpoint=(0.0, 0.0, 1.0))
-    with pytest.raises(ConfigError, match="needs --viewpoint"):
+    assert e.value.said_with(lambda name: "--" + name).startswith("--orient up contradicts --viewpoint")
+    with pytest.raises(ConfigError, match="needs viewpoint"):
         Settings(orient="viewpoint")
-    with pytest.raises(ConfigError, match="--orient must be one of"):
+    with pytest.raises(ConfigError, match="^orient must be one of"):
         Settings(orient="down")
 
 

@@ -56,30 +56,33 @@ def test_parse_size(text, expected):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("", "--memory-limit: cannot read '' as a size; expected a number with an optional unit, "
+        ("", "$memory_limit: cannot read '' as a size; expected a number with an optional unit, "
              "e.g. 512MB, 2GB, 1.5GiB or 1000000 (bytes)"),
-        ("lots", "--memory-limit: cannot read 'lots' as a size; expected a number with an optional unit, "
+        ("lots", "$memory_limit: cannot read 'lots' as a size; expected a number with an optional unit, "
                  "e.g. 512MB, 2GB, 1.5GiB or 1000000 (bytes)"),
-        ("-1GB", "--memory-limit: cannot read '-1GB' as a size; expected a number with an optional unit, "
+        ("-1GB", "$memory_limit: cannot read '-1GB' as a size; expected a number with an optional unit, "
                  "e.g. 512MB, 2GB, 1.5GiB or 1000000 (bytes)"),
-        ("1.2.3MB", "--memory-limit: cannot read '1.2.3MB' as a size; expected a number with an optional unit, "
+        ("1.2.3MB", "$memory_limit: cannot read '1.2.3MB' as a size; expected a number with an optional unit, "
                     "e.g. 512MB, 2GB, 1.5GiB or 1000000 (bytes)"),
-        ("5 parsecs", "--memory-limit: unknown unit 'parsecs' in '5 parsecs'; "
+        ("5 parsecs", "$memory_limit: unknown unit 'parsecs' in '5 parsecs'; "
                       "use B, KB, MB, GB, TB, KiB, MiB, GiB or TiB"),
-        ("0", "--memory-limit must be positive, got '0'"),
-        ("0.1B", "--memory-limit must be positive, got '0.1B'"),
-        (0, "--memory-limit must be positive, got 0"),
+        ("0", "$memory_limit must be positive, got '0'"),
+        ("0.1B", "$memory_limit must be positive, got '0.1B'"),
+        (0, "$memory_limit must be positive, got 0"),
     ],
 )
 def test_parse_size_errors(text, message):
+    """The library names the option by its keyword, the command line by its flag."""
     with pytest.raises(ConfigError) as e:
         parse_size(text)
-    assert str(e.value) == message
+    assert str(e.value) == message.replace("$memory_limit", "memory_limit")
+    assert e.value.said_with(lambda name: "--" + name.replace("_", "-")) == message.replace("$memory_limit", "--memory-limit")
 
 
 def test_parse_size_option_name():
-    with pytest.raises(ConfigError, match=r"^--budget: "):
-        parse_size("x", option="--budget")
+    with pytest.raises(ConfigError, match=r"^budget: ") as e:
+        parse_size("x", option="budget")
+    assert e.value.said_with(lambda name: f"--{name}").startswith("--budget: ")
 
 
 def test_default_memory_limit_is_a_share_of_available():

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError, InputError, literal
 
 __all__ = ["ASPRS_CLASSES", "CLASS_GROUPS", "RETURN_MODES", "PointFilter", "FilteredSource", "parse_classes"]
 
@@ -83,18 +83,18 @@ def parse_classes(text: str) -> tuple[int, ...]:
         if re.fullmatch(r"\d+", token):
             number = int(token)
             if number > 255:
-                raise ConfigError(f"--classes: class {token} is out of range (0-255)")
+                raise ConfigError.naming(f"$classes: class {token} is out of range (0-255)")
             out.add(number)
             continue
         key = re.sub(r"[\s\-]+", "_", token.lower())
         if key not in _BY_NAME:
-            raise ConfigError(
-                f"--classes: unknown class {token!r} (use numbers 0-255 or ASPRS names such as ground, "
+            raise ConfigError.naming(
+                f"$classes: unknown class {literal(repr(token))} (use numbers 0-255 or ASPRS names such as ground, "
                 "building, water, vegetation, noise)"
             )
         out.update(_BY_NAME[key])
     if not out:
-        raise ConfigError(f"--classes: no class given in {text!r}")
+        raise ConfigError.naming(f"$classes: no class given in {literal(repr(text))}")
     return tuple(sorted(out))
 
 
@@ -117,10 +117,10 @@ class PointFilter:
 
     def __post_init__(self) -> None:
         if self.returns not in RETURN_MODES:
-            raise ConfigError(f"--returns must be one of {', '.join(RETURN_MODES)}, got {self.returns!r}")
+            raise ConfigError.naming(f"$returns must be one of {', '.join(RETURN_MODES)}, got {literal(repr(self.returns))}")
         if self.classes is not None:
             if not self.classes or any(not 0 <= int(c) <= 255 for c in self.classes):
-                raise ConfigError(f"--classes must be classes 0-255, got {self.classes!r}")
+                raise ConfigError.naming(f"$classes must be classes 0-255, got {literal(repr(self.classes))}")
 
     @classmethod
     def from_options(cls, classes: str | None, returns: str | None) -> PointFilter | None:
@@ -133,14 +133,19 @@ class PointFilter:
         """False when the filter keeps every point."""
         return self.classes is not None or self.returns != "all"
 
-    def describe(self) -> str:
-        """The options as written on the command line, e.g. ``--classes 2,9 --returns last``."""
+    def _options(self) -> str:
+        """The filter's options, as a :meth:`~hybrid_mesher.errors.HybridMesherError.naming`
+        template: ``$classes 2,9 $returns last``."""
         parts = []
         if self.classes is not None:
-            parts.append("--classes " + ",".join(str(c) for c in self.classes))
+            parts.append("$classes " + ",".join(str(c) for c in self.classes))
         if self.returns != "all":
-            parts.append(f"--returns {self.returns}")
+            parts.append(f"$returns {self.returns}")
         return " ".join(parts) or "no filter"
+
+    def describe(self) -> str:
+        """The options in the library's words, e.g. ``classes 2,9 returns last``."""
+        return ConfigError.naming(self._options()).problem
 
     def needed_properties(self) -> tuple[str, ...]:
         """Vertex properties the filter reads."""
@@ -156,9 +161,9 @@ class PointFilter:
         names = dtype.names or ()
         missing = [p for p in self.needed_properties() if p not in names]
         if missing:
-            raise InputError(
-                f"{name}: {self.describe()} needs the vertex propert{'ies' if len(missing) > 1 else 'y'} "
-                f"{', '.join(missing)}, which the input does not have"
+            raise InputError.naming(
+                f"{self._options()} needs the vertex propert{'ies' if len(missing) > 1 else 'y'} "
+                f"{', '.join(missing)}, which the input does not have", name,
             )
 
     def mask(self, vertex: np.ndarray) -> np.ndarray:
@@ -184,12 +189,13 @@ class PointFilter:
         keep = self.mask(vertex)
         kept = int(np.count_nonzero(keep))
         if kept == 0:
-            raise InputError(self._nothing_left(name, len(vertex)))
+            raise self.nothing_left(name, len(vertex))
         logger.info("%s: %s keeps %d of %d points", name, self.describe(), kept, len(vertex))
         return vertex if kept == len(vertex) else vertex[keep]
 
-    def _nothing_left(self, name: str, n: int) -> str:
-        return f"{name}: no point is left after {self.describe()} ({n:,} points read)"
+    def nothing_left(self, name: str, n: int) -> InputError:
+        """The error of a filter that kept none of the ``n`` points of ``name``."""
+        return InputError.naming(f"no point is left after {self._options()} ({n:,} points read)", name)
 
 
 class FilteredSource:
@@ -252,5 +258,5 @@ class FilteredSource:
             yield kept, chunk
             kept += k
         if kept == 0:
-            raise InputError(self.filter._nothing_left(self.source.name, self.source.n_vertices))
+            raise self.filter.nothing_left(self.source.name, self.source.n_vertices)
         self._kept = kept

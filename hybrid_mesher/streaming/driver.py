@@ -20,7 +20,7 @@ import numpy as np
 
 from .. import __version__, core
 from ..config import Settings
-from ..errors import ConfigError, InputError, OutputError, ReconstructionError
+from ..errors import ConfigError, InputError, OutputError, ReconstructionError, literal
 from ..files import check_output_path, output_vertices
 from ..io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource
 from ..io.filters import PointFilter
@@ -284,7 +284,7 @@ def _mesh_into_writer(source: PlyVertexSource, bounds: Bounds, out_path: Path, b
             nonfinite = _copy_vertices(source, bounds, writer, chunk_points)
         _mesh_slices(source.name, base, files, runner, writer, nonfinite, stats, timer, progress, after_slice)
         if writer.faces_written == 0:  # (inside: the output is discarded)
-            raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
+            raise core.no_triangle_error(source.name, stats.diameters)
     return writer.faces_written
 
 
@@ -377,7 +377,7 @@ def mesh_file_streaming(
     """
     settings = settings or Settings()
     if int(workers) != workers or workers < 1:
-        raise ConfigError(f"--workers must be a positive integer, got {workers!r}")
+        raise ConfigError.naming(f"$workers must be a positive integer, got {literal(repr(workers))}")
     timer, stats = RunTimer(), StreamStats()
     _check_paths(input_path, output_path)
     options = _Options(n_slices, memory_limit, int(workers), ascii, chunk_points, progress, after_slice,
@@ -571,7 +571,7 @@ def _mesh_in_workspace(source: PlyVertexSource, bounds: Bounds, out_path: Path, 
         finally:
             spool.close()
         if spool.faces_written == 0:
-            raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
+            raise core.no_triangle_error(source.name, stats.diameters)
         with timer.phase("write"):
             stats.triangles = _write_with_normals(
                 source, bounds, out_path, workspace, plan.n_slices, spool, options.ascii, comments,
