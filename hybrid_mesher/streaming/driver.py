@@ -32,16 +32,8 @@ from ..stats import PeakMemoryMonitor, ProgressCallback, RunStats, RunTimer
 from .bounds import Bounds, scan_bounds
 from .executors import ProcessSliceExecutor, SliceExecutor
 from .orientation import OrientationVotes, orientation_rule
-from .plan import (
-    BASELINE_BYTES,
-    BYTES_PER_POINT,
-    MIN_CORE_OVERLAPS,
-    OVERLAP_DIAMETERS,
-    SlicePlan,
-    default_memory_limit,
-    plan_run,
-    run_centre,
-)
+from .plan import BASELINE_BYTES, BYTES_PER_POINT, MIN_CORE_OVERLAPS, OVERLAP_DIAMETERS, SlicePlan
+from .plan import default_memory_limit, plan_run, run_centre
 from .sampling import estimate_spacing_streaming
 from .scheduler import TaskGraph
 from .tasks import MeshResult, NormalsMode, NormalsResult, SliceTask, mesh_task, normals_task
