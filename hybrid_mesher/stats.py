@@ -14,7 +14,10 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, TextIO
 
-import psutil
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # (imported where measured: the stages import this module for PassStats)
+    import psutil
 
 try:  # not on Windows
     import resource
@@ -59,6 +62,8 @@ def tree_rss_bytes(process: psutil.Process) -> int:
 
     Processes that exit while being measured are left out.
     """
+    import psutil
+
     try:
         total = process.memory_info().rss
         children = process.children(recursive=True)
@@ -154,6 +159,9 @@ class PeakMemoryMonitor:
         self.maxrss_self_bytes = 0
         self.maxrss_children_bytes = 0
         self.samples = 0
+        import psutil
+
+        self._psutil = psutil
         self._process = psutil.Process(os.getpid())
         self._children: list[psutil.Process] = []
         self._next_search = 0.0
@@ -177,6 +185,7 @@ class PeakMemoryMonitor:
         return self._sample(search_children=True)
 
     def _sample(self, search_children: bool) -> int:
+        psutil = self._psutil
         if search_children:
             try:
                 self._children = self._process.children(recursive=True)
