@@ -1,4 +1,4 @@
-"""The ``hybrid-mesh`` command: parse options, call :func:`hybrid_mesher.files.mesh_file`, report.
+"""The ``hybrid-mesh`` command: parse options, call :func:`hybrid_mesher.strategies.mesh`, report.
 
 Exit codes: 0 success, 1 bad input or failed run, 2 usage error, 3 peak memory above
 ``--memory-limit`` (the output is complete), 130 interrupted (SIGINT), 143 terminated
@@ -24,14 +24,14 @@ import click
 from . import __version__, kernels
 from .config import NORMAL_MODES, ORIENT_MODES, Settings, parse_size
 from .errors import ConfigError, HybridMesherError, OutputIsInputError
-from .files import check_output_path, mesh_file
+from .files import check_output_path
 from .io.ply_writer import output_target
 from .io.filters import RETURN_MODES, PointFilter
 from .io.inputs import is_scan_set_file
 from .kernels import CompileReport, compile_report
 from .distributed import parse_cluster
 from .stats import ProgressCallback, ProgressLine, RunStats, release_freed_memory_promptly, write_json
-from .streaming import mesh_file_streaming, needs_streaming
+from .strategies import Strategy, mesh
 
 __all__ = ["main", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_MEMORY", "EXIT_SIGINT", "EXIT_SIGTERM"]
 
@@ -176,9 +176,13 @@ def _one_line(message: str) -> str:
     return " ".join(str(message).split())
 
 
+#: the flags not spelt as their keyword
+_FLAGS = {"n_slices": "--slices"}
+
+
 def _flag(name: str) -> str:
     """The command line's flag of an option the library names (``max_diameter``: ``--max-diameter``)."""
-    return "--" + name.replace("_", "-")
+    return _FLAGS.get(name) or "--" + name.replace("_", "-")
 
 
 def _said(e: HybridMesherError) -> str:
@@ -454,28 +458,20 @@ def _check_usage(ctx: click.Context, o: _Options) -> _Run:
 
 
 def _mesh(o: _Options, run: _Run, progress: ProgressCallback | None) -> RunStats:
-    """The run, by the strategy the options chose: a scan set, sliced (streamed), or in core."""
-    if run.scan_set:
-        from .scans import mesh_scans  # numba kernels of its own: loaded only for scan sets
+    """The run, by the strategy its inputs and options choose (:func:`hybrid_mesher.strategies.mesh`)."""
+    executor = None
+    if run.on_dask:
+        from .distributed import DaskSliceExecutor, require_distributed
 
-        return mesh_scans(list(o.input_paths), o.output_path, run.settings, ascii=o.ascii_out, progress=progress)
-    if run.on_dask or o.n_slices is not None or run.limit is not None or needs_streaming(run.input_path):
-        run.streamed = True
-        executor = None
-        if run.on_dask:
-            from .distributed import DaskSliceExecutor, require_distributed
-
-            require_distributed(run.on_dask)
-            executor = DaskSliceExecutor(o.scheduler, run.local_workers, memory_limit=run.limit, name=run.input_path)
-        return mesh_file_streaming(
-            run.input_path, o.output_path, run.settings, n_slices=o.n_slices, memory_limit=run.limit,
-            ascii=o.ascii_out, progress=progress, workers=o.workers, point_filter=run.point_filter,
-            executor=executor, workspace=o.workspace,
-        )
-    return mesh_file(
-        run.input_path, o.output_path, run.settings, ascii=o.ascii_out, progress=progress, workers=o.workers,
-        point_filter=run.point_filter,
+        require_distributed(run.on_dask)
+        executor = DaskSliceExecutor(o.scheduler, run.local_workers, memory_limit=run.limit, name=run.input_path)
+    stats, strategy = mesh(
+        o.input_paths, o.output_path, run.settings, ascii=o.ascii_out, progress=progress, workers=o.workers,
+        point_filter=run.point_filter, n_slices=o.n_slices, memory_limit=run.limit, executor=executor,
+        workspace=o.workspace,
     )
+    run.streamed = strategy == Strategy.SLICED
+    return stats
 
 
 def _mesh_and_record(o: _Options, run: _Run, handler: Any, line: ProgressLine | None) -> RunStats:

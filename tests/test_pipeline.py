@@ -156,3 +156,21 @@ def test_both_readers_refuse_a_bad_header_in_the_same_words(tmp_path, header, pr
             read(src)
         assert str(e.value) == f"{src}: {problem}", read
         assert e.value.path == str(src) and e.value.problem == problem
+
+
+# --------------------------------------------------------------------------- strategies
+
+
+def test_the_strategy_follows_the_inputs_and_options(tmp_path):
+    from hybrid_mesher.strategies import Strategy, choose_strategy, mesh
+
+    src = write_ply_file(tmp_path / "in.ply", vertex_array(*sphere_cloud(400)))
+    other = write_ply_file(tmp_path / "other.ply", vertex_array(*sphere_cloud(400, center=(0.0, 0.0, 0.5))))
+    assert choose_strategy([src]) == Strategy.IN_CORE
+    assert choose_strategy([src], n_slices=2) == Strategy.SLICED
+    assert choose_strategy([src], memory_limit=10**12) == Strategy.SLICED
+    assert choose_strategy([src, other]) == Strategy.SCAN_SET
+    with pytest.raises(ConfigError):
+        choose_strategy([src, other], n_slices=2)
+    stats, strategy = mesh([src], tmp_path / "out.ply")
+    assert strategy == Strategy.IN_CORE and stats.triangles > 0 and (tmp_path / "out.ply").is_file()
