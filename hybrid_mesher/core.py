@@ -32,6 +32,7 @@ __all__ = [
     "estimate_spacing",
     "insert_unreached",
     "mesh_points",
+    "take_fragments",
     "pivot_surface",
     "prepare_points",
     "reconstruct",
@@ -205,21 +206,53 @@ def hole_width_limit(settings: Settings, largest_diameter: float) -> float:
 INSERT_DISTANCE = 0.25
 
 
+def take_fragments(faces: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Take the small fragments (:mod:`hybrid_mesher.fragments`) out of the mesh.
+
+    They go before hole filling: a fragment lying in a hole (often a lone triangle the
+    noise turned over) would keep the hole's patch out, while its points are inserted
+    afterwards anyway.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+        Overwritten (the caller's own array: a large mesh is not copied to drop a few rows).
+    n_points : int
+
+    Returns
+    -------
+    faces : (m - k, 3) int
+        The mesh without them.
+    fragments : (k, 3) int
+        Their faces.
+    """
+    from .fragments import fragment_faces
+    from .topology import keep_rows_in_place
+
+    in_fragment = fragment_faces(faces, n_points)
+    fragments = faces[in_fragment]
+    if len(fragments):
+        faces = keep_rows_in_place(faces, ~in_fragment)
+    return faces, fragments
+
+
 def insert_unreached(
-    points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float, unreached: np.ndarray | None = None
+    points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float, fragments: np.ndarray,
+    unreached: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int]:
-    """Insert the points no face uses into the faces they lie on, and those of small
-    fragments (:mod:`hybrid_mesher.fragments`) into the surface beside them.
+    """Insert the points no face uses into the faces they lie on, those of the fragments
+    taken out (:func:`take_fragments`) among them.
 
     Parameters
     ----------
     points, normals : (n, 3) float64
     faces : (m, 3) int
-        Overwritten (the caller's own array: a large mesh is not copied to drop a few rows).
     max_distance : float
         Largest distance from a point to its face along the point's normal.
+    fragments : (k, 3) int
+        The fragments' faces: those whose points all stay out of the surface are added back.
     unreached : (n,) bool or None
-        The points no face uses, when known (else found here); overwritten.
+        The points no face uses, when known (else found here).
 
     Returns
     -------
@@ -227,21 +260,11 @@ def insert_unreached(
         ``faces`` with the faces split by the inserted points (two more per point).
     inserted : int
     """
-    from .fragments import fragment_faces
-    from .topology import faces_touching, keep_rows_in_place, vertex_mask
+    from .topology import faces_touching, vertex_mask
 
-    # fragments are dissolved: their points go into the surface they lie on, if any
-    in_fragment = fragment_faces(faces, len(points))
-    fragments = faces[in_fragment]
-    if len(fragments):
-        faces = keep_rows_in_place(faces, ~in_fragment)
-    del in_fragment
     if unreached is None:
         unreached = ~vertex_mask(len(points), faces)
-    elif len(fragments):
-        unreached[fragments.ravel()] = True  # (a fragment's vertices are in no other face)
     candidates = np.flatnonzero(unreached)
-    del unreached
     inserted = 0
     went_in = candidates[:0]
     if len(candidates):
@@ -251,9 +274,11 @@ def insert_unreached(
         faces, went_in = result.faces, candidates[result.status == INSERTED]
         inserted = len(went_in)
     if len(fragments):
-        # a fragment face whose points all stayed out of the surface is kept (its points
-        # were in no other face: only an insertion can have put one into the mesh)
-        kept = ~faces_touching(vertex_mask(len(points), went_in), fragments)
+        # a fragment face whose points all stayed out of the surface is kept (a hole's
+        # patch or an insertion may have put some of them into it)
+        now_used = ~unreached
+        now_used[went_in] = True
+        kept = ~faces_touching(now_used, fragments)
         logger.debug("%d fragment faces dissolved, %d kept", int((~kept).sum()), int(kept.sum()))
         if kept.any():
             faces = np.concatenate([faces, fragments[kept].astype(faces.dtype)])
@@ -473,9 +498,10 @@ def close_holes(
 def _pivot_and_fill(
     prepared: PreparedPoints, along: np.ndarray, diameters: list[float], settings: Settings, stats: ReconstructionStats,
     *, rotate_ball: bool | None, initial_faces: np.ndarray | None, workers: int, progress: ProgressCallback | None,
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """Pivot, then fill the holes (of a surface that has any); fills ``stats``. Returns the
-    faces over ``prepared.points`` and the points no face uses (``None``: not known)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Pivot, take the small fragments out (when the points left out are inserted), then
+    fill the holes (of a surface that has any); fills ``stats``. Returns the faces over
+    ``prepared.points``, the fragments' faces and the points no face uses (``None``: not known)."""
     local = prepared.points
     t0 = time.perf_counter()
     pivoted = pivot_surface(local, along, diameters, settings, initial_faces=prepared.local_faces(initial_faces),
@@ -486,6 +512,11 @@ def _pivot_and_fill(
     del pivoted
     t0 = time.perf_counter()
     unreached = None
+    fragments = faces[:0]
+    if settings.insert_unreached and len(faces):
+        # out before hole filling (a fragment in a hole would keep its patch out); their
+        # points are inserted afterwards
+        faces, fragments = take_fragments(faces, len(local))
     # a closed surface has no hole to fill: skip the boundary search over all edges
     if settings.max_hole > 0 and n_boundary != 0:
         unreached = np.ones(len(local), bool)
@@ -505,7 +536,7 @@ def _pivot_and_fill(
     stats.fill_time_s = time.perf_counter() - t0
     if progress:
         progress("holes", 1, 1)
-    return faces, unreached
+    return faces, fragments, unreached
 
 
 def mesh_points(
@@ -548,13 +579,13 @@ def mesh_points(
     along, stats.height_field = meshing_normals(prepared.points, resolved, policy)
     diameters = choose_diameters(prepared.points, settings)
     stats.diameter = diameters[0]
-    faces, unreached = _pivot_and_fill(prepared, along, diameters, settings, stats, rotate_ball=rotate_ball,
-                                       initial_faces=initial_faces, workers=workers, progress=progress)
-    if settings.insert_unreached and len(faces):
+    faces, fragments, unreached = _pivot_and_fill(prepared, along, diameters, settings, stats, rotate_ball=rotate_ball,
+                                                  initial_faces=initial_faces, workers=workers, progress=progress)
+    if settings.insert_unreached and (len(faces) or len(fragments)):
         faces, stats.points_inserted = insert_unreached(
-            prepared.points, along, faces, INSERT_DISTANCE * diameters[0], unreached
+            prepared.points, along, faces, INSERT_DISTANCE * diameters[0], fragments, unreached
         )
-    del unreached, along
+    del fragments, unreached, along
     return _result(prepared, faces, resolved, stats)
 
 
