@@ -368,6 +368,10 @@ class RunStats:
         d["faces_per_point"] = self.faces_per_point
         return d
 
+    def to_json(self, indent: int | None = 2) -> str:
+        """JSON text of :meth:`to_dict`, keys in field order (the README's example prints it)."""
+        return json.dumps(self.to_dict(), indent=indent)
+
     def summary(self) -> dict[str, Any]:
         """The :class:`RunStats` fields plus ``faces_per_point``, whatever the subclass.
 

@@ -105,12 +105,13 @@ def test_run_stats_json_and_report():
                      cpu_time_s=3.0, wall_time_s=2.0, peak_memory_mb=123.45)
     assert stats.version == hybrid_mesher.__version__
     assert stats.faces_per_point == 2.0
-    d = json.loads(json.dumps(stats.to_dict()))
+    d = json.loads(stats.to_json())
     assert list(d) == ["points", "points_used", "points_dropped", "points_filtered", "triangles", "slices", "diameters",
                        "points_reached", "points_inserted", "holes_filled", "normals_source", "orientation", "height_field", "io_time_s", "cpu_time_s", "wall_time_s", "peak_memory_mb", "version",
                        "faces_per_point"]
     assert d["io_time_s"] == {"read": 1.25, "write": 0.5}
     assert d["faces_per_point"] == 2.0
+    assert stats.to_json() == stats.to_json()  # stable text
     assert stats.format_report().splitlines() == [
         "points        1,000 read, 990 used, 10 dropped",
         "triangles     1,980 (2.00 per point)",
