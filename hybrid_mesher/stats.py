@@ -12,10 +12,12 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields
-from types import TracebackType
 from typing import Any, TextIO
 
-import psutil
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # (imported where measured: the stages import this module for PassStats)
+    import psutil
 
 try:  # not on Windows
     import resource
@@ -23,7 +25,9 @@ except ImportError:  # pragma: no cover
     resource = None  # type: ignore[assignment]
 
 __all__ = [
+    "PassStats",
     "PeakMemoryMonitor",
+    "ProgressCallback",
     "ProgressLine",
     "RunTimer",
     "RunStats",
@@ -38,11 +42,28 @@ logger = logging.getLogger(__name__)
 _MIB = 2**20
 
 
+#: progress callback: (stage name, done, total)
+ProgressCallback = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class PassStats:
+    """One ball-pivoting pass."""
+
+    diameter: float
+    triangles_added: int
+    seeds: int
+    #: points this pass gave their first face
+    points_reached: int = 0
+
+
 def tree_rss_bytes(process: psutil.Process) -> int:
     """Resident set size of a process plus all its descendants, in bytes.
 
     Processes that exit while being measured are left out.
     """
+    import psutil
+
     try:
         total = process.memory_info().rss
         children = process.children(recursive=True)
@@ -138,6 +159,9 @@ class PeakMemoryMonitor:
         self.maxrss_self_bytes = 0
         self.maxrss_children_bytes = 0
         self.samples = 0
+        import psutil
+
+        self._psutil = psutil
         self._process = psutil.Process(os.getpid())
         self._children: list[psutil.Process] = []
         self._next_search = 0.0
@@ -161,6 +185,7 @@ class PeakMemoryMonitor:
         return self._sample(search_children=True)
 
     def _sample(self, search_children: bool) -> int:
+        psutil = self._psutil
         if search_children:
             try:
                 self._children = self._process.children(recursive=True)
@@ -195,12 +220,7 @@ class PeakMemoryMonitor:
         self._thread.start()
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
@@ -348,6 +368,10 @@ class RunStats:
         d["faces_per_point"] = self.faces_per_point
         return d
 
+    def to_json(self, indent: int | None = 2) -> str:
+        """JSON text of :meth:`to_dict`, keys in field order (the README's example prints it)."""
+        return json.dumps(self.to_dict(), indent=indent)
+
     def summary(self) -> dict[str, Any]:
         """The :class:`RunStats` fields plus ``faces_per_point``, whatever the subclass.
 
@@ -360,10 +384,6 @@ class RunStats:
         d["io_time_s"] = dict(self.io_time_s)
         d["faces_per_point"] = self.faces_per_point
         return d
-
-    def to_json(self, indent: int | None = 2) -> str:
-        """JSON text of :meth:`to_dict`, keys in field order."""
-        return json.dumps(self.to_dict(), indent=indent)
 
     def format_report(self, extra: Sequence[tuple[str, str]] = (), memory_limit_bytes: int | None = None) -> str:
         """A compact two-column text table, one quantity per line.

@@ -15,7 +15,7 @@ import numpy as np
 import plyfile
 import pytest
 from click.testing import CliRunner
-from conftest import sphere_cloud, vertex_array, write_ply_file
+from helpers import sphere_cloud, vertex_array, write_ply_file
 
 from hybrid_mesher.cli import main
 from hybrid_mesher.topology import mesh_report
@@ -214,7 +214,7 @@ def test_sigkill_of_the_parent_ends_its_workers_and_a_later_run_cleans_up(tmp_pa
     import time
 
     import psutil
-    from conftest import torus_cloud
+    from helpers import torus_cloud
 
     points, _ = torus_cloud(290, 48, major=3.0, minor=0.5)
     src = write_ply_file(tmp_path / "t.ply", vertex_array(points))
@@ -758,21 +758,21 @@ def test_a_memory_limit_too_small_is_named_as_given(tmp_path, out_dir):
 
 
 def test_one_layer_of_many_overlapping_scans_costs_lookups_linear_in_the_scans(monkeypatch):
-    import hybrid_mesher.scans as scans
+    import hybrid_mesher.views as views
 
     lookups = []
 
-    class CountingTree(scans.cKDTree):
+    class CountingTree(views.cKDTree):
         def query(self, x, *a, **k):
             lookups.append(len(x))
             return super().query(x, *a, **k)
 
-    monkeypatch.setattr(scans, "cKDTree", CountingTree)
+    monkeypatch.setattr(views, "cKDTree", CountingTree)
     points, normals = sphere_cloud(200)
     k = 40  # one scan listed k times
     p, n = np.tile(points, (k, 1)), np.tile(normals, (k, 1))
     index = np.repeat(np.arange(k), len(points))
-    keep = scans.select_best_views(p, n, index, np.full((k, 4), np.nan))
+    keep = views.select_best_views(p, n, index, np.full((k, 4), np.nan))
     # ties go to the scan listed first: it alone is kept
     assert np.array_equal(keep, index == 0)
     # each scan's points are looked up until they are left out, not once per other scan

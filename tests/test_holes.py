@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 from scipy.spatial import ConvexHull, Delaunay
 
 from hybrid_mesher.errors import ConfigError, InputError
@@ -508,7 +508,7 @@ def test_a_loop_pinched_beside_a_patch_is_opened_through_that_patch(insert_later
     random sphere holds faces of the patch just made for the loop beside it. The ring takes
     them, the two patches merge into one, and the sphere comes out closed; every patch still
     replaces input rows of its own (dropping it and restoring them gives a clean mesh back)."""
-    from conftest import random_sphere_cloud
+    from helpers import random_sphere_cloud
 
     from hybrid_mesher.pivot import ball_pivot
     from hybrid_mesher.spacing import estimate_spacing_profile

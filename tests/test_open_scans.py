@@ -13,7 +13,7 @@ import numpy as np
 import plyfile
 import pytest
 from click.testing import CliRunner
-from conftest import random_sphere_cloud, vertex_array, write_ply_file
+from helpers import random_sphere_cloud, vertex_array, write_ply_file
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -193,11 +193,12 @@ def test_the_report_says_which_rule_was_used():
 
 
 def test_orient_and_viewpoint_must_agree():
-    with pytest.raises(ConfigError, match="contradicts --viewpoint"):
+    with pytest.raises(ConfigError, match="^orient up contradicts viewpoint") as e:
         Settings(orient="up", viewpoint=(0.0, 0.0, 1.0))
-    with pytest.raises(ConfigError, match="needs --viewpoint"):
+    assert e.value.said_with(lambda name: "--" + name).startswith("--orient up contradicts --viewpoint")
+    with pytest.raises(ConfigError, match="needs viewpoint"):
         Settings(orient="viewpoint")
-    with pytest.raises(ConfigError, match="--orient must be one of"):
+    with pytest.raises(ConfigError, match="^orient must be one of"):
         Settings(orient="down")
 
 

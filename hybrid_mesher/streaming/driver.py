@@ -18,43 +18,27 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from .. import __version__, core
-from ..core import ProgressCallback
+from .. import core
 from ..config import Settings
-from ..errors import ConfigError, InputError, OutputError, ReconstructionError
-from ..files import check_output_path, output_vertices
+from ..errors import ConfigError, InputError, OutputError, OutputIsInputError, literal
+from ..files import check_output_path, header_comments, output_vertices
 from ..io.chunked import DEFAULT_CHUNK_POINTS, PlyVertexSource
 from ..io.filters import PointFilter
 from ..io.inputs import open_source
 from ..io.ply_writer import PlyMeshWriter, output_target
+from ..normals_policy import NormalsPolicy
 from ..spacing import log_chosen_diameter
-from ..stats import PeakMemoryMonitor, RunStats, RunTimer
+from ..stats import PeakMemoryMonitor, ProgressCallback, RunStats, RunTimer
 from .bounds import Bounds, scan_bounds
 from .executors import ProcessSliceExecutor, SliceExecutor
 from .orientation import OrientationVotes, orientation_rule
-from .plan import (
-    BASELINE_BYTES,
-    BYTES_PER_POINT,
-    MIN_CORE_OVERLAPS,
-    OVERLAP_DIAMETERS,
-    SlicePlan,
-    default_memory_limit,
-    plan_run,
-    run_centre,
-)
+from .plan import BASELINE_BYTES, BYTES_PER_POINT, MIN_CORE_OVERLAPS, OVERLAP_DIAMETERS, SlicePlan
+from .plan import default_memory_limit, plan_run, run_centre
 from .sampling import estimate_spacing_streaming
 from .scheduler import TaskGraph
 from .tasks import MeshResult, NormalsMode, NormalsResult, SliceTask, mesh_task, normals_task
-from .workspace import (
-    FACE_CHUNK,
-    FaceSpool,
-    SliceFile,
-    Workspace,
-    WorkspaceError,
-    bucket_points,
-    check_free_space,
-    slice_workspace,
-)
+from .workspace import FACE_CHUNK, FaceSpool, SliceFile, Workspace, WorkspaceError, bucket_points, check_free_space
+from .workspace import slice_workspace
 
 __all__ = ["ProgressCallback", "StreamStats", "mesh_file_streaming", "needs_streaming"]
 
@@ -292,7 +276,7 @@ def _mesh_into_writer(source: PlyVertexSource, bounds: Bounds, out_path: Path, b
             nonfinite = _copy_vertices(source, bounds, writer, chunk_points)
         _mesh_slices(source.name, base, files, runner, writer, nonfinite, stats, timer, progress, after_slice)
         if writer.faces_written == 0:  # (inside: the output is discarded)
-            raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
+            raise core.no_triangle_error(source.name, stats.diameters)
     return writer.faces_written
 
 
@@ -385,7 +369,7 @@ def mesh_file_streaming(
     """
     settings = settings or Settings()
     if int(workers) != workers or workers < 1:
-        raise ConfigError(f"--workers must be a positive integer, got {workers!r}")
+        raise ConfigError.naming(f"$workers must be a positive integer, got {literal(repr(workers))}")
     timer, stats = RunTimer(), StreamStats()
     _check_paths(input_path, output_path)
     options = _Options(n_slices, memory_limit, int(workers), ascii, chunk_points, progress, after_slice,
@@ -415,7 +399,7 @@ def _check_paths(input_path: str | Path, output_path: str | Path) -> None:
     """
     try:
         if Path(output_path).resolve() == Path(input_path).resolve():
-            raise OutputError(f"{output_path}: output path is the input file")
+            raise OutputIsInputError.of(output_path, "output path is the input file")
     except OSError:
         pass
     check_output_path(input_path, output_path)
@@ -449,15 +433,13 @@ def _read_bounds(input_path: str | Path, settings: Settings, stats: StreamStats,
         for name in getattr(source, "list_properties", ()):  # (as read_cloud says it in core)
             logger.warning("%s: vertex list property '%s' is not carried over to the output", source.name, name)
         bounds = scan_bounds(source, options.chunk_points)
-    if settings.normals == "input" and not source.has_normals:
-        raise InputError(f"{source.name}: --normals input was given but the input has no normals (nx, ny, nz)")
-    use_normals = source.has_normals and settings.normals != "estimate"
-    if use_normals and bounds.bad_normals:
-        problem = f"{bounds.bad_normals} input normals are zero or not finite"
-        if settings.normals == "input":
-            raise InputError(f"{source.name}: --normals input was given but {problem}")
-        logger.warning("%s: %s; estimating all normals", source.name, problem)
-        use_normals = False  # as in core: all of them estimated
+    policy = NormalsPolicy.from_settings(settings)
+    try:
+        use_normals = policy.uses_input(source.has_normals)
+    except InputError as e:
+        raise e.at(source.name) from None
+    # as in core: all of them estimated when some are unusable
+    use_normals = use_normals and policy.input_usable(bounds.bad_normals, source.name)
     stats.points = bounds.n_points
     stats.points_filtered = getattr(source, "n_filtered", 0)
     stats.points_dropped = bounds.n_nonfinite
@@ -565,7 +547,7 @@ def _mesh_in_workspace(source: PlyVertexSource, bounds: Bounds, out_path: Path, 
         workspace = Workspace(work)
         base = SliceTask(0, plan, files[0], workspace, settings, normals_mode, runner.threads,
                          add_normals=not source.has_normals, centre=run_centre(bounds))
-        comments = [f"generated by hybrid_mesher {__version__}"]
+        comments = header_comments()
         if source.has_normals:
             stats.triangles = _mesh_into_writer(
                 source, bounds, out_path, base, files, runner, stats, timer, options.progress, options.after_slice,
@@ -581,7 +563,7 @@ def _mesh_in_workspace(source: PlyVertexSource, bounds: Bounds, out_path: Path, 
         finally:
             spool.close()
         if spool.faces_written == 0:
-            raise ReconstructionError(f"{source.name}: {core.no_triangle_message(stats.diameters)}")
+            raise core.no_triangle_error(source.name, stats.diameters)
         with timer.phase("write"):
             stats.triangles = _write_with_normals(
                 source, bounds, out_path, workspace, plan.n_slices, spool, options.ascii, comments,
