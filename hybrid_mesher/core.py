@@ -507,7 +507,7 @@ def _pivot_and_fill(
     pivoted = pivot_surface(local, along, diameters, settings, initial_faces=prepared.local_faces(initial_faces),
                             rotate_ball=rotate_ball, workers=workers, progress=progress)
     stats.pivot_time_s = time.perf_counter() - t0
-    stats.passes = [PassStats(p.diameter, p.triangles_added, p.seeds, p.points_reached) for p in pivoted.passes]
+    stats.passes = list(pivoted.passes)
     faces, n_boundary, boundary_vertices = pivoted.faces, pivoted.boundary_edges, pivoted.boundary_vertices
     del pivoted
     t0 = time.perf_counter()

@@ -81,9 +81,9 @@ def _warm_up_pivot() -> None:
     try:
         from . import kernels
         from .fragments import warm_up as warm_up_fragments
-        from .pivot import _run_pass, warm_up
+        from .pivot import run_pass, warm_up
 
-        if not kernels.dispatcher_is_cached(_run_pass):
+        if not kernels.dispatcher_is_cached(run_pass):
             return
         with kernels.quiet_thread():  # its tiny passes are not the run's
             warm_up()  # (not the kernel for given faces: loaded when needed)

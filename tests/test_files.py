@@ -201,7 +201,7 @@ def test_the_background_warm_up_compiles_nothing_on_a_first_run(tmp_path, stub, 
     points, _ = sphere_cloud(25)
     mesh_file(write_ply_file(tmp_path / "in.ply", vertex_array(points)), tmp_path / "a.ply")
     files_module._warm_up_thread.join(10.0)
-    assert asked == [pivot_module._run_pass] and tried == []
+    assert asked == [pivot_module.run_pass] and tried == []
 
 
 def test_a_failing_warm_up_changes_nothing(tmp_path, stub, monkeypatch, caplog):

@@ -28,7 +28,4 @@ lists), :mod:`.grid` (the spatial grid), :mod:`.order` (the cloud in cell order)
 from .driver import MAX_REGIONS, REGION_POINTS, PivotPass, PivotResult, ball_pivot, warm_up
 from .passes import run_pass
 
-#: the pass kernel under its former name (callers that check whether it is cached)
-_run_pass = run_pass
-
 __all__ = ["MAX_REGIONS", "REGION_POINTS", "PivotPass", "PivotResult", "ball_pivot", "run_pass", "warm_up"]

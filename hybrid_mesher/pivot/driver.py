@@ -13,20 +13,14 @@ import numpy as np
 
 from ..config import Settings
 from .fronts import Front, edge_capacity, face_capacity, front_pass, load_front_faces, merge_fronts
+from ..stats import PassStats
 from .grid import MAX_BLOCK_POINTS, Grid, build_grid
 from .order import cell_sorted, permute_rows, renumber
 
 logger = logging.getLogger(__name__)
 
-@dataclass(frozen=True)
-class PivotPass:
-    """Statistics of one pivoting pass."""
-
-    diameter: float
-    triangles_added: int
-    seeds: int
-    #: points this pass gave their first face
-    points_reached: int = 0
+#: statistics of one pivoting pass (the record the run's report lists)
+PivotPass = PassStats
 
 
 @dataclass(frozen=True)
