@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from .geometry import triangle_edges
 from .hashing import hash_slot, key_in_sorted
 from .kernels import JIT_HELPER, JIT_KERNEL, JIT_TYPED_HELPER
-from .topology import faces_touching, half_edge_twins, vertex_mask
+from .topology import face_adjacency, faces_touching, vertex_mask
 
 logger = logging.getLogger(__name__)
 
@@ -84,23 +84,6 @@ class InsertResult:
         """Candidates per outcome, by name."""
         c = np.bincount(self.status.astype(np.int64), minlength=len(_STATUS_NAMES))
         return {name: int(c[code]) for code, name in _STATUS_NAMES.items()}
-
-
-def _face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """Face across each edge ``faces[f, k] -> faces[f, (k + 1) % 3]``, -1 for none.
-
-    Only edges shared by exactly two faces with opposite directions are linked; edges
-    of a non-manifold or inconsistently oriented spot count as boundary, so no split or
-    flip ever crosses them.
-    """
-    f = np.asarray(faces, dtype=np.int64)
-    m = len(f)
-    if m == 0:
-        return np.zeros((0, 3), np.int32)
-    a = f.ravel()  # half-edge 3 f + k
-    b = f[:, [1, 2, 0]].ravel()
-    twin = half_edge_twins(a * n_vertices + b, b * n_vertices + a)
-    return np.where(twin >= 0, twin // 3, -1).reshape(m, 3).astype(np.int32)
 
 
 #: the mesh indexed around the points to insert reaches this many typical edge lengths
@@ -173,12 +156,12 @@ def _in_cells(points, vertices, lo, cell, dims, wanted):
 
 
 def _work_adjacency(faces: np.ndarray, rows: np.ndarray, ring: np.ndarray, n_vertices: int) -> np.ndarray:
-    """:func:`_face_adjacency` of ``faces[rows]`` as part of the whole mesh: (w, 3) int32
+    """:func:`~hybrid_mesher.topology.face_adjacency` of ``faces[rows]`` as part of the whole mesh: (w, 3) int32
     positions in ``rows``, -1 for a boundary edge, -2 for an edge shared with a face outside
     ``rows`` (the edge of the indexed part: not to be crossed or split)."""
     if len(rows) == len(faces):
-        return _face_adjacency(faces, n_vertices)
-    across = _face_adjacency(faces[ring], n_vertices)  # positions in ``ring``
+        return face_adjacency(faces, n_vertices)
+    across = face_adjacency(faces[ring], n_vertices)  # positions in ``ring``
     position = np.full(len(ring), -2, np.int64)
     in_rows = np.searchsorted(ring, rows)  # rows is a subset of ring
     position[in_rows] = np.arange(len(rows))
