@@ -91,6 +91,25 @@ def plane_grid_cloud(
     return points, normals
 
 
+def plane_grid_mesh(coordinates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A square grid at z = 0 with ``coordinates`` (k,) along x and along y, triangulated.
+
+    Returns
+    -------
+    points : (k * k, 3) float64
+        Point ``i * k + j`` at ``(coordinates[i], coordinates[j], 0)``.
+    faces : (2 (k - 1)^2, 3) int64
+        Two triangles per cell, facing +z.
+    """
+    k = len(coordinates)
+    x, y = np.meshgrid(coordinates, coordinates, indexing="ij")
+    points = np.column_stack([x.ravel(), y.ravel(), np.zeros(k * k)])
+    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1), indexing="ij")
+    v = (i * k + j).ravel()
+    faces = np.concatenate([np.column_stack([v, v + k, v + k + 1]), np.column_stack([v, v + k + 1, v + 1])])
+    return points, faces
+
+
 def random_sphere_cloud(n: int = 10000, radius: float = 1.0, noise: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Independent, area-uniform random points on a sphere (a Poisson-like sample, as
     resampled and merged scans are), optionally moved along the normal by Gaussian noise of

@@ -7,6 +7,8 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from helpers import plane_grid_mesh
+
 from hybrid_mesher.core import insert_unreached, take_fragments
 from hybrid_mesher.fragments import FRAGMENT_MAX_FACES, fragment_faces
 from hybrid_mesher.topology import mesh_report
@@ -14,13 +16,7 @@ from hybrid_mesher.topology import mesh_report
 
 def _plane(k: int = 30) -> tuple[np.ndarray, np.ndarray]:
     """A k x k lattice of the unit square at z = 0 and its 2 (k - 1)^2 faces, facing +z."""
-    t = np.linspace(0.0, 1.0, k)
-    x, y = np.meshgrid(t, t, indexing="ij")
-    points = np.column_stack([x.ravel(), y.ravel(), np.zeros(k * k)])
-    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1), indexing="ij")
-    a = (i * k + j).ravel()
-    faces = np.concatenate([np.column_stack([a, a + k, a + k + 1]), np.column_stack([a, a + k + 1, a + 1])])
-    return points, faces
+    return plane_grid_mesh(np.linspace(0.0, 1.0, k))
 
 
 def _with_triangle(points, faces, corners):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import random_sphere_cloud, random_torus_cloud, sphere_cloud
+from helpers import plane_grid_mesh, random_sphere_cloud, random_torus_cloud, sphere_cloud
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -193,13 +193,7 @@ def test_points_far_from_every_face_are_not_inserted():
 
 def _flat_grid(k: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """A k x k unit grid in the plane z = 0, two triangles per cell facing +z."""
-    g = np.arange(k, dtype=np.float64)
-    x, y = np.meshgrid(g, g, indexing="ij")
-    points = np.column_stack([x.ravel(), y.ravel(), np.zeros(k * k)])
-    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1), indexing="ij")
-    v = (i * k + j).ravel()
-    faces = np.concatenate([np.column_stack([v, v + k, v + k + 1]), np.column_stack([v, v + k + 1, v + 1])])
-    return points, faces
+    return plane_grid_mesh(np.arange(k, dtype=np.float64))
 
 
 def test_a_point_just_below_a_vertex_is_inserted_without_folding_the_surface():
