@@ -380,24 +380,12 @@ def estimate_normals(
 
     Parameters
     ----------
-    points : (n, 3) float64
-        Point coordinates.
-    k : int
-        Neighbours besides the point itself, for both PCA and the orientation graph.
-    viewpoint : (3,) float64, optional
-        Scanner position; when given every normal faces it.
-    orient : {"auto", "up", "outward", "viewpoint"}
-        The orientation rule without a viewpoint: ``auto`` faces open surfaces up and
-        closed ones outwards.
-    workers : int
-        Threads; -1 uses all cores.
+    points, k, viewpoint, orient, workers, reference
+        As in :func:`estimate_oriented_normals`.
     return_pieces : bool
         Also return the piece of each point: the connected parts of the neighbour graph
         within which the orientation is consistent (with a viewpoint, each point is its
         own piece).
-    reference : ((f,) int, (f, 3) float64), optional
-        Rows whose orientation is already decided and a normal giving each one's side;
-        see :func:`orient_normals_mst`. Used by the ``outward`` rule only.
 
     Returns
     -------

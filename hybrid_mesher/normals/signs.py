@@ -331,24 +331,14 @@ def continue_orientation(
 
     Parameters
     ----------
-    points : (n, 3) float64
-        Point coordinates.
-    normals : (n, 3) float64
-        Oriented normals (need not be unit length).
+    points, normals, k, workers
+        As in :func:`orient_normals_mst` (here ``normals`` are already oriented).
     kept : (n,) bool
         Rows whose sign is decided.
-    k : int
-        Neighbours per point in the graph.
     rule : {"outward", "up"}
         The rule the normals were oriented by.
-    workers : int
-        Threads; -1 uses all cores.
 
-    Returns
-    -------
-    (n, 3) float64
-        ``normals`` with some rows negated; lengths are unchanged. Raises as
-        :func:`orient_normals_mst`.
+    Returns and raises as :func:`orient_normals_mst`.
     """
     p, v, k = _checked(points, normals, k)
     kept = np.asarray(kept, bool)
@@ -454,22 +444,7 @@ def orient_normals_up(points: np.ndarray, normals: np.ndarray, k: int = 16, *, w
     the side of the ground or roof it joins. A piece of the graph with no such normal
     faces up on balance (the sum of its ``n_z`` is not negative).
 
-    Parameters
-    ----------
-    points : (n, 3) float64
-        Point coordinates.
-    normals : (n, 3) float64
-        Normals to orient (any sign; need not be unit length).
-    k : int
-        Neighbours per point in the graph.
-    workers : int
-        Threads; -1 uses all cores.
-
-    Returns
-    -------
-    (n, 3) float64
-        ``normals`` with some rows negated; lengths are unchanged. Raises as
-        :func:`orient_normals_mst`.
+    Parameters, returns and raises as :func:`orient_normals_mst` (without ``reference``).
     """
     p, v, k = _checked(points, normals, k)
     if len(p) == 0:
@@ -496,7 +471,7 @@ def orient_normals_towards(points: np.ndarray, normals: np.ndarray, viewpoint: n
     Raises
     ------
     InputError
-        ``points`` or ``normals`` have the wrong shape or non-finite values.
+        As :func:`orient_normals_mst`.
     ConfigError
         ``viewpoint`` is not three finite numbers.
     """
