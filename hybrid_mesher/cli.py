@@ -15,7 +15,7 @@ import signal
 import sys
 import threading
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -190,6 +190,23 @@ def _said(e: HybridMesherError) -> str:
     return _one_line(e.said_with(_flag))
 
 
+def _path_option(*names: str, help: str, **path: bool) -> Callable[[Callable], Callable]:
+    """An option naming a file or folder: a string, not opened here; None when not given.
+
+    ``path`` are :class:`click.Path` checks (``file_okay``, ``dir_okay``)."""
+    return click.option(*names, type=click.Path(path_type=str, **path), default=None, help=help)
+
+
+def _text_option(name: str, metavar: str, help: str) -> Callable[[Callable], Callable]:
+    """An option taking a string that the library parses (None when not given)."""
+    return click.option(name, type=str, default=None, metavar=metavar, help=help)
+
+
+def _choice_option(name: str, choices: tuple[str, ...], default: str, help: str) -> Callable[[Callable], Callable]:
+    """An option taking one of ``choices``, its default shown in the help."""
+    return click.option(name, type=click.Choice(choices), default=default, show_default=True, help=help)
+
+
 @click.command(
     name="hybrid-mesh",
     context_settings={"help_option_names": ["-h", "--help"]},
@@ -199,14 +216,7 @@ def _said(e: HybridMesherError) -> str:
     "peak memory exceeded --memory-limit; 130 interrupted (SIGINT); 143 terminated (SIGTERM).",
 )
 @click.argument("input_paths", metavar="INPUT...", nargs=-1, type=click.Path(dir_okay=True, path_type=str))
-@click.option(
-    "-o",
-    "--output",
-    "output_path",
-    default=None,
-    type=click.Path(path_type=str),
-    help="Output PLY mesh (written only when complete).",
-)
+@_path_option("-o", "--output", "output_path", help="Output PLY mesh (written only when complete).")
 @click.option(
     "--diameter",
     type=float,
@@ -219,12 +229,11 @@ def _said(e: HybridMesherError) -> str:
     default=None,
     help=f"Largest ball diameter of the growing passes [default: {Settings.DEFAULT_MAX_DIAMETER_FACTOR:g} x diameter].",
 )
-@click.option(
+@_choice_option(
     "--normals",
-    type=click.Choice(NORMAL_MODES),
-    default="auto",
-    show_default=True,
-    help="auto: use the input's nx,ny,nz if present, else estimate; input: require them; estimate: ignore them.",
+    NORMAL_MODES,
+    "auto",
+    "auto: use the input's nx,ny,nz if present, else estimate; input: require them; estimate: ignore them.",
 )
 @click.option(
     "--viewpoint",
@@ -232,21 +241,19 @@ def _said(e: HybridMesherError) -> str:
     default=None,
     help="Orient the normals towards this scanner position (implies --orient viewpoint).",
 )
-@click.option(
+@_choice_option(
     "--orient",
-    type=click.Choice(ORIENT_MODES),
-    default="auto",
-    show_default=True,
-    help="Which way estimated normals and faces point: up (the sensor side of terrain and scenes scanned from "
+    ORIENT_MODES,
+    "auto",
+    "Which way estimated normals and faces point: up (the sensor side of terrain and scenes scanned from "
     "above), outward (closed objects), viewpoint (towards --viewpoint); auto: up for an open surface, outward "
     "for a closed one.",
 )
-@click.option(
+@_choice_option(
     "--height-field",
-    type=click.Choice(("auto", "on", "off")),
-    default="auto",
-    show_default=True,
-    help="Mesh the cloud as a height field seen from above (every face facing up); auto: under the up rule, "
+    ("auto", "on", "off"),
+    "auto",
+    "Mesh the cloud as a height field seen from above (every face facing up); auto: under the up rule, "
     "when it is much wider than high and few of its normals are steep (aerial tiles).",
 )
 @click.option(
@@ -279,54 +286,35 @@ def _said(e: HybridMesherError) -> str:
     help="Processes meshing slices at the same time in a streamed run (the memory limit covers them all), "
     "threads meshing regions of a large cloud in core; with --slices fixed the output does not depend on it.",
 )
-@click.option(
+@_text_option(
     "--scheduler",
-    "scheduler",
-    type=str,
-    default=None,
-    metavar="tcp://HOST:PORT",
-    help="Mesh the slices on the workers of this running Dask scheduler (streamed path; needs "
+    "tcp://HOST:PORT",
+    "Mesh the slices on the workers of this running Dask scheduler (streamed path; needs "
     "hybrid-mesher[dask] and a --workspace every worker sees at the same path).",
 )
-@click.option(
+@_text_option(
     "--cluster",
-    "cluster",
-    type=str,
-    default=None,
-    metavar="local:N",
-    help="Mesh the slices on a Dask LocalCluster of N single-threaded worker processes started on this machine "
+    "local:N",
+    "Mesh the slices on a Dask LocalCluster of N single-threaded worker processes started on this machine "
     "(streamed path; needs hybrid-mesher[dask]).",
 )
-@click.option(
-    "--workspace",
-    "workspace",
-    type=click.Path(file_okay=False, path_type=str),
-    default=None,
-    help="Folder for the slice files of a streamed run [default: the output's folder].",
+@_path_option(
+    "--workspace", file_okay=False, help="Folder for the slice files of a streamed run [default: the output's folder]."
 )
-@click.option(
-    "--stats-json",
-    "stats_json",
-    type=click.Path(dir_okay=False, path_type=str),
-    default=None,
-    help="Also write the run report as JSON to this file (written when the mesh is).",
+@_path_option(
+    "--stats-json", dir_okay=False, help="Also write the run report as JSON to this file (written when the mesh is)."
 )
-@click.option(
+@_text_option(
     "--classes",
-    "classes",
-    type=str,
-    default=None,
-    metavar="LIST",
-    help="Keep only points of these ASPRS classes: numbers and/or names, comma-separated (2,9 or ground,water); "
+    "LIST",
+    "Keep only points of these ASPRS classes: numbers and/or names, comma-separated (2,9 or ground,water); "
     "reads the 'classification' of LAS/LAZ points (or PLY vertices).",
 )
-@click.option(
+@_choice_option(
     "--returns",
-    "returns",
-    type=click.Choice(RETURN_MODES),
-    default="all",
-    show_default=True,
-    help="Keep only first or last returns (LAS/LAZ return_number, number_of_returns).",
+    RETURN_MODES,
+    "all",
+    "Keep only first or last returns (LAS/LAZ return_number, number_of_returns).",
 )
 @click.option(
     "--warm-up",
