@@ -1,12 +1,18 @@
-"""Small compiled geometry shared by the pivoting and the scan-set kernels."""
+"""Small compiled geometry shared by the kernels (pivoting, point insertion, boundary walks, scan sets)."""
 
 from __future__ import annotations
 
 import numba
 
-from .kernels import JIT_TYPED_HELPER
+from .kernels import JIT_HELPER, JIT_TYPED_HELPER
 
-__all__ = ["triangle_edges"]
+__all__ = ["cross", "in_plane", "triangle_edges"]
+
+
+@numba.njit(**JIT_HELPER)
+def cross(ax, ay, az, bx, by, bz):
+    """The cross product ``a x b`` of two vectors given by their components."""
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
 
 @numba.njit("(float64[:, ::1], int64, int64, int64)", **JIT_TYPED_HELPER)
@@ -25,4 +31,13 @@ def triangle_edges(P, i, j, k):
     bx = P[k, 0] - P[i, 0]
     by = P[k, 1] - P[i, 1]
     bz = P[k, 2] - P[i, 2]
-    return ax, ay, az, bx, by, bz, ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    nx, ny, nz = cross(ax, ay, az, bx, by, bz)
+    return ax, ay, az, bx, by, bz, nx, ny, nz
+
+
+@numba.njit(**JIT_HELPER)
+def in_plane(x, y, z, nx, ny, nz):
+    """The part of the vector ``(x, y, z)`` in the plane through 0 with unit normal ``n``:
+    ``v - (v . n) n``."""
+    h = x * nx + y * ny + z * nz
+    return x - h * nx, y - h * ny, z - h * nz

@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import numba
 import numpy as np
 
+from .geometry import cross, in_plane
 from .hashing import table_slot
 from .kernels import JIT_HELPER, JIT_KERNEL
 
@@ -210,12 +211,8 @@ def boundary_edges(faces: np.ndarray, n_vertices: int) -> np.ndarray:
 
 
 def boundary_loops(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    """Label boundary half-edges by connected boundary component.
-
-    Parameters
-    ----------
-    faces : (m, 3) int
-    n_vertices : int
+    """Label boundary half-edges by connected boundary component; ``faces`` and
+    ``n_vertices`` as in :func:`boundary_edges`.
 
     Returns
     -------
@@ -277,17 +274,8 @@ class MeshReport:
 
 
 def mesh_report(faces: np.ndarray, n_vertices: int) -> MeshReport:
-    """Count the topological defects of a triangle mesh.
-
-    Parameters
-    ----------
-    faces : (m, 3) int
-    n_vertices : int
-
-    Returns
-    -------
-    MeshReport
-    """
+    """Count the topological defects of the triangle mesh ``faces`` ((m, 3) int) over
+    ``n_vertices`` vertices, as a :class:`MeshReport`."""
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     bad = ((f < 0) | (f >= n_vertices)).any(axis=1)
     f = f[~bad]
@@ -376,10 +364,7 @@ def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_are
     ax = vpos[u, 0] - vpos[v, 0]
     ay = vpos[u, 1] - vpos[v, 1]
     az = vpos[u, 2] - vpos[v, 2]
-    h = ax * nx + ay * ny + az * nz
-    ax = ax - h * nx
-    ay = ay - h * ny
-    az = az - h * nz
+    ax, ay, az = in_plane(ax, ay, az, nx, ny, nz)
     best = -1
     best_turn = 10.0
     for q in range(out_ptr[v], out_ptr[v + 1]):
@@ -390,13 +375,8 @@ def _next_by_angle(cur, start, used, b_from, b_to, out_ptr, out_ids, vpos, b_are
         bx = vpos[w, 0] - vpos[v, 0]
         by = vpos[w, 1] - vpos[v, 1]
         bz = vpos[w, 2] - vpos[v, 2]
-        h = bx * nx + by * ny + bz * nz
-        bx = bx - h * nx
-        by = by - h * ny
-        bz = bz - h * nz
-        cx = ay * bz - az * by
-        cy = az * bx - ax * bz
-        cz = ax * by - ay * bx
+        bx, by, bz = in_plane(bx, by, bz, nx, ny, nz)
+        cx, cy, cz = cross(ax, ay, az, bx, by, bz)
         ccw = math.atan2(cx * nx + cy * ny + cz * nz, ax * bx + ay * by + az * bz)
         turn = -ccw if ccw < 0.0 else 2.0 * math.pi - ccw  # clockwise angle in (0, 2 pi]
         if turn < best_turn:

@@ -8,7 +8,7 @@ import math
 import numba
 import numpy as np
 
-from ..geometry import triangle_edges
+from ..geometry import cross, in_plane, triangle_edges
 from ..kernels import JIT_HELPER
 from .edges import find_edge, on_front
 from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of
@@ -108,15 +108,10 @@ def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
         ny = -ny
         nz = -nz
     # corner sides in the tangent plane; the corner is convex and turns a -> b around n
-    ha = ax * nx + ay * ny + az * nz
-    ax -= ha * nx
-    ay -= ha * ny
-    az -= ha * nz
-    hb = bx * nx + by * ny + bz * nz
-    bx -= hb * nx
-    by -= hb * ny
-    bz -= hb * nz
-    if nx * (ay * bz - az * by) + ny * (az * bx - ax * bz) + nz * (ax * by - ay * bx) <= 0.0:
+    ax, ay, az = in_plane(ax, ay, az, nx, ny, nz)
+    bx, by, bz = in_plane(bx, by, bz, nx, ny, nz)
+    cx, cy, cz = cross(ax, ay, az, bx, by, bz)
+    if nx * cx + ny * cy + nz * cz <= 0.0:
         return True  # corner degenerate or reflex in projection: nothing to compare
     e = vhead[v]
     while e >= 0:
