@@ -20,7 +20,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import triangle_edges
+from .geometry import cross, in_plane, triangle_edges
 from .hashing import hash_slot, key_in_sorted
 from .kernels import JIT_HELPER, JIT_KERNEL, JIT_TYPED_HELPER
 from .topology import face_adjacency, faces_touching, vertex_mask
@@ -311,17 +311,9 @@ def _relink(faces, nbr, g, u, w, new):
 def _tangent_angle(P, x, u, w, mx, my, mz):
     """Angle at x of triangle (x, u, w) projected on the plane with unit normal m."""
     ax, ay, az, bx, by, bz, _, _, _ = triangle_edges(P, x, u, w)
-    h = ax * mx + ay * my + az * mz
-    ax -= h * mx
-    ay -= h * my
-    az -= h * mz
-    h = bx * mx + by * my + bz * mz
-    bx -= h * mx
-    by -= h * my
-    bz -= h * mz
-    cx = ay * bz - az * by
-    cy = az * bx - ax * bz
-    cz = ax * by - ay * bx
+    ax, ay, az = in_plane(ax, ay, az, mx, my, mz)
+    bx, by, bz = in_plane(bx, by, bz, mx, my, mz)
+    cx, cy, cz = cross(ax, ay, az, bx, by, bz)
     return math.atan2(abs(cx * mx + cy * my + cz * mz), ax * bx + ay * by + az * bz)
 
 
@@ -374,6 +366,42 @@ def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
     _edge_remove(table, _edge_key(np.int64(u), np.int64(w), n))
     _edge_add(table, fill, _edge_key(np.int64(x), np.int64(y), n))
     return g
+
+
+@numba.njit(**JIT_HELPER)
+def _fan_agrees(P, a, b, c, q, rx, ry, rz, min_cos):
+    """Whether the three faces that split face (a, b, c) at q all face r (see :func:`_agrees`)."""
+    return (
+        _agrees(P, a, b, q, rx, ry, rz, min_cos)
+        and _agrees(P, b, c, q, rx, ry, rz, min_cos)
+        and _agrees(P, c, a, q, rx, ry, rz, min_cos)
+    )
+
+
+@numba.njit(**JIT_HELPER)
+def _split_face(faces, nbr, table, fill, n, f, q, f1, stack):
+    """Split face f = (a, b, c) at q (1 -> 3): f becomes (a, b, q), the new rows f1 and
+    f1 + 1 (b, c, q) and (c, a, q); the new edges go into the edge set and the three faces
+    on ``stack``. Returns how many faces are on it."""
+    a = faces[f, 0]
+    b = faces[f, 1]
+    c = faces[f, 2]
+    A = nbr[f, 0]
+    B = nbr[f, 1]
+    C = nbr[f, 2]
+    f2 = f1 + 1
+    _set_face(faces, nbr, f, a, b, q, A, f1, f2)
+    _set_face(faces, nbr, f1, b, c, q, B, f2, f)
+    _set_face(faces, nbr, f2, c, a, q, C, f, f1)
+    _relink(faces, nbr, B, c, b, f1)
+    _relink(faces, nbr, C, a, c, f2)
+    stack[0] = f
+    stack[1] = f1
+    stack[2] = f2
+    _edge_add(table, fill, _edge_key(np.int64(a), np.int64(q), n))
+    _edge_add(table, fill, _edge_key(np.int64(b), np.int64(q), n))
+    _edge_add(table, fill, _edge_key(np.int64(c), np.int64(q), n))
+    return 3
 
 
 @numba.njit(**JIT_KERNEL)
@@ -454,38 +482,14 @@ def _insert_kernel(
             # the second pass splits the inner edge only when the face split would fold
             # (it is the one that never splits the boundary)
             jj = 0 if l0 == lm else (1 if l1 == lm else 2)
-            if nbr[f, (jj + 1) % 3] < 0 or (
-                _agrees(P, a, b, q, rx, ry, rz, cos_new)
-                and _agrees(P, b, c, q, rx, ry, rz, cos_new)
-                and _agrees(P, c, a, q, rx, ry, rz, cos_new)
-            ):
+            if nbr[f, (jj + 1) % 3] < 0 or _fan_agrees(P, a, b, c, q, rx, ry, rz, cos_new):
                 small = 0
         if small == 0:
-            if not (
-                _agrees(P, a, b, q, rx, ry, rz, cos_new)
-                and _agrees(P, b, c, q, rx, ry, rz, cos_new)
-                and _agrees(P, c, a, q, rx, ry, rz, cos_new)
-            ):
+            if not _fan_agrees(P, a, b, c, q, rx, ry, rz, cos_new):
                 status[t] = FOLD
                 continue
-            A = nbr[f, 0]
-            B = nbr[f, 1]
-            C = nbr[f, 2]
-            f1 = nf
-            f2 = nf + 1
+            top = _split_face(faces, nbr, table, fill, n, f, q, nf, stack)
             nf += 2
-            _set_face(faces, nbr, f, a, b, q, A, f1, f2)
-            _set_face(faces, nbr, f1, b, c, q, B, f2, f)
-            _set_face(faces, nbr, f2, c, a, q, C, f, f1)
-            _relink(faces, nbr, B, c, b, f1)
-            _relink(faces, nbr, C, a, c, f2)
-            stack[0] = f
-            stack[1] = f1
-            stack[2] = f2
-            top = 3
-            _edge_add(table, fill, _edge_key(np.int64(a), np.int64(q), n))
-            _edge_add(table, fill, _edge_key(np.int64(b), np.int64(q), n))
-            _edge_add(table, fill, _edge_key(np.int64(c), np.int64(q), n))
         else:
             j = 0 if l0 == lm else (1 if l1 == lm else 2)
             k = (j + 1) % 3
