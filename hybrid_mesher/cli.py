@@ -439,9 +439,9 @@ def _check_usage(ctx: click.Context, o: _Options) -> _Run:
         raise click.UsageError("--slices needs a single input cloud; scan sets are meshed in core", ctx)
     if o.scheduler is not None and o.cluster is not None:
         raise click.UsageError("--scheduler and --cluster exclude each other", ctx)
-    on_dask = "--scheduler" if o.scheduler is not None else "--cluster" if o.cluster is not None else None
+    on_dask = "scheduler" if o.scheduler is not None else "cluster" if o.cluster is not None else None
     if scan_set and on_dask:
-        raise click.UsageError(f"{on_dask} needs a single input cloud; scan sets are meshed in core", ctx)
+        raise click.UsageError(f"{_flag(on_dask)} needs a single input cloud; scan sets are meshed in core", ctx)
     return _Run(input_path, scan_set, on_dask)
 
 

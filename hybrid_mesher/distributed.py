@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import __version__
-from .errors import ConfigError, HybridMesherError, OutputError, ReconstructionError
+from .errors import ConfigError, HybridMesherError, OutputError, ReconstructionError, literal
 from .stats import release_freed_memory_promptly
 from .streaming.executors import WARM_UP_THREAD, first_completed, run_in_worker, sigint_ignored, warm_up
 from .streaming.tasks import SliceTask
@@ -54,7 +54,8 @@ _CLUSTER = re.compile(r"local:([0-9]+)")
 
 
 def require_distributed(option: str) -> None:
-    """Raise the one-line error naming the extra to install when ``distributed`` is missing.
+    """Raise the one-line error naming the extra to install when ``distributed`` is missing;
+    ``option`` is the one that asks for it (``"scheduler"`` or ``"cluster"``).
 
     Raises
     ------
@@ -63,7 +64,7 @@ def require_distributed(option: str) -> None:
     try:
         import distributed  # noqa: F401
     except ImportError:
-        raise HybridMesherError(f"{option} needs dask.distributed: {INSTALL_HINT}") from None
+        raise HybridMesherError.naming(f"${option} needs dask.distributed: {literal(INSTALL_HINT)}") from None
 
 
 def parse_cluster(value: str) -> int:
@@ -76,31 +77,32 @@ def parse_cluster(value: str) -> int:
     """
     m = _CLUSTER.fullmatch(value.strip())
     if m is None or int(m.group(1)) < 1:
-        raise ConfigError(f"--cluster must be local:N with N >= 1 worker processes, got {value!r}")
+        raise ConfigError.naming(f"$cluster must be local:N with N >= 1 worker processes, got {literal(repr(value))}")
     return int(m.group(1))
 
 
 def _worker_check(folder: str, probe: str, version: str) -> str | None:
     """Run on every worker before the slices are: the problem that stops it from taking
     part in the run, or None. The workspace must be the driver's (its probe file is
-    there), writable, and the worker must run the driver's hybrid_mesher version."""
+    there), writable, and the worker must run the driver's hybrid_mesher version. The
+    problem is a :meth:`~hybrid_mesher.errors.HybridMesherError.naming` template."""
     try:
         import hybrid_mesher
     except ImportError:
         return "cannot import hybrid_mesher"
     if hybrid_mesher.__version__ != version:
-        return f"runs hybrid_mesher {hybrid_mesher.__version__}, the driver {version}"
+        return f"runs hybrid_mesher {literal(hybrid_mesher.__version__)}, the driver {literal(version)}"
     if not os.path.isdir(folder):
-        return f"does not see the workspace folder {folder}"
+        return f"does not see the workspace folder {literal(folder)}"
     if not os.path.exists(os.path.join(folder, probe)):
-        return f"sees another folder at {folder} (not the driver's: --workspace must be on a shared filesystem)"
+        return f"sees another folder at {literal(folder)} (not the driver's: $workspace must be on a shared filesystem)"
     mine = os.path.join(folder, f".probe-{uuid.uuid4().hex}")
     try:
         with open(mine, "wb") as f:
             f.write(b"ok")
         os.unlink(mine)
     except OSError as e:
-        return f"cannot write in the workspace folder {folder}: {e.strerror or e}"
+        return f"cannot write in the workspace folder {literal(folder)}: {literal(e.strerror or e)}"
     return None
 
 
@@ -235,7 +237,7 @@ class DaskSliceExecutor:
     # ------------------------------------------------------------------ lifetime
 
     def __enter__(self) -> DaskSliceExecutor:
-        require_distributed("--scheduler" if self.scheduler else "--cluster")
+        require_distributed("scheduler" if self.scheduler else "cluster")
         try:
             self._connect()
             info = self._client.scheduler_info()["workers"]
@@ -296,8 +298,8 @@ class DaskSliceExecutor:
         except (OSError, RuntimeError, TimeoutError) as e:
             # e.g. a script without the ``if __name__ == "__main__":`` guard spawned workers import
             problem = " ".join(str(e).split()) or type(e).__name__
-            raise ReconstructionError(f"--cluster local:{self.local_workers}: cannot start the Dask workers: "
-                                      f"{problem}") from None
+            raise ReconstructionError.naming(f"$cluster local:{self.local_workers}: cannot start the Dask workers: "
+                                             f"{literal(problem)}") from None
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
@@ -357,7 +359,7 @@ class DaskSliceExecutor:
         for address, problem in sorted(answers.items()):
             if problem:
                 # named by the folder the user gave (the run's own folder is inside it)
-                raise OutputError(f"{Path(workspace).parent}: Dask worker {address} {problem}")
+                raise OutputError.naming(f"Dask worker {literal(address)} {problem}", Path(workspace).parent)
 
     def submit(self, fn: Callable, task: SliceTask) -> Future:
         """Start ``fn(task)`` on a worker; the future's result is ``(fn(task), log records)``."""

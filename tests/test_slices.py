@@ -191,8 +191,10 @@ def test_plan_memory_too_small_for_overlap():
     with pytest.raises(ConfigError) as e:
         plan_slices([0, 0, 0], [10, 1, 1], 1_000_000, memory_limit_bytes=1000, bytes_per_point=100, overlap=1.0)
     assert str(e.value) == (
-        "--memory-limit of 1000 bytes is too small: the overlap bands alone (width 1) hold about 200000 points"
+        "memory_limit of 1000 bytes is too small: the overlap bands alone (width 1) hold about 200000 points"
     )
+    # (the command line says the option as its flag)
+    assert e.value.said_with(lambda name: "--" + name.replace("_", "-")).startswith("--memory-limit of 1000 bytes")
 
 
 def test_plan_degenerate_bounds():
@@ -205,11 +207,11 @@ def test_plan_degenerate_bounds():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(n_slices=0), f"--slices must be between 1 and {MAX_SLICES}, got 0"),
+        (dict(n_slices=0), f"n_slices must be between 1 and {MAX_SLICES}, got 0"),
         (dict(overlap=-1.0), "slice overlap must be a finite number >= 0, got -1.0"),
         (dict(overlap=math.nan), "slice overlap must be a finite number >= 0, got nan"),
         (dict(bytes_per_point=0), "bytes per point must be positive, got 0"),
-        (dict(memory_limit_bytes=0), "--memory-limit must be positive, got 0"),
+        (dict(memory_limit_bytes=0), "memory_limit must be positive, got 0"),
     ],
 )
 def test_plan_argument_errors(kwargs, message):
@@ -331,7 +333,7 @@ def test_histogram_plan_fits_memory_limit():
 
 def test_histogram_plan_overlap_too_dense():
     p = clustered_cloud(40_000, seed=2)
-    with pytest.raises(ConfigError, match=r"^--memory-limit of 100000 bytes is too small: an overlap band pair"):
+    with pytest.raises(ConfigError, match=r"^memory_limit of 100000 bytes is too small: an overlap band pair"):
         plan_slices_from_histogram(make_bounds(p), memory_limit_bytes=100_000, bytes_per_point=100, overlap=0.5)
 
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import ORIENT_MODES
-from ..errors import ConfigError
+from ..errors import ConfigError, literal
 from .neighbours import Neighbours, as_points, check_k, pca_core, pca_normals
 from .signs import as_viewpoint, orient_core, orient_normals_towards, prescribed_signs
 
@@ -218,13 +218,13 @@ def check_orient(orient: str, viewpoint: np.ndarray | None) -> str:
         ``outward``.
     """
     if orient not in ORIENT_RULES:
-        raise ConfigError(f"--orient must be one of {', '.join(ORIENT_RULES)}, got {orient!r}")
+        raise ConfigError.naming(f"$orient must be one of {', '.join(ORIENT_RULES)}, got {literal(repr(orient))}")
     if viewpoint is not None:
         if orient not in ("auto", "viewpoint"):
-            raise ConfigError(f"--orient {orient} contradicts --viewpoint (which orients towards the viewpoint)")
+            raise ConfigError.naming(f"$orient {literal(orient)} contradicts $viewpoint (which orients towards the viewpoint)")
         return "viewpoint"
     if orient == "viewpoint":
-        raise ConfigError("--orient viewpoint needs --viewpoint X,Y,Z")
+        raise ConfigError.naming("$orient viewpoint needs $viewpoint X,Y,Z")
     return orient
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import psutil
 
-from ..errors import ConfigError
+from ..errors import ConfigError, literal
 from .bounds import AxisHistogram, Bounds
 
 __all__ = [
@@ -183,9 +183,9 @@ def _check_plan_args(n_points: int, n_slices: int | None, memory_limit_bytes: in
     if n_points < 0:
         raise ConfigError(f"point count must be >= 0, got {n_points}")
     if n_slices is not None and not (1 <= n_slices <= MAX_SLICES):
-        raise ConfigError(f"--slices must be between 1 and {MAX_SLICES}, got {n_slices}")
+        raise ConfigError.naming(f"$n_slices must be between 1 and {MAX_SLICES}, got {literal(n_slices)}")
     if memory_limit_bytes is not None and memory_limit_bytes < 1:
-        raise ConfigError(f"--memory-limit must be positive, got {memory_limit_bytes}")
+        raise ConfigError.naming(f"$memory_limit must be positive, got {literal(memory_limit_bytes)}")
     if not (math.isfinite(bytes_per_point) and bytes_per_point > 0):
         raise ConfigError(f"bytes per point must be positive, got {bytes_per_point!r}")
     if not (math.isfinite(overlap) and overlap >= 0):
@@ -259,14 +259,14 @@ def plan_slices(
             # points per slice ~ n/s (core) + 2 n overlap / length (bands) must fit
             room = memory_limit_bytes / bytes_per_point - 2.0 * n_points * overlap / length
             if room <= 0:
-                raise ConfigError(
-                    f"--memory-limit of {memory_limit_bytes} bytes is too small: the overlap bands alone "
+                raise ConfigError.naming(
+                    f"$memory_limit of {memory_limit_bytes} bytes is too small: the overlap bands alone "
                     f"(width {overlap:g}) hold about {2.0 * n_points * overlap / length:.0f} points"
                 )
             n_slices = math.ceil(n_points / room)
             if n_slices > MAX_SLICES:
-                raise ConfigError(
-                    f"--memory-limit of {memory_limit_bytes} bytes would need {n_slices} slices "
+                raise ConfigError.naming(
+                    f"$memory_limit of {memory_limit_bytes} bytes would need {n_slices} slices "
                     f"(at most {MAX_SLICES})"
                 )
     plan = _make_plan(axis, a, b, a + length * (np.arange(1, n_slices) / n_slices), overlap)
@@ -337,7 +337,7 @@ def _count_for_memory(
     ------
     ConfigError
         The densest window alone does not fit, or no count up to ``widest`` does;
-        ``label`` names the limit in the message.
+        ``label`` names the limit in the message (a :meth:`ConfigError.naming` template).
     """
     cdf_x = hist.edges
     cdf_y = np.concatenate([[0.0], np.cumsum(hist.counts, dtype=np.float64)])
@@ -348,11 +348,11 @@ def _count_for_memory(
             f"an overlap band pair (width {2 * overlap:g})" if min_core == 0 else
             f"the narrowest slice (core {min_core:g} and overlap bands {overlap:g})"
         )
-        raise ConfigError(f"{label} is too small: {what} holds about {densest:.0f} points, room is for {cap:.0f}")
+        raise ConfigError.naming(f"{label} is too small: {what} holds about {densest:.0f} points, room is for {cap:.0f}")
     s = max(2, math.ceil(n / cap))
     while True:
         if s > widest:
-            raise ConfigError(
+            raise ConfigError.naming(
                 f"{label} would need more than {widest} slices with overlap {overlap:g}"
                 + ("" if min_core == 0 else f" and cores at least {min_core:g} wide")
             )
@@ -398,8 +398,9 @@ def plan_slices_from_histogram(
         Smallest core width, >= 0. Fewer slices than ``n_slices`` are planned when
         the axis is shorter than ``n_slices * min_core``.
     limit_label : str, optional
-        How the messages name the memory limit; default
-        ``"--memory-limit of {memory_limit_bytes} bytes"``.
+        How the messages name the memory limit, as a :meth:`ConfigError.naming` template
+        (``$memory_limit`` names the option); default
+        ``"$memory_limit of {memory_limit_bytes} bytes"``.
 
     Returns
     -------
@@ -427,7 +428,7 @@ def plan_slices_from_histogram(
     if n_slices is None:
         n_slices = 1
         if memory_limit_bytes is not None and n * bytes_per_point > memory_limit_bytes:
-            label = limit_label or f"--memory-limit of {memory_limit_bytes} bytes"
+            label = limit_label or f"$memory_limit of {memory_limit_bytes} bytes"
             n_slices = _count_for_memory(hist, n, a, b, memory_limit_bytes / bytes_per_point, overlap, min_core,
                                          widest, interior_edges, label)
     if n_slices > widest:
@@ -485,8 +486,8 @@ def plan_run(bounds: Bounds, overlap: float, n_slices: int | None, limit: int, w
     if slice_memory is not None:
         return _plan_for_workers(bounds, slice_memory, min_slices, common), workers
     if limit <= BASELINE_BYTES:
-        raise ConfigError(
-            f"--memory-limit of {limit} bytes is too small: the program itself needs about "
+        raise ConfigError.naming(
+            f"$memory_limit of {limit} bytes is too small: the program itself needs about "
             f"{BASELINE_BYTES // 2**20} MiB"
         )
     error: ConfigError | None = None
@@ -497,7 +498,7 @@ def plan_run(bounds: Bounds, overlap: float, n_slices: int | None, limit: int, w
         share = max(1, room // w)
         # the planner names the limit the user gave, and the room it leaves a slice (the
         # last try, one process, has the most)
-        label = (f"--memory-limit of {limit} bytes ({share} left for a slice after the program's own "
+        label = (f"$memory_limit of {limit} bytes ({share} left for a slice after the program's own "
                  f"{BASELINE_BYTES // 2**20} MiB)")
         try:
             plan = plan_slices_from_histogram(bounds, memory_limit_bytes=share, limit_label=label, **common)
