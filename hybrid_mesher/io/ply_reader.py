@@ -199,16 +199,39 @@ def _cut_in_last_line(e: Exception, stream: BinaryIO, start: int) -> bool:
     return not line.endswith(b"\n") and not stream.read(1)
 
 
+class _OneElement(io.RawIOBase):
+    """The header of a PLY file of the element ``elt`` alone, then the bytes of ``stream``
+    from where it stands: what :meth:`plyfile.PlyData.read` takes to read that element.
+
+    Reads go to ``stream`` at the size asked, so a binary element read leaves ``stream``
+    right after it. Closing this leaves ``stream`` open."""
+
+    def __init__(self, elt: plyfile.PlyElement, stream: BinaryIO, ply: PlyHeader) -> None:
+        super().__init__()
+        fmt = "ascii" if ply.text else ("binary_big_endian" if ply.byte_order == ">" else "binary_little_endian")
+        # (the element's comments stay out: they are not data)
+        lines = ["ply", f"format {fmt} 1.0", f"element {elt.name} {elt.count}", *map(str, elt.properties),
+                 "end_header", ""]
+        self.head = memoryview("\n".join(lines).encode("ascii"))
+        self.stream = stream
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        if len(self.head):
+            k = min(len(b), len(self.head))
+            b[:k] = self.head[:k]
+            self.head = self.head[k:]
+            return k
+        return self.stream.readinto(b)
+
+
 def _read_element_plyfile(elt: plyfile.PlyElement, stream: BinaryIO, ply: PlyHeader) -> np.ndarray:
-    data_stream = io.TextIOWrapper(stream, "ascii") if ply.text else stream
-    try:
-        # (binary elements without list properties do not come here: they are read by
-        # _read_binary_scalar, never memory-mapped)
-        elt._read(data_stream, ply.text, ply.byte_order, False)
-        return elt.data
-    finally:
-        if ply.text:
-            data_stream.detach()
+    # (binary elements without list properties do not come here: they are read by
+    # _read_binary_scalar, never memory-mapped)
+    with _OneElement(elt, stream, ply) as one:
+        return plyfile.PlyData.read(one, mmap=False)[elt.name].data
 
 
 def _skip_element(elt: plyfile.PlyElement, stream: BinaryIO, ply: PlyHeader) -> None:
