@@ -13,7 +13,10 @@ import numpy as np
 
 from .kernels import JIT_HELPER, JIT_KERNEL
 
-__all__ = ["HASH_MULTIPLIER", "fill_pair_table", "hash_slot", "key_in_sorted", "pair_table_find", "table_slot"]
+__all__ = [
+    "HASH_MULTIPLIER", "fill_pair_table", "hash_slot", "key_in_sorted", "key_set_add", "key_set_find", "key_set_remove",
+    "pair_table_find", "table_slot",
+]
 
 #: Fibonacci hashing multiplier (2^64 / golden ratio)
 HASH_MULTIPLIER = np.uint64(11400714819323198485)
@@ -76,3 +79,74 @@ def pair_table_find(table, key):
         if table[h, 0] == key:
             return number
         h = (h + 1) & mask
+
+
+# A set of int64 keys (>= 0) with deletions (the insertion's edge set): open addressing,
+# -1 empty, -2 deleted. ``fill[0]`` counts the slots ever taken (live or deleted); past
+# 70 % the table is rebuilt from its live keys, which are at most a quarter of it, so
+# every probe sequence ends.
+
+
+@numba.njit(**JIT_HELPER)
+def key_set_find(table, key):
+    """Slot of ``key`` in the key set ``table``, or -1."""
+    mask = table.shape[0] - 1
+    h = hash_slot(key, mask)
+    while True:
+        k = table[h]
+        if k == key:
+            return h
+        if k == -1:
+            return -1
+        h = (h + 1) & mask
+
+
+@numba.njit(**JIT_HELPER)
+def _key_set_put(table, fill, key):
+    """Put ``key`` into the key set (in a deleted slot on its probe path, if any)."""
+    mask = table.shape[0] - 1
+    h = hash_slot(key, mask)
+    free = -1
+    while True:
+        k = table[h]
+        if k == key:
+            return
+        if k == -2 and free < 0:
+            free = h  # reusable once the key is known to be absent
+        if k == -1:
+            if free >= 0:
+                table[free] = key
+            else:
+                table[h] = key
+                fill[0] += 1
+            return
+        h = (h + 1) & mask
+
+
+@numba.njit(**JIT_HELPER)
+def key_set_add(table, fill, key):
+    """Add ``key`` to the key set ``table``, rebuilding it when it is 70 % taken."""
+    _key_set_put(table, fill, key)
+    if fill[0] * 10 > table.shape[0] * 7:
+        m = 0
+        for i in range(table.shape[0]):
+            if table[i] >= 0:
+                m += 1
+        live = np.empty(m, np.int64)  # (a loop, not a compiled array expression)
+        m = 0
+        for i in range(table.shape[0]):
+            if table[i] >= 0:
+                live[m] = table[i]
+                m += 1
+        table[:] = -1
+        fill[0] = 0
+        for i in range(live.shape[0]):
+            _key_set_put(table, fill, live[i])
+
+
+@numba.njit(**JIT_HELPER)
+def key_set_remove(table, key):
+    """Remove ``key`` from the key set ``table`` (nothing when absent)."""
+    slot = key_set_find(table, key)
+    if slot >= 0:
+        table[slot] = -2

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .geometry import cross, in_plane, triangle_edges
-from .hashing import hash_slot, key_in_sorted
+from .hashing import key_in_sorted, key_set_add, key_set_find, key_set_remove
 from .kernels import JIT_HELPER, JIT_KERNEL, JIT_TYPED_HELPER
 from .topology import face_adjacency, faces_touching, vertex_mask
 
@@ -169,73 +169,6 @@ def _work_adjacency(faces: np.ndarray, rows: np.ndarray, ring: np.ndarray, n_ver
     return np.where(mine < 0, mine, position[np.maximum(mine, 0)]).astype(np.int32)
 
 
-# The edge set: open addressing over int64 keys, -1 empty, -2 deleted. ``fill[0]`` counts
-# the slots ever taken (live or deleted); past 70 % the table is rebuilt from its live keys,
-# which are at most a quarter of it, so every probe sequence ends.
-
-
-@numba.njit(**JIT_HELPER)
-def _edge_find(table, key):
-    """Slot of ``key`` in the edge set, or -1."""
-    mask = table.shape[0] - 1
-    h = hash_slot(key, mask)
-    while True:
-        k = table[h]
-        if k == key:
-            return h
-        if k == -1:
-            return -1
-        h = (h + 1) & mask
-
-
-@numba.njit(**JIT_HELPER)
-def _edge_put(table, fill, key):
-    mask = table.shape[0] - 1
-    h = hash_slot(key, mask)
-    free = -1
-    while True:
-        k = table[h]
-        if k == key:
-            return
-        if k == -2 and free < 0:
-            free = h  # reusable once the key is known to be absent
-        if k == -1:
-            if free >= 0:
-                table[free] = key
-            else:
-                table[h] = key
-                fill[0] += 1
-            return
-        h = (h + 1) & mask
-
-
-@numba.njit(**JIT_HELPER)
-def _edge_add(table, fill, key):
-    _edge_put(table, fill, key)
-    if fill[0] * 10 > table.shape[0] * 7:
-        m = 0
-        for i in range(table.shape[0]):
-            if table[i] >= 0:
-                m += 1
-        live = np.empty(m, np.int64)  # (a loop, not a compiled array expression)
-        m = 0
-        for i in range(table.shape[0]):
-            if table[i] >= 0:
-                live[m] = table[i]
-                m += 1
-        table[:] = -1
-        fill[0] = 0
-        for i in range(live.shape[0]):
-            _edge_put(table, fill, live[i])
-
-
-@numba.njit(**JIT_HELPER)
-def _edge_remove(table, key):
-    slot = _edge_find(table, key)
-    if slot >= 0:
-        table[slot] = -2
-
-
 @numba.njit(**JIT_HELPER)
 def _edge_key(a, b, n):
     return (min(a, b) * n + max(a, b)) if a != b else -3
@@ -245,7 +178,7 @@ def _edge_key(a, b, n):
 def _fill_edges(faces, nf, table, fill, n):
     for f in range(nf):
         for k in range(3):
-            _edge_add(table, fill, _edge_key(np.int64(faces[f, k]), np.int64(faces[f, (k + 1) % 3]), n))
+            key_set_add(table, fill, _edge_key(np.int64(faces[f, k]), np.int64(faces[f, (k + 1) % 3]), n))
 
 
 @numba.njit("(float64[:, ::1], int64, int64, int64)", **JIT_TYPED_HELPER)
@@ -353,7 +286,7 @@ def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
         return -1
     if not (_agrees(P, u, y, x, rx, ry, rz, min_cos) and _agrees(P, y, w, x, rx, ry, rz, min_cos)):
         return -1
-    if _edge_find(table, _edge_key(np.int64(x), np.int64(y), n)) >= 0:
+    if key_set_find(table, _edge_key(np.int64(x), np.int64(y), n)) >= 0:
         return -1  # x and y are already joined elsewhere: the flip would duplicate that edge
     A = nbr[f, (k + 1) % 3]  # across w -> x
     B = nbr[f, (k + 2) % 3]  # across x -> u
@@ -363,8 +296,8 @@ def _flip_opposite(P, faces, nbr, table, fill, n, f, x, rx, ry, rz, min_cos):
     _set_face(faces, nbr, g, y, w, x, D, A, f)
     _relink(faces, nbr, C, y, u, f)
     _relink(faces, nbr, A, x, w, g)
-    _edge_remove(table, _edge_key(np.int64(u), np.int64(w), n))
-    _edge_add(table, fill, _edge_key(np.int64(x), np.int64(y), n))
+    key_set_remove(table, _edge_key(np.int64(u), np.int64(w), n))
+    key_set_add(table, fill, _edge_key(np.int64(x), np.int64(y), n))
     return g
 
 
@@ -398,9 +331,9 @@ def _split_face(faces, nbr, table, fill, n, f, q, f1, stack):
     stack[0] = f
     stack[1] = f1
     stack[2] = f2
-    _edge_add(table, fill, _edge_key(np.int64(a), np.int64(q), n))
-    _edge_add(table, fill, _edge_key(np.int64(b), np.int64(q), n))
-    _edge_add(table, fill, _edge_key(np.int64(c), np.int64(q), n))
+    key_set_add(table, fill, _edge_key(np.int64(a), np.int64(q), n))
+    key_set_add(table, fill, _edge_key(np.int64(b), np.int64(q), n))
+    key_set_add(table, fill, _edge_key(np.int64(c), np.int64(q), n))
     return 3
 
 
@@ -532,7 +465,7 @@ def _insert_kernel(
                 stack[2] = g
                 stack[3] = g1
                 top = 4
-                _edge_add(table, fill, _edge_key(np.int64(y), np.int64(q), n))
+                key_set_add(table, fill, _edge_key(np.int64(y), np.int64(q), n))
             else:
                 if g < -1:
                     status[t] = OUTSIDE  # the edge of the indexed part: the mesh goes on beyond it
@@ -550,10 +483,10 @@ def _insert_kernel(
                 stack[0] = f
                 stack[1] = f1
                 top = 2
-            _edge_remove(table, _edge_key(np.int64(u), np.int64(w), n))
-            _edge_add(table, fill, _edge_key(np.int64(u), np.int64(q), n))
-            _edge_add(table, fill, _edge_key(np.int64(w), np.int64(q), n))
-            _edge_add(table, fill, _edge_key(np.int64(x), np.int64(q), n))
+            key_set_remove(table, _edge_key(np.int64(u), np.int64(w), n))
+            key_set_add(table, fill, _edge_key(np.int64(u), np.int64(q), n))
+            key_set_add(table, fill, _edge_key(np.int64(w), np.int64(q), n))
+            key_set_add(table, fill, _edge_key(np.int64(x), np.int64(q), n))
         status[t] = INSERTED
         # Lawson flips around q: every face popped has q as a vertex
         while top > 0:
@@ -580,19 +513,17 @@ def insert_points(
 ) -> InsertResult:
     """Insert points into the triangle mesh they lie on, keeping it manifold and oriented.
 
-    Each candidate (in the order given) is looked at along its own normal: it is located
-    by a walk over the mesh from the face whose centroid is nearest (among the nearest
-    few, the first facing the same way), then inserted by splitting the face it falls in,
-    or the edge it falls on; the edges around it are then flipped until Delaunay in its
-    tangent plane. Every new face must face the point's normal (within
-    ``acos(min_cos)``), so no insertion folds the surface over. The points left out by
-    that rule (just above or below a vertex, or beside an edge, as noise along the normal
-    puts them) are tried again once all others are in, by a split whose new faces need
-    only face the point's side of the surface (``LAST_MIN_COS``): they may stand steep,
-    but seen along the point's normal the surface still does not fold. Splits and flips never
-    create an edge used by more than two faces or a reversed edge, so an edge-manifold,
-    consistently oriented mesh stays so, and every inserted point adds two faces (one on
-    a boundary edge).
+    Each candidate (in the order given) is looked at along its own normal: its walk over
+    the mesh starts from the face whose centroid is nearest (among the nearest few, the
+    first facing the same way); it then splits the face it falls in, or the edge it falls
+    on, and the edges around it are flipped (see :func:`_insert_kernel`). Every new face
+    must face the point's normal (within ``acos(min_cos)``), so no insertion folds the
+    surface over; the points left out by that rule (just above or below a vertex, or
+    beside an edge, as noise along the normal puts them) are tried again once all others
+    are in, with new faces that need only face the point's side (``LAST_MIN_COS``).
+    Splits and flips never create an edge used by more than two faces or a reversed edge,
+    so an edge-manifold, consistently oriented mesh stays so, and every inserted point
+    adds two faces (one on a boundary edge).
 
     Parameters
     ----------
@@ -626,15 +557,7 @@ def insert_points(
         f_in = f_in.astype(np.int64, copy=False)  # (int32 stays: a large mesh is not copied)
     cand = np.asarray(candidates, dtype=np.int64).ravel()
     status = np.zeros(len(cand), dtype=np.int8)
-    if len(f_in) == 0 or len(cand) == 0:
-        return InsertResult(f_in.astype(np.int32), status)
-    if candidates_unused:
-        todo = np.arange(len(cand))
-    else:
-        used = np.zeros(len(p), dtype=bool)
-        used[f_in.ravel()] = True
-        todo = np.flatnonzero(~used[cand])
-        del used
+    todo = _to_try(cand, f_in, len(p), candidates_unused)
     if len(todo) == 0:
         return InsertResult(f_in.astype(np.int32), status)
     # the part of the mesh the insertions can touch, and the faces around it
@@ -642,60 +565,92 @@ def insert_points(
     if len(rows) == 0:  # no face anywhere near (far outliers): nothing to insert them into
         status[todo] = OFF_SURFACE
         return InsertResult(f_in.astype(np.int32), status)
-    work = f_in[rows]
-    m = len(work)
-    cap = m + 2 * len(todo)
-    out = np.empty((cap, 3), dtype=np.int32)
-    out[:m] = work
-    nbr = np.full((cap, 3), -1, dtype=np.int32)
-    nbr[:m] = _work_adjacency(f_in, rows, ring, len(p))
-    # start faces: nearest centroids, preferring one that faces the point's side
-    centroids = p[work].mean(axis=1)
-    fn = np.cross(p[work[:, 1]] - p[work[:, 0]], p[work[:, 2]] - p[work[:, 0]])
-    k = min(_START_CANDIDATES, m)
-    _, near = cKDTree(centroids).query(p[cand[todo]], k=k, workers=-1)
-    near = near.reshape(len(todo), k)
-    agree = np.einsum("ijk,ik->ij", fn[near], nrm[cand[todo]]) > 0
-    pick = np.where(agree.any(axis=1), np.argmax(agree, axis=1), 0)
-    start = near[np.arange(len(todo)), pick].astype(np.int64)
-    # every edge at a vertex of the indexed part (no split or flip may duplicate one); at
-    # most 1.5 edges per face, and the table keeps them under a quarter full
-    ring_faces = np.ascontiguousarray(f_in[ring], dtype=np.int32)  # (the one face type of the kernels)
-    table = np.full(1 << max(4, int(math.ceil(math.log2(6 * (len(ring_faces) + 2 * len(todo)) + 1)))), -1, dtype=np.int64)
-    fill = np.zeros(1, dtype=np.int64)
-    _fill_edges(ring_faces, len(ring_faces), table, fill, len(p))
-    del ring_faces
-    sub_status = np.zeros(len(todo), dtype=np.int8)
-    stack = np.empty(4096, dtype=np.int64)
-    nf = _insert_kernel(
-        p,
-        nrm,
-        cand[todo],
-        start,
-        out,
-        nbr,
-        m,
-        table,
-        fill,
-        float(max_distance),
-        float(min_cos),
-        LAST_MIN_COS,
-        FLIP_MIN_COS,
-        float(edge_fraction),
-        VERTEX_FRACTION,
-        OUTSIDE_FRACTION,
-        stack,
-        sub_status,
+    faces_out, status[todo] = _insert_into_part(
+        p, nrm, cand[todo], f_in, rows, ring, float(max_distance), float(min_cos), float(edge_fraction)
     )
-    status[todo] = sub_status
-    if m == len(f_in):
-        faces_out = out[:nf].copy()
-    else:
-        # the indexed faces go back to their rows (changed by splits and flips), new ones after
-        faces_out = np.empty((len(f_in) + nf - m, 3), np.int32)
-        faces_out[: len(f_in)] = f_in
-        faces_out[rows] = out[:m]
-        faces_out[len(f_in) :] = out[m:nf]
     result = InsertResult(faces_out, status)
     logger.info("inserted points: %s", ", ".join(f"{k} {v}" for k, v in result.counts().items() if v))
     return result
+
+
+def _insert_into_part(
+    points: np.ndarray, normals: np.ndarray, targets: np.ndarray, faces: np.ndarray, rows: np.ndarray,
+    ring: np.ndarray, max_distance: float, min_cos: float, edge_fraction: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Insert the points ``targets`` into the indexed part ``faces[rows]`` of the mesh
+    (``faces[ring]``: the faces at its vertices) by :func:`_insert_kernel`; the other
+    arguments as :func:`insert_points` takes them.
+
+    Returns
+    -------
+    faces : (m + added, 3) int32
+        The whole mesh after the insertions.
+    status : (t,) int8
+        What became of each target.
+    """
+    # the indexed faces first in the kernel's arrays, with room for two new faces a point
+    out = np.empty((len(rows) + 2 * len(targets), 3), dtype=np.int32)
+    out[: len(rows)] = faces[rows]
+    nbr = np.full(out.shape, -1, dtype=np.int32)
+    nbr[: len(rows)] = _work_adjacency(faces, rows, ring, len(points))
+    start = _start_faces(points, normals, out[: len(rows)], targets)
+    table, fill = _edge_set(faces, ring, len(targets), len(points))
+    status = np.zeros(len(targets), dtype=np.int8)
+    nf = _insert_kernel(
+        points, normals, targets, start, out, nbr, len(rows), table, fill, max_distance, min_cos,
+        LAST_MIN_COS, FLIP_MIN_COS, edge_fraction, VERTEX_FRACTION, OUTSIDE_FRACTION,
+        np.empty(4096, dtype=np.int64), status,
+    )
+    return _put_back(faces, rows, out, nf), status
+
+
+def _to_try(cand: np.ndarray, faces: np.ndarray, n_points: int, unused: bool) -> np.ndarray:
+    """(k,) int64: the positions in ``cand`` of the points to insert into ``faces``: those no
+    face uses (all of them when the caller says so: ``unused``); none without faces."""
+    if len(faces) == 0 or len(cand) == 0:
+        return np.zeros(0, dtype=np.int64)
+    if unused:
+        return np.arange(len(cand))
+    used = np.zeros(n_points, dtype=bool)
+    used[faces.ravel()] = True
+    return np.flatnonzero(~used[cand])
+
+
+def _start_faces(points: np.ndarray, normals: np.ndarray, work: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(t,) int64: for each point of ``targets``, the face of ``work`` ((m, 3) int) its walk
+    starts from: among the nearest centroids, the first facing the point's side."""
+    centroids = points[work].mean(axis=1)
+    fn = np.cross(points[work[:, 1]] - points[work[:, 0]], points[work[:, 2]] - points[work[:, 0]])
+    k = min(_START_CANDIDATES, len(work))
+    _, near = cKDTree(centroids).query(points[targets], k=k, workers=-1)
+    near = near.reshape(len(targets), k)
+    agree = np.einsum("ijk,ik->ij", fn[near], normals[targets]) > 0
+    pick = np.where(agree.any(axis=1), np.argmax(agree, axis=1), 0)
+    return near[np.arange(len(targets)), pick].astype(np.int64)
+
+
+def _edge_set(faces: np.ndarray, ring: np.ndarray, n_new: int, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """The key set (see :func:`hybrid_mesher.hashing.key_set_add`) of every edge of the
+    faces ``faces[ring]`` (those at a vertex of the indexed part: no split or flip may
+    duplicate one of their edges), with room for the edges of ``n_new`` insertions: at
+    most 1.5 edges a face, kept under a quarter of the table. Returns the table and its
+    fill count."""
+    ring_faces = np.ascontiguousarray(faces[ring], dtype=np.int32)  # (the one face type of the kernels)
+    table = np.full(1 << max(4, int(math.ceil(math.log2(6 * (len(ring_faces) + 2 * n_new) + 1)))), -1, dtype=np.int64)
+    fill = np.zeros(1, dtype=np.int64)
+    _fill_edges(ring_faces, len(ring_faces), table, fill, n_points)
+    return table, fill
+
+
+def _put_back(faces: np.ndarray, rows: np.ndarray, out: np.ndarray, nf: int) -> np.ndarray:
+    """(m + added, 3) int32: ``faces`` with its rows ``rows`` replaced by the first
+    ``len(rows)`` of the kernel's ``out`` (changed by splits and flips), then the new faces
+    ``out[len(rows):nf]``."""
+    m = len(rows)
+    if m == len(faces):
+        return out[:nf].copy()
+    faces_out = np.empty((len(faces) + nf - m, 3), np.int32)
+    faces_out[: len(faces)] = faces
+    faces_out[rows] = out[:m]
+    faces_out[len(faces) :] = out[m:nf]
+    return faces_out
