@@ -159,12 +159,8 @@ class SlicePlan:
         return np.clip(idx, 0, self.n_slices - 1).astype(np.int64, copy=False)
 
     def slices_touching(self, coord: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Slices whose extended range holds each coordinate: a contiguous run ``first..last``.
-
-        Parameters
-        ----------
-        coord : (k,) float
-            Coordinates along ``axis``.
+        """Slices whose extended range holds each coordinate (``coord`` as in :meth:`slice_of`):
+        a contiguous run ``first..last``.
 
         Returns
         -------
@@ -385,15 +381,9 @@ def plan_slices_from_histogram(
     ----------
     bounds : Bounds
         From :func:`~hybrid_mesher.streaming.bounds.scan_bounds`.
-    n_slices : int, optional
-        Number of slices; takes precedence over the memory limit. The plan has fewer
-        when quantiles coincide (a histogram bin cannot be split finer than it is).
-    memory_limit_bytes : int, optional
-        Memory a slice may use.
-    bytes_per_point : float
-        Peak memory needed per point held in a slice.
-    overlap : float
-        Overlap band width, >= 0.
+    n_slices, memory_limit_bytes, bytes_per_point, overlap
+        As in :func:`plan_slices`. The plan has fewer than ``n_slices`` slices when
+        quantiles coincide (a histogram bin cannot be split finer than it is).
     min_core : float
         Smallest core width, >= 0. Fewer slices than ``n_slices`` are planned when
         the axis is shorter than ``n_slices * min_core``.
@@ -402,14 +392,8 @@ def plan_slices_from_histogram(
         (``$memory_limit`` names the option); default
         ``"$memory_limit of {memory_limit_bytes} bytes"``.
 
-    Returns
-    -------
-    SlicePlan
-
-    Raises
-    ------
-    ConfigError
-        Invalid arguments, or no slice count up to ``MAX_SLICES`` fits the memory limit.
+    Returns the :class:`SlicePlan`; raises :class:`ConfigError` for invalid arguments, or
+    when no slice count up to ``MAX_SLICES`` fits the memory limit.
     """
     n = bounds.n_finite
     _check_plan_args(n, n_slices, memory_limit_bytes, bytes_per_point, overlap)

@@ -104,14 +104,21 @@ class SliceTask:
 
 
 @dataclass(frozen=True)
-class NormalsResult:
-    """What :func:`normals_task` tells the driver about one slice.
+class SliceResult:
+    """What every task tells the driver about its slice: ``index``, the slice, and
+    ``read_s``, the seconds spent reading its file."""
+
+    index: int
+    read_s: float
+
+
+@dataclass(frozen=True)
+class NormalsResult(SliceResult):
+    """What :func:`normals_task` tells the driver about one slice: the fields of
+    :class:`SliceResult`, then
 
     Attributes
     ----------
-    index : int
-    read_s : float
-        Seconds spent reading the slice file.
     n_pieces : int
         Pieces of the slice's neighbourhood graph (0: fewer than 3 points).
     bands : dict
@@ -122,8 +129,6 @@ class NormalsResult:
         The sum of ``n_z`` over each piece's core points (``up`` rule).
     """
 
-    index: int
-    read_s: float
     n_pieces: int = 0
     bands: dict[int, Band] = field(default_factory=dict)
     top: TopPoints | None = None
@@ -131,14 +136,12 @@ class NormalsResult:
 
 
 @dataclass(frozen=True)
-class MeshResult:
-    """What :func:`mesh_task` tells the driver about one slice.
+class MeshResult(SliceResult):
+    """What :func:`mesh_task` tells the driver about one slice: the fields of
+    :class:`SliceResult`, then
 
     Attributes
     ----------
-    index : int
-    read_s : float
-        Seconds spent reading the slice file.
     points : int
         Points the slice held (core and overlap).
     core : int
@@ -153,8 +156,6 @@ class MeshResult:
         Seconds the task took.
     """
 
-    index: int
-    read_s: float
     points: int
     core: int
     faces: int = 0
