@@ -6,7 +6,7 @@ import numba
 
 from .kernels import JIT_HELPER, JIT_TYPED_HELPER
 
-__all__ = ["cross", "in_plane", "triangle_edges"]
+__all__ = ["cross", "in_plane", "point_offset", "triangle_edges"]
 
 
 @numba.njit(**JIT_HELPER)
@@ -41,3 +41,17 @@ def in_plane(x, y, z, nx, ny, nz):
     ``v - (v . n) n``."""
     h = x * nx + y * ny + z * nz
     return x - h * nx, y - h * ny, z - h * nz
+
+
+@numba.njit(**JIT_HELPER)
+def point_offset(P, q, x, y, z):
+    """The vector from ``(x, y, z)`` to the point ``P[q]`` and its squared length.
+
+    Returns
+    -------
+    dx, dy, dz, d2 : float
+    """
+    dx = P[q, 0] - x
+    dy = P[q, 1] - y
+    dz = P[q, 2] - z
+    return dx, dy, dz, dx * dx + dy * dy + dz * dz

@@ -8,10 +8,10 @@ import math
 import numba
 import numpy as np
 
-from ..geometry import cross, in_plane, triangle_edges
+from ..geometry import cross, in_plane, point_offset, triangle_edges
 from ..kernels import JIT_HELPER
 from .edges import find_edge, on_front
-from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of
+from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of, n_blocks
 
 @numba.njit(**JIT_HELPER)
 def _circumcenter(P, i, j, k):
@@ -229,16 +229,13 @@ def pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows
     here = cell_number(ci, cj, ck, dims, keys)
     if max_block < NO_BLOCK_LIMIT and block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
         return -1  # the ball is far larger than the spacing here: it is not needed here
-    for r in range(9 if here >= 0 else 27):
+    for r in range(n_blocks(here)):
         lo, hi = block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
         for s in range(lo, hi):
             k = order[s]
             if k == a or k == b or k == c:
                 continue
-            dx = P[k, 0] - mx
-            dy = P[k, 1] - my
-            dz = P[k, 2] - mz
-            d2 = dx * dx + dy * dy + dz * dz
+            dx, dy, dz, d2 = point_offset(P, k, mx, my, mz)
             if d2 > reach2:
                 continue
             # distance to the circle <= r  <=>  d2 + h0^2 - r^2 <= 2 h0 |w|, with w the
@@ -341,16 +338,11 @@ def ball_is_empty(P, cx, cy, cz, radius, i, j, k, origin, cell, dims, keys, star
     lim = (radius * (1.0 - margin)) ** 2
     ci, cj, ck = cell_of(cx, cy, cz, origin, cell)
     here = cell_number(ci, cj, ck, dims, keys)
-    for r in range(9 if here >= 0 else 27):
+    for r in range(n_blocks(here)):
         lo, hi = block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
         for s in range(lo, hi):
             q = order[s]
-            if q == i or q == j or q == k:
-                continue
-            dx = P[q, 0] - cx
-            dy = P[q, 1] - cy
-            dz = P[q, 2] - cz
-            if dx * dx + dy * dy + dz * dz < lim:
+            if point_offset(P, q, cx, cy, cz)[3] < lim and q != i and q != j and q != k:
                 return False
     return True
 

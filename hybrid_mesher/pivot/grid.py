@@ -214,18 +214,23 @@ def block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
 
     ``here`` is that cell's number (:func:`cell_number`). When it is occupied its table
     gives the neighbours in 9 blocks (rows of three cells along the unit-stride axis); when it is empty each
-    of the 27 cells is a block, looked up on its own. Loop ``r`` over
-    ``range(9 if here >= 0 else 27)``."""
+    of the 27 cells is a block, looked up on its own. Loop ``r`` over ``range(n_blocks(here))``."""
     if here >= 0:
         return rows[here, r, 0], rows[here, r, 1]
     return _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
 
 
 @numba.njit(**JIT_HELPER)
+def n_blocks(here):
+    """How many blocks :func:`block_range` gives around the cell numbered ``here``."""
+    return 9 if here >= 0 else 27
+
+
+@numba.njit(**JIT_HELPER)
 def block_points(here, ci, cj, ck, dims, keys, starts, rows):
     """Points in the 3 x 3 x 3 cells around cell (ci, cj, ck)."""
     total = 0
-    for r in range(9 if here >= 0 else 27):
+    for r in range(n_blocks(here)):
         lo, hi = block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
         total += hi - lo
     return total

@@ -9,7 +9,7 @@ import numpy as np
 from ..kernels import JIT_HELPER, JIT_KERNEL
 from .ball import ball_center, ball_is_empty, close_ear, face_allowed, holds_one_of, pivot_edge
 from .edges import add_face, on_front, release_edge, release_vertex
-from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of
+from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of, n_blocks
 
 #: a seed triangle at a vertex is looked for among this many of its nearest unused neighbours
 SEED_NEIGHBOURS = 16
@@ -48,7 +48,7 @@ def _find_seed(
     here = cell_number(ci, cj, ck, dims, keys)
     if max_block < NO_BLOCK_LIMIT and block_points(here, ci, cj, ck, dims, keys, starts, rows) > max_block:
         return -1, -1, -1
-    for r in range(9 if here >= 0 else 27):
+    for r in range(n_blocks(here)):
         lo, hi = block_range(here, r, ci, cj, ck, dims, keys, starts, rows)
         for s in range(lo, hi):
             q = order[s]
