@@ -169,6 +169,10 @@ def _work_adjacency(faces: np.ndarray, rows: np.ndarray, ring: np.ndarray, n_ver
     return np.where(mine < 0, mine, position[np.maximum(mine, 0)]).astype(np.int32)
 
 
+# The edge set is a key set of :mod:`hybrid_mesher.hashing` (``key_set_add``, ...) over the
+# undirected edge keys below.
+
+
 @numba.njit(**JIT_HELPER)
 def _edge_key(a, b, n):
     return (min(a, b) * n + max(a, b)) if a != b else -3
