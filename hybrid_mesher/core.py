@@ -182,6 +182,16 @@ def _own_float64(a: np.ndarray, rows: np.ndarray | None = None, copy: bool = Tru
     return np.take(a, rows, axis=0).astype(np.float64, copy=False)
 
 
+def _own_float32(a: np.ndarray, rows: np.ndarray | None = None, copy: bool = True) -> np.ndarray:
+    """As :func:`_own_float64`, in float32: the precision of the normals the pipeline
+    meshes with (see :data:`~hybrid_mesher.normals_policy.MESHING_NORMALS`)."""
+    if rows is None:
+        if not copy and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable:
+            return a
+        return np.array(a, dtype=np.float32, order="C")
+    return np.take(a, rows, axis=0).astype(np.float32, copy=False)
+
+
 def _as_float(a: np.ndarray) -> np.ndarray:
     """``a`` itself when float32 or float64 (both convert to float64 exactly), else as float64."""
     a = np.asarray(a)
@@ -378,7 +388,8 @@ def prepare_points(points: np.ndarray, normals: np.ndarray | None = None, *, cop
     normals : (n, 3) float, optional
         Given normals to copy alike (``None``: none given, or not to be used).
     copy : bool
-        False: writeable C-contiguous float64 arrays are worked on directly.
+        False: writeable C-contiguous float64 points and float32 normals are worked on
+        directly.
 
     Returns
     -------
@@ -412,7 +423,7 @@ def prepare_points(points: np.ndarray, normals: np.ndarray | None = None, *, cop
     s = np.linalg.svd(local - local.mean(axis=0), compute_uv=False)
     if s[1] <= 1e-12 * s[0]:
         raise InputError("all points are collinear")
-    given = None if normals is None else _own_float64(_as_float(normals), rows, copy)  # normalised in place
+    given = None if normals is None else _own_float32(_as_float(normals), rows, copy)  # normalised in place
     return PreparedPoints(local, given, rows, n_total, centre, float(np.linalg.norm(extent)))
 
 
@@ -639,8 +650,8 @@ def reconstruct(
         Threads pivoting the regions of a large cloud at the same time; the output does
         not depend on it.
     copy : bool
-        False: ``points`` and ``normals``, when writeable C-contiguous float64 arrays,
-        are worked on directly instead of copied (their contents are undefined after the
+        False: ``points`` and ``normals``, when writeable C-contiguous arrays of float64
+        and float32, are worked on directly instead of copied (their contents are undefined after the
         call, and the result's normals may be ``normals`` itself): for callers that do
         not need them afterwards, one copy of the cloud less.
 

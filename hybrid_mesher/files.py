@@ -309,7 +309,7 @@ def _meshed_arrays(cloud: Any, filtered: bool, in_path: str, settings: Settings,
     arrays = _Arrays(points, normals, vertex, vertex.dtype, source, has_normals)
     if source is not None:
         arrays.points = np.array(points, dtype=np.float64, order="C")
-        arrays.normals = None if normals is None else np.array(normals, np.float64, order="C")
+        arrays.normals = None if normals is None else np.array(normals, np.float32, order="C")
         arrays.vertex, arrays.copy = None, False
     return arrays
 

@@ -112,7 +112,6 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
         every edge at a vertex of ``rows`` lies in these faces.
     """
     m = len(faces)
-    all_rows = np.arange(m, dtype=np.int64)
     sample = faces[:: max(1, m // 4096)]
     lengths = np.linalg.norm(points[sample[:, 1]] - points[sample[:, 0]], axis=1)
     typical = float(np.median(lengths)) if len(lengths) else 0.0
@@ -122,7 +121,7 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     # (cells no smaller than a millionth of the extent: the keys below stay within int64)
     cell = max(INDEX_REACH_EDGES * typical, extent * 1e-6)
     if not cell > 0.0 or extent <= 2.0 * cell:
-        return all_rows, all_rows
+        return _all_rows(m)
     dims = np.int64(extent / cell) + 3
 
     def keys(ijk: np.ndarray) -> np.ndarray:
@@ -136,8 +135,15 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     inside = _in_cells(points, np.arange(len(points), dtype=np.int64), lo, float(cell), dims, wanted)
     rows = np.flatnonzero(faces_touching(inside, faces))
     if 2 * len(rows) > m:
-        return all_rows, all_rows
+        return _all_rows(m)
     return rows, np.flatnonzero(faces_touching(vertex_mask(len(points), faces[rows]), faces))
+
+
+def _all_rows(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_rows_around` when every face is near a point to insert (made only then: 8
+    bytes a face)."""
+    rows = np.arange(m, dtype=np.int64)
+    return rows, rows
 
 
 @numba.njit(**JIT_KERNEL)
@@ -616,7 +622,7 @@ def insert_points(
     InsertResult
     """
     p = np.ascontiguousarray(points, dtype=np.float64)
-    nrm = np.ascontiguousarray(normals, dtype=np.float64)
+    nrm = np.ascontiguousarray(normals, dtype=np.float32)  # (the kernels' one normals type)
     f_in = np.asarray(faces).reshape(-1, 3)
     if f_in.dtype != np.int32:
         f_in = f_in.astype(np.int64, copy=False)  # (int32 stays: a large mesh is not copied)
@@ -684,6 +690,7 @@ def insert_points(
         sub_status,
     )
     status[todo] = sub_status
+    del table, stack, nbr, centroids, fn, near, agree, start  # (not held beside the output)
     if m == len(f_in):
         faces_out = out[:nf].copy()
     else:

@@ -32,6 +32,11 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+#: the dtype of the normals a run meshes with: only the signs of their dot products with
+#: triangle normals decide anything, and float32 halves their memory (and the normals a
+#: PLY output carries are float32 anyway)
+MESHING_NORMALS = np.float32
+
 
 @dataclass(frozen=True)
 class NormalsPolicy:
@@ -106,7 +111,7 @@ class ResolvedNormals(NamedTuple):
 
     Attributes
     ----------
-    normals : (n, 3) float64
+    normals : (n, 3) float32
         C-contiguous unit normals, the run's own array.
     source : str
         ``"input"``, ``"estimated"`` or ``"scanner"``.
@@ -176,23 +181,24 @@ def resolve_normals(
     policy.uses_input(normals is not None)
     eye = _viewpoint(policy, centre)
     if normals is not None and policy.mode in ("auto", "input"):
-        length = np.linalg.norm(normals, axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            length = np.sqrt(np.einsum("ij,ij->i", normals, normals, dtype=np.float64))
         good = np.isfinite(length) & (length > 1e-12)
         if good.all():
             normals /= length[:, None]
             if eye is None:
-                return ResolvedNormals(np.ascontiguousarray(normals, dtype=np.float64), "input", "input")
+                return ResolvedNormals(np.ascontiguousarray(normals, dtype=MESHING_NORMALS), "input", "input")
             from . import normals as normals_module
 
             turned = normals_module.orient_normals_towards(points, normals, eye)
-            return ResolvedNormals(np.ascontiguousarray(turned, dtype=np.float64), "input", "viewpoint")
+            return ResolvedNormals(np.ascontiguousarray(turned, dtype=MESHING_NORMALS), "input", "viewpoint")
         logger.warning("%d input normals are zero or not finite; estimating all normals", int((~good).sum()))
     from . import normals as normals_module  # (and scipy.spatial: only when estimating)
 
     estimated = normals_module.estimate_oriented_normals(points, k=policy.neighbors, orient=policy.orient, viewpoint=eye)
     if estimated.balance is not None:
         logger.info("normals face %s (surface balance %.2f)", estimated.rule, estimated.balance)
-    out = np.ascontiguousarray(estimated.normals, dtype=np.float64)
+    out = np.ascontiguousarray(estimated.normals, dtype=MESHING_NORMALS)
     return ResolvedNormals(out, "estimated", estimated.rule, estimated.steep_share)
 
 

@@ -108,6 +108,31 @@ def release_freed_memory_promptly() -> bool:
         return False
 
 
+_LIBC: Any = None  # glibc, once loaded by :func:`return_free_pages` (False: not available)
+
+
+def return_free_pages() -> None:
+    """Give the C allocator's free pages back to the system (glibc's ``malloc_trim``),
+    where a stage has just freed many mid-sized arrays: they are below the threshold of
+    :func:`release_freed_memory_promptly`, and the free chunks they leave between live
+    ones would otherwise stay counted in the RSS while the next stage allocates anew.
+    A no-op elsewhere; costs about a millisecond."""
+    global _LIBC
+    if _LIBC is None:
+        _LIBC = False
+        if sys.platform.startswith("linux"):
+            import ctypes
+            import ctypes.util
+
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+                _LIBC = libc if hasattr(libc, "malloc_trim") else False
+            except OSError:
+                pass
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
 #: seconds between two searches for the process's children while sampling: a search
 #: reads every process of the system (about 3 ms of CPU, against 0.02 ms for one RSS),
 #: which at every sample would cost a sixth of a core for the whole run; children that

@@ -114,14 +114,48 @@ def face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     of a non-manifold or inconsistently oriented spot count as boundary (as for
     :func:`half_edge_twins`).
     """
-    f = np.asarray(faces, dtype=np.int64)
-    m = len(f)
-    if m == 0:
+    f = np.asarray(faces)
+    if len(f) == 0:
         return np.zeros((0, 3), np.int32)
-    a = f.ravel()  # half-edge 3 f + k
-    b = f[:, [1, 2, 0]].ravel()
-    twin = half_edge_twins(directed_keys(a, b, n_vertices), directed_keys(b, a, n_vertices))
-    return np.where(twin >= 0, twin // 3, -1).reshape(m, 3).astype(np.int32)
+    if f.dtype != np.int32:
+        f = f.astype(np.int64, copy=False)
+    return _face_adjacency(np.ascontiguousarray(f), np.int64(n_vertices))
+
+
+@numba.njit(**JIT_KERNEL)
+def _face_adjacency(faces, n):
+    """:func:`half_edge_twins` of the half-edges ``3 f + k`` of ``faces``, as faces: their
+    keys are made on the fly, and the first half-edge of a key is held in int32 (about a
+    third of the memory of the keys, their reverses and the table of int64)."""
+    m = faces.shape[0]
+    size = 16
+    while size < 6 * m:
+        size *= 2
+    table = np.full(size, -1, np.int64)
+    first = np.empty(size, np.int32)
+    count = np.zeros(size, np.int8)
+    for h in range(3 * m):
+        f = h // 3
+        k = h - 3 * f
+        key = np.int64(faces[f, k]) * n + faces[f, (k + 1) % 3]
+        s = table_slot(table, key)
+        if table[s] == -1:
+            table[s] = key
+            first[s] = h
+        if count[s] < 2:
+            count[s] += 1
+    out = np.full((m, 3), -1, np.int32)
+    for h in range(3 * m):
+        f = h // 3
+        k = h - 3 * f
+        a = np.int64(faces[f, k])
+        b = np.int64(faces[f, (k + 1) % 3])
+        if count[table_slot(table, a * n + b)] != 1:
+            continue
+        s = table_slot(table, b * n + a)
+        if table[s] == b * n + a and count[s] == 1:
+            out[f, k] = first[s] // 3
+    return out
 
 
 def vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:

@@ -65,8 +65,8 @@ class HoleFillResult:
 
 
 def check_inputs(points, normals, faces, unreached):
-    """The arrays of :func:`fill_holes` as it works on them (float64 points and normals,
-    int32 or int64 faces, bool mask), or :class:`InputError` naming the one that does not fit."""
+    """The arrays of :func:`fill_holes` as it works on them (float64 points, float32 or
+    float64 normals, int32 or int64 faces, bool mask), or :class:`InputError` naming the one that does not fit."""
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise InputError(f"points must have shape (n, 3), got {points.shape}")
@@ -81,7 +81,9 @@ def check_inputs(points, normals, faces, unreached):
     if len(faces) and (faces.min() < 0 or faces.max() >= n):
         raise InputError(f"face indices must lie in [0, {n}), got [{faces.min()}, {faces.max()}]")
     if normals is not None:
-        normals = np.asarray(normals, dtype=np.float64)
+        normals = np.asarray(normals)
+        if normals.dtype not in (np.float32, np.float64):  # (float32 stays: not copied)
+            normals = normals.astype(np.float64)
         if normals.shape != points.shape:
             raise InputError(f"normals must have shape {points.shape}, got {normals.shape}")
     if unreached is not None:
@@ -131,7 +133,7 @@ def fill_holes(
     ----------
     points : (n, 3) float64
         Vertex positions (the whole point cloud; faces index into it).
-    normals : (n, 3) float64 or None
+    normals : (n, 3) float32 or float64, or None
         Unit point normals. Used to keep unreached points of the far side of thin parts out
         of a patch, and to orient a loop whose faces give no normal.
     faces : (m, 3) int

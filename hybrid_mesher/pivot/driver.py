@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from ..config import Settings
-from .fronts import Front, edge_capacity, face_capacity, front_pass, load_front_faces, merge_fronts
+from .fronts import Front, edge_capacity, face_capacity, front_pass, load_front_faces, merge_fronts, region_edge_capacity
 from ..stats import PassStats
 from .grid import MAX_BLOCK_POINTS, Grid, build_grid
 from .order import cell_sorted, permute_rows, renumber
@@ -69,14 +69,9 @@ def _region_ranges(points: np.ndarray, grid: Grid, n_regions: int) -> list[tuple
     return [(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:]) if hi - lo >= 3]
 
 
-def _pivot_region(
-    P, N, grid: Grid, vhead: np.ndarray, seed_blocked: np.ndarray, faces: np.ndarray, own: tuple[int, int], radius: float,
-    rotate_ball: bool, max_neighbors: int,
-):
-    """First pass on one region's points, against the whole cloud; returns (front, seeds)."""
-    front = Front(vhead, seed_blocked, faces, edge_capacity(own[1] - own[0]))
-    _, seeds = front_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, own)
-    return front, seeds
+def _pivot_region(P, N, grid: Grid, front: Front, own: tuple[int, int], radius: float, rotate_ball: bool, max_neighbors: int) -> int:
+    """First pass on one region's points, against the whole cloud; returns its seeds."""
+    return front_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, own)[1]
 
 
 def ball_pivot(
@@ -127,9 +122,10 @@ def ball_pivot(
     workers : int
         Threads pivoting regions at the same time.
     in_place : bool
-        ``points`` and ``normals`` are float64 C-contiguous arrays the caller lets this
-        function reorder during the call (instead of making sorted copies); their order is
-        restored before it returns or raises.
+        ``points`` (float64) and ``normals`` (float32) are C-contiguous arrays the caller
+        lets this function reorder during the call (instead of making sorted copies); their
+        order is restored before it returns or raises. Without it, the sorted copy of the
+        normals is float32 (the kernels' one type for them).
 
     Returns
     -------
@@ -137,9 +133,9 @@ def ball_pivot(
     """
     n = len(points)
     if in_place:
-        for a in (points, normals):
-            if a.dtype != np.float64 or not a.flags.c_contiguous or not a.flags.writeable:
-                raise ValueError("in_place needs writeable C-contiguous float64 arrays")
+        for a, dtype in ((points, np.float64), (normals, np.float32)):
+            if a.dtype != dtype or not a.flags.c_contiguous or not a.flags.writeable:
+                raise ValueError("in_place needs writeable C-contiguous float64 points and float32 normals")
     else:
         points = np.asarray(points)
         normals = np.asarray(normals)
@@ -197,18 +193,17 @@ def _pivot_regions(P, N, grid: Grid, vhead, seed_blocked, n_regions: int, radius
     caps = [face_capacity(hi - lo) for lo, hi in ranges]
     buffer = np.empty((sum(caps) + max(1024, n // 8), 3), np.int32)
     offsets = np.concatenate([[0], np.cumsum(caps)])
+    # made here, not in the threads: what the C allocator gives a thread stays with it
+    # when freed, and the merged front (made here) can then reuse the regions' memory
+    fronts = [Front(vhead, seed_blocked, buffer[o : o + c], region_edge_capacity(hi - lo)) for (lo, hi), o, c in zip(ranges, offsets, caps)]
     with ThreadPoolExecutor(max(1, min(int(workers), len(ranges)))) as pool:
         runs = [
-            pool.submit(_pivot_region, P, N, grid, vhead, seed_blocked, buffer[o : o + c], own, radius, rotate_ball, max_neighbors)
-            for own, o, c in zip(ranges, offsets, caps)
+            pool.submit(_pivot_region, P, N, grid, front, own, radius, rotate_ball, max_neighbors) for front, own in zip(fronts, ranges)
         ]
-        results = [run.result() for run in runs]
-    del runs  # (the futures hold the fronts too)
-    fronts = [front for front, _ in results]
-    seeds = sum(seeds for _, seeds in results)
+        seeds = sum(run.result() for run in runs)
+    del runs
     added = sum(f.n_faces for f in fronts)
     parts = [f.faces[: f.n_faces] for f in fronts]
-    del results
     front = merge_fronts(fronts, ranges, vhead, buffer[offsets[-1] :])
     del fronts
     logger.debug(

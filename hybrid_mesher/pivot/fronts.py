@@ -6,8 +6,15 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import TOLERANCES
+from ..stats import return_free_pages
 from .grid import NO_BLOCK_LIMIT, Grid
 from .passes import load_faces, run_pass
+
+def stamp_dtype(n_points: int) -> type:
+    """The edge stamps' integer type for a cloud of ``n_points``: int32 (4 bytes an edge
+    slot less) while a front's edge creations, a few per face, stay far below 2**31."""
+    return np.int32 if n_points < 1 << 27 else np.int64
+
 
 class Front:
     """Kernel state of one pivoting front (shapes as in :mod:`hybrid_mesher.pivot`), growable.
@@ -32,7 +39,7 @@ class Front:
         self.counters[4] = -1
         self.queue = np.empty(edge_cap, np.int32)
         self.inq = np.zeros(edge_cap, np.bool_)
-        self.stamp = np.empty(edge_cap, np.int64)
+        self.stamp = np.empty(edge_cap, stamp_dtype(len(vhead)))
         # 1 for an edge whose ball touched another region's point first
         self.deferred = np.zeros(edge_cap, np.int8)
 
@@ -163,41 +170,68 @@ def edge_capacity(n_points: int) -> int:
     return n_points // 32 + 1024
 
 
+def region_edge_capacity(n_points: int) -> int:
+    """Initial edge slots of a region's front: the inner edges of its front vertices stay
+    until they close, so a region ends its pass with about half an edge per point (a
+    random sample of a closed surface: 0.45), and a front made that large seldom grows."""
+    return n_points // 2 + 1024
+
+
 def merge_fronts(fronts: list[Front], ranges: list[tuple[int, int]], vhead: np.ndarray, faces: np.ndarray) -> Front:
     """One front holding the live edges of the regions' fronts (renumbered, oldest first,
-    region by region) and none of their faces. ``fronts`` is emptied on the way: each front
-    is freed once its live edges are taken out, before the merged front is made."""
+    region by region) and none of their faces. ``fronts`` is emptied on the way.
+
+    The merged arrays are made one at a time, each as the regions' arrays of that kind are
+    freed: the regions' fronts and the merged one (each about 40 bytes an edge, most of
+    them the inner edges of front vertices) are never all held at once."""
     seed_blocked = fronts[0].seed_blocked  # (shared by all fronts)
-    taken = []
+    kept: list[np.ndarray] = []  # per region: its kept edges, oldest first
+    new_ids: list[np.ndarray] = []  # per region: merged number of each of its edge slots
     o = 0
-    for r, (lo, hi) in enumerate(ranges):
-        f = fronts[r]
+    for f, (lo, hi) in zip(fronts, ranges):
         ne = int(f.counters[1])
         ids = np.flatnonzero(f.enf[:ne] != 0)
-        ids = ids[np.argsort(f.stamp[ids], kind="stable")]
+        ids = ids[np.argsort(f.stamp[ids], kind="stable")].astype(np.int32)
         new_id = np.full(ne, -1, np.int32)
         new_id[ids] = np.arange(o, o + len(ids), dtype=np.int32)
-        nxt = f.enext[ids]
         head = vhead[lo:hi]
         vhead[lo:hi] = np.where(head >= 0, new_id[np.maximum(head, 0)], head)
-        taken.append((f.ev[ids], f.eopp[ids], f.eopp2[ids], f.enf[ids], np.where(nxt >= 0, new_id[np.maximum(nxt, 0)], -1),
-                      f.deferred[ids]))
+        # (the queues are empty after a pass, and the merged front numbers its edges anew)
+        f.queue = f.inq = f.stamp = None
+        kept.append(ids)
+        new_ids.append(new_id)
         o += len(ids)
-        fronts[r] = f = None
     total = o
+    return_free_pages()
     # the pass over all points that follows adds few edges beyond the live ones
-    merged = Front(vhead, seed_blocked, faces, total + total // 8 + 1024)
-    merged.grow(total)  # (when the capacity given is too small)
-    o = 0
-    for ev, eopp, eopp2, enf, enext, deferred in taken:
-        dst = slice(o, o + len(ev))
-        merged.ev[dst] = ev
-        merged.eopp[dst] = eopp
-        merged.eopp2[dst] = eopp2
-        merged.enf[dst] = enf
-        merged.enext[dst] = enext
-        merged.deferred[dst] = deferred
-        o += len(ev)
-    merged.stamp[:o] = np.arange(o)
-    merged.counters[1] = merged.counters[6] = o
+    merged = Front(vhead, seed_blocked, faces, 0)
+    cap = total + total // 8 + 1024
+    for name, fill in _MERGED_FIELDS:
+        like = getattr(fronts[0], name)
+        shape, dtype = (cap,) + like.shape[1:], like.dtype
+        del like
+        new = np.empty(shape, dtype) if fill is None else np.full(shape, fill, dtype)
+        o = 0
+        for r, ids in enumerate(kept):
+            rows = getattr(fronts[r], name)[ids]
+            setattr(fronts[r], name, None)  # (freed before the next region's is copied)
+            if name == "enext":
+                rows = np.where(rows >= 0, new_ids[r][np.maximum(rows, 0)], -1)
+            new[o : o + len(ids)] = rows
+            o += len(ids)
+            del rows
+        setattr(merged, name, new)
+        del new
+        return_free_pages()  # (the regions' arrays of this kind, before the next kind is made)
+    fronts.clear()
+    merged.queue = np.empty(cap, np.int32)
+    merged.inq = np.zeros(cap, np.bool_)
+    merged.stamp = np.empty(cap, stamp_dtype(len(vhead)))
+    merged.stamp[:total] = np.arange(total)
+    merged.counters[1] = merged.counters[6] = total
     return merged
+
+
+#: the arrays :func:`merge_fronts` carries over, and the fill of their free slots (None:
+#: left undefined, as :class:`Front` leaves them)
+_MERGED_FIELDS = (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("deferred", 0))

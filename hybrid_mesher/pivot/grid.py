@@ -34,9 +34,10 @@ class Grid:
     keys: np.ndarray
     starts: np.ndarray  # (c + 1,) int32 offsets into order, by cell number
     order: np.ndarray  # (n,) int32 point indices sorted by cell key
-    #: (c, 9, 2) int32: for each occupied cell, the ranges in ``order`` of its 27 neighbours, one
-    #: per row of three cells along the unit-stride axis (consecutive keys, so their points
-    #: are contiguous)
+    #: (c, 9) int32 (int64 past 2**29 cells): for each occupied cell, its 27 neighbours as 9 rows of three cells
+    #: along the unit-stride axis (consecutive keys: consecutive cell numbers, whose points
+    #: are contiguous), each row as ``4 * first cell number + cells`` (0 to 3 cells); see
+    #: :func:`block_range`
     rows: np.ndarray
 
 
@@ -51,11 +52,38 @@ def _cell_keys(points, origin, cell, strides, keys):
         )
 
 
+#: :func:`build_grid` sorts (key, index) packed in one int64 when the keys are below this
+#: and the indices at most ``_PACKED_INDEX``
+_PACKED_KEYS = 1 << 32
+_PACKED_INDEX = (1 << 31) - 1
+
+
 @numba.njit(**JIT_KERNEL)
-def _fill_rows(uniq, starts, table, s1, s2, rows):
-    """For each occupied cell, the ranges of its 9 rows of three neighbour cells (keys
-    ``centre - 1 .. centre + 1`` with ``centre = key + s1 * dj + s2 * dk``); empty rows get
-    an empty range."""
+def _packed_cell_keys(points, origin, cell, strides, keys):
+    """As :func:`_cell_keys`, each key shifted past 31 bits holding the point's index."""
+    for p in range(points.shape[0]):
+        key = (
+            np.int64(math.floor((points[p, 0] - origin[0]) / cell)) * strides[0]
+            + np.int64(math.floor((points[p, 1] - origin[1]) / cell)) * strides[1]
+            + np.int64(math.floor((points[p, 2] - origin[2]) / cell)) * strides[2]
+        )
+        keys[p] = (key << 31) | p
+
+
+@numba.njit(**JIT_KERNEL)
+def _unpack_keys(keys, order):
+    """Split sorted packed keys in place: ``order`` takes the indices, ``keys`` the keys."""
+    for p in range(keys.shape[0]):
+        order[p] = keys[p] & _PACKED_INDEX
+        keys[p] >>= 31
+
+
+@numba.njit(**JIT_KERNEL)
+def _fill_rows(uniq, table, s1, s2, rows):
+    """For each occupied cell, its 9 rows of three neighbour cells (keys ``centre - 1 ..
+    centre + 1`` with ``centre = key + s1 * dj + s2 * dk``) as ``4 * first + count`` of
+    the occupied ones (their cell numbers are consecutive: the keys are); an empty row is 0.
+    (Half the memory of two offsets a row; the offsets are two reads of ``starts`` away.)"""
     for c in range(uniq.shape[0]):
         r = 0
         for dj in range(-1, 2):
@@ -69,12 +97,7 @@ def _fill_rows(uniq, starts, table, s1, s2, rows):
                         if first < 0:
                             first = q
                         last = q
-                if first >= 0:
-                    rows[c, r, 0] = starts[first]
-                    rows[c, r, 1] = starts[last + 1]
-                else:
-                    rows[c, r, 0] = 0
-                    rows[c, r, 1] = 0
+                rows[c, r] = 4 * first + (last - first + 1) if first >= 0 else 0
                 r += 1
 
 
@@ -144,14 +167,24 @@ def build_grid(points: np.ndarray, cell: float) -> Grid:
     for salt in range(len(_HASH_STRIDES)):
         strides, exact = _grid_strides(dims, salt)
         keys = np.empty(n, np.int64)
-        _cell_keys(points, origin, float(cell), strides, keys)
-        if exact:
-            order = np.argsort(keys, kind="stable")
+        if exact and int(dims[0]) * int(dims[1]) * int(dims[2]) <= _PACKED_KEYS and n <= _PACKED_INDEX + 1:
+            # key and index in one int64, sorted in place: the stable order by key without
+            # an argsort's int64 index and a gathered copy of the keys (12 bytes a point
+            # held instead of 24)
+            _packed_cell_keys(points, origin, float(cell), strides, keys)
+            keys.sort()
+            order = np.empty(n, np.int32)
+            _unpack_keys(keys, order)
+            sorted_keys = keys
         else:
-            longest = int(np.argmax(strides))
-            layer = np.floor((points[:, longest] - origin[longest]) / cell).astype(np.int64)
-            order = np.lexsort((keys, layer))
-        sorted_keys = keys[order]
+            _cell_keys(points, origin, float(cell), strides, keys)
+            if exact:
+                order = np.argsort(keys, kind="stable")
+            else:
+                longest = int(np.argmax(strides))
+                layer = np.floor((points[:, longest] - origin[longest]) / cell).astype(np.int64)
+                order = np.lexsort((keys, layer))
+            sorted_keys = keys[order]
         del keys
         # the keys are sorted: a run starts where the key changes (no second sort as in np.unique)
         new_run = np.empty(n, bool)
@@ -173,10 +206,11 @@ def build_grid(points: np.ndarray, cell: float) -> Grid:
     # one lookup of the midpoint's cell then gives all 27 neighbours in 9 ranges, instead of
     # 27 hash probes (random memory accesses) per pivot; occupied cells never touch the
     # grid's border (it has a free layer), so key +- 1 stays in the row
-    rows = np.empty((len(uniq), 9, 2), np.int32)
+    # (int64 only past 2**29 occupied cells, where 4 * cell number leaves int32)
+    rows = np.empty((len(uniq), 9), np.int32 if len(uniq) < 1 << 29 else np.int64)
     by_extent = np.argsort(strides, kind="stable")
-    _fill_rows(uniq, starts, table, strides[by_extent[1]], strides[by_extent[2]], rows)
-    return Grid(origin, float(cell), np.concatenate([dims, strides]).astype(np.int64), table, starts, order.astype(np.int32), rows)
+    _fill_rows(uniq, table, strides[by_extent[1]], strides[by_extent[2]], rows)
+    return Grid(origin, float(cell), np.concatenate([dims, strides]).astype(np.int64), table, starts, order.astype(np.int32, copy=False), rows)
 
 
 # --------------------------------------------------------------------------- kernel helpers
@@ -217,7 +251,9 @@ def block_range(here, r, ci, cj, ck, dims, keys, starts, rows):
     of the 27 cells is a block, looked up on its own. Loop ``r`` over
     ``range(9 if here >= 0 else 27)``."""
     if here >= 0:
-        return rows[here, r, 0], rows[here, r, 1]
+        row = rows[here, r]
+        first = row >> 2
+        return starts[first], starts[first + (row & 3)]
     return _cell_range(ci + r // 9 - 1, cj + (r // 3) % 3 - 1, ck + r % 3 - 1, dims, keys, starts)
 
 

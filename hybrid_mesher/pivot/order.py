@@ -70,7 +70,8 @@ def cell_sorted(points: np.ndarray, normals: np.ndarray, cell: float, in_place: 
         Input index of each sorted point.
     grid : Grid
         The grid over the sorted points (its order is the identity).
-    points, normals : (n, 3) float64
+    points : (n, 3) float64
+    normals : (n, 3) float32
         Sorted: copies, or the given arrays reordered when ``in_place``.
     """
     grid = build_grid(points, cell)
@@ -84,5 +85,5 @@ def cell_sorted(points: np.ndarray, normals: np.ndarray, cell: float, in_place: 
         perm,
         grid,
         np.asarray(np.take(points, perm, axis=0), np.float64),
-        np.asarray(np.take(normals, perm, axis=0), np.float64),
+        np.asarray(np.take(normals, perm, axis=0), np.float32),
     )
