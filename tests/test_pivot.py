@@ -205,16 +205,23 @@ def test_fronts_grown_from_tiny_capacities_give_the_same_faces(monkeypatch, case
     if case == "initial faces":
         kwargs["initial_faces"] = ball_pivot(points[:3000], normals[:3000], _diameters(points)[:1]).faces
     expected = ball_pivot(points, normals, _diameters(points), **kwargs)
-    front_init = Front.__init__
-    grown = []
+    front_init, front_grow = Front.__init__, Front.grow
+    made, grew = [], set()
 
     def tiny(self, vhead, seed_blocked, faces, edge_cap):
         front_init(self, vhead, seed_blocked, faces[:4], 4)
-        grown.append(self)
+        made.append(self)
+
+    def grow(self, *args):
+        grew.add(id(self))
+        front_grow(self, *args)
 
     monkeypatch.setattr(Front, "__init__", tiny)
+    monkeypatch.setattr(Front, "grow", grow)
     result = ball_pivot(points, normals, _diameters(points), **kwargs)
-    assert all(len(f.faces) > 4 and len(f.ev) > 4 for f in grown)  # every front had to grow
+    # every front had to grow (but the merged one: made at the size of the regions' edges)
+    assert len(made) >= (5 if case == "regions" else 1)
+    assert sum(id(f) not in grew for f in made) <= (1 if case == "regions" else 0)
     np.testing.assert_array_equal(result.faces, expected.faces)
     assert mesh_report(result.faces, len(points)).is_clean
 
@@ -244,10 +251,12 @@ def test_edges_between_closed_vertices_are_released(monkeypatch):
 def test_in_place_restores_the_arrays_and_gives_the_same_faces():
     points, normals = sphere_cloud(6000, jitter=0.005)
     expected = ball_pivot(points, normals, _diameters(points), region_points=1500)
-    p, n = points.copy(), normals.copy()
+    p, n = points.copy(), normals.astype(np.float32)  # (the kernels' normals type)
     result = ball_pivot(p, n, _diameters(points), region_points=1500, in_place=True)
     np.testing.assert_array_equal(result.faces, expected.faces)
     np.testing.assert_array_equal(p, points)
-    np.testing.assert_array_equal(n, normals)
+    np.testing.assert_array_equal(n, normals.astype(np.float32))
     with pytest.raises(ValueError, match="in_place"):
-        ball_pivot(points.astype(np.float32), normals, _diameters(points), in_place=True)
+        ball_pivot(points.astype(np.float32), n, _diameters(points), in_place=True)
+    with pytest.raises(ValueError, match="float32 normals"):
+        ball_pivot(p, normals, _diameters(points), in_place=True)
