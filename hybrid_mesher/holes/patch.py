@@ -75,6 +75,14 @@ class PatchFiller:
         self.rim_dir = np.zeros((len(self.rim_idx), 3))
         np.add.at(self.rim_dir, inv, boundary.b_area[rim_edges])
         self.rim_tree = cKDTree(points[self.rim_idx]) if len(self.rim_idx) else None
+        # the rim edges leaving each rim vertex, in a run of their own: which cycles pass a
+        # vertex is then a lookup, not a search of every rim edge
+        self.rim_order = np.argsort(inv, kind="stable")
+        self.rim_ptr = np.concatenate([[0], np.cumsum(np.bincount(inv, minlength=len(self.rim_idx)))])
+        # the vertices of the loop being filled (set and cleared by :meth:`fill`), and a
+        # scratch mask: membership tests of a few points against one loop or patch
+        self.in_loop = np.zeros(len(points), bool)
+        self.scratch = np.zeros(len(points), bool)
 
     # --- mesh edge index ---------------------------------------------------------------------
 
@@ -138,7 +146,7 @@ class PatchFiller:
             tree.query_ball_point(centre, radius * math.hypot(1.0, PLANE_DISTANCE_FACTOR), return_sorted=True),
             dtype=np.int64,
         )
-        near = near[~np.isin(idx[near], loop)]
+        near = near[~self.in_loop[idx[near]]]
         return near[np.abs((self.points[idx[near]] - centre) @ n) <= PLANE_DISTANCE_FACTOR * radius]
 
     def candidates(self, loop, centre, radius, n, basis, poly2):
@@ -165,13 +173,13 @@ class PatchFiller:
         hit = near[points_in_polygon((self.points[self.rim_idx[near]] - centre) @ basis.T, poly2)]
         out = []
         b = self.b
-        for c in np.unique(self.rim_cycle[np.isin(self.rim_from, self.rim_idx[hit])]).tolist():
+        for c in np.unique(self.rim_cycle[self._rim_edges_at(hit)]).tolist():
             if not b.cycle_closed[c]:
                 return None
             v = b.b_from[b.cycle_edges[b.cycle_starts[c] : b.cycle_starts[c + 1]]]
             x = self.points[v] - centre
             q = x @ basis.T
-            shared = np.isin(v, loop)  # an island may hang on the loop by one vertex
+            shared = self.in_loop[v]  # an island may hang on the loop by one vertex
             if shared.sum() > 1 or any(np.isin(v, o[1]).any() for o in out):
                 return None
             if (np.abs(x @ n) > PLANE_DISTANCE_FACTOR * radius).any():
@@ -184,6 +192,14 @@ class PatchFiller:
                 return None
             out.append((c, v, q))
         return out
+
+    def _rim_edges_at(self, pos: np.ndarray) -> np.ndarray:
+        """The rim edges (positions in ``rim_from``) leaving the rim vertices at positions
+        ``pos`` of ``rim_idx``, vertex by vertex."""
+        lo, hi = self.rim_ptr[pos], self.rim_ptr[pos + 1]
+        counts = hi - lo
+        run_start = np.cumsum(counts) - counts
+        return self.rim_order[np.repeat(lo - run_start, counts) + np.arange(int(counts.sum()))]
 
     # --- one loop ------------------------------------------------------------------------------
 
@@ -209,6 +225,14 @@ class PatchFiller:
     def fill(self, loop, nref, rim_normals):
         """Patch one loop: (triangles (t, 3), candidate positions used, island cycle ids closed
         with it), or the reason why it stays open."""
+        self.in_loop[loop] = True
+        try:
+            return self._fill(loop, nref, rim_normals)
+        finally:
+            self.in_loop[loop] = False
+
+    def _fill(self, loop, nref, rim_normals):
+        """:meth:`fill` while ``in_loop`` marks the loop's vertices."""
         p = self.points[loop]
         nref_len = np.linalg.norm(nref)
         if nref_len == 0:
@@ -285,7 +309,9 @@ class PatchFiller:
             else:
                 problem = self.patch_problem(tris, e_from, e_to, nref, rims, len(islands))
             if problem is None:
-                used = np.isin(self.free_idx[cp], tris)
+                self.scratch[tris.ravel()] = True
+                used = self.scratch[self.free_idx[cp]]
+                self.scratch[tris.ravel()] = False
                 return tris, cp[used], [c for c, _, _ in islands]
         return problem
 

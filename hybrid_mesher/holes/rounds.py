@@ -174,11 +174,20 @@ def _loops_holding(b: Boundary, keys: np.ndarray) -> np.ndarray:
     n = np.int64(max(b.n_vertices, 1))
     seq, starts = b.cycle_edges, b.cycle_starts
     sizes = np.diff(starts)
-    hit = np.isin(directed_keys(b.b_from[seq], b.b_to[seq], n), keys)
+    hit = _in_sorted(directed_keys(b.b_from[seq], b.b_to[seq], n), keys)
     has = np.zeros(len(sizes), bool)
     nz = sizes > 0
     has[nz] = np.add.reduceat(hit, starts[:-1][nz]) > 0
     return has
+
+
+def _in_sorted(x: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """(len(x),) bool: which of ``x`` are in the sorted array ``keys`` (a binary search each:
+    no sort of ``x`` and ``keys`` together, as ``np.isin`` does)."""
+    if len(keys) == 0:
+        return np.zeros(len(x), bool)
+    pos = np.minimum(np.searchsorted(keys, x), len(keys) - 1)
+    return keys[pos] == x
 
 
 def loop_widths(points: np.ndarray, b: Boundary) -> np.ndarray:
