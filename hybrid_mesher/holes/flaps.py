@@ -22,21 +22,22 @@ def find_flaps(b: Boundary, loop_ids, removable: np.ndarray | None) -> tuple[np.
     folded over the hole; without it the loop runs a -> c and is one edge shorter.
 
     Returns the flap face ids and their ``a`` and ``c`` vertices (first occurrence per face)."""
-    fid, fa, fc = [], [], []
-    for i in loop_ids:
-        e = b.cycle_edges[b.cycle_starts[i] : b.cycle_starts[i + 1]]
-        if len(e) < 4:  # a shorter loop would not stay a loop
-            continue
-        f = b.b_face[e]
-        prev = np.roll(e, 1)
-        hit = f == b.b_face[prev]
-        fid.append(f[hit])
-        fa.append(b.b_from[prev[hit]])
-        fc.append(b.b_to[e[hit]])
-    if not fid:
+    ids = np.asarray(loop_ids, np.int64)
+    sizes = np.diff(b.cycle_starts)[ids] if len(ids) else np.zeros(0, np.int64)
+    ids, sizes = ids[sizes >= 4], sizes[sizes >= 4]  # a shorter loop would not stay a loop
+    if len(ids) == 0:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
-    fid, fa, fc = np.concatenate(fid), np.concatenate(fa), np.concatenate(fc)
+    # every edge of the loops in turn (positions in ``cycle_edges``), and the one before it
+    lo = b.cycle_starts[ids]
+    run_start = np.cumsum(sizes) - sizes
+    pos = np.repeat(lo - run_start, sizes) + np.arange(int(sizes.sum()))
+    prev_pos = pos - 1
+    prev_pos[run_start] += sizes
+    e, prev = b.cycle_edges[pos], b.cycle_edges[prev_pos]
+    f = b.b_face[e]
+    hit = f == b.b_face[prev]
+    fid, fa, fc = f[hit], b.b_from[prev[hit]], b.b_to[e[hit]]
     fid, first = np.unique(fid, return_index=True)
     fa, fc = fa[first], fc[first]
     if removable is not None:

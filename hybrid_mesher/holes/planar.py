@@ -273,9 +273,16 @@ def row_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def plane_basis(n: np.ndarray) -> np.ndarray:
-    """(2, 3) orthonormal rows e1, e2 with e1 x e2 = n (CCW in the plane = facing n)."""
-    e1, e2 = plane_bases(n[None, :])
-    return np.concatenate([e1, e2])
+    """(2, 3) orthonormal rows e1, e2 with e1 x e2 = n (CCW in the plane = facing n): the
+    rows :func:`plane_bases` gives for ``n`` (3,), bit for bit (the same operations in the
+    same order, on scalars: one loop's basis is too small for arrays to pay)."""
+    n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+    a0, a1 = (1.0, 0.0) if abs(n0) < 0.9 else (0.0, 1.0)
+    d = ((0.0 + a0 * n0) + a1 * n1) + 0.0 * n2  # (numpy's sum of a row: left to right from 0)
+    v0, v1, v2 = a0 - d * n0, a1 - d * n1, 0.0 - d * n2
+    length = math.sqrt(((0.0 + v0 * v0) + v1 * v1) + v2 * v2)
+    e0, e1, e2 = (v0 / length, v1 / length, v2 / length) if length > 0 else (0.0, 0.0, 0.0)
+    return np.array([[e0, e1, e2], [n1 * e2 - n2 * e1, n2 * e0 - n0 * e2, n0 * e1 - n1 * e0]])
 
 
 def plane_bases(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

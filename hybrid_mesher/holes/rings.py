@@ -329,10 +329,10 @@ def _fill_opened(points, normals, faces, b: Boundary, small, ring_ids, unreached
     rf = faces[ring_ids]
     d = directed_edges(rf)
     reversed_keys = directed_keys(d[:, 1], d[:, 0], nk)
-    required = np.unique(reversed_keys)
+    required = np.sort(reversed_keys)  # (only searched: repeats do no harm)
     # boundary edges of loops too large to fill: a merged loop holding one is left alone
     large = b.cycle_closed & (sizes >= 3) & ~small
-    excluded = np.unique(directed_keys(b.b_from, b.b_to, nk)[b.cycle_edges[large[loop_of_edge]]])
+    excluded = np.sort(directed_keys(b.b_from, b.b_to, nk)[b.cycle_edges[large[loop_of_edge]]])
     keep = np.ones(len(faces), bool)
     keep[ring_ids] = False
     rest = faces[keep]
