@@ -72,8 +72,9 @@ class PatchFiller:
         self.rim_from = boundary.b_from[rim_edges]
         self.rim_cycle = np.repeat(np.arange(len(lengths)), lengths)[on_rim]
         self.rim_idx, inv = np.unique(self.rim_from, return_inverse=True)
-        self.rim_dir = np.zeros((len(self.rim_idx), 3))
-        np.add.at(self.rim_dir, inv, boundary.b_area[rim_edges])
+        # (summed in edge order, as ``np.add.at`` would, a column at a time)
+        rim_area = boundary.b_area[rim_edges]
+        self.rim_dir = np.stack([np.bincount(inv, rim_area[:, j], len(self.rim_idx)) for j in range(3)], axis=1)
         self.rim_tree = cKDTree(points[self.rim_idx]) if len(self.rim_idx) else None
         # the rim edges leaving each rim vertex, in a run of their own: which cycles pass a
         # vertex is then a lookup, not a search of every rim edge
@@ -119,7 +120,8 @@ class PatchFiller:
         dkey = directed_keys(d[:, 0], d[:, 1], n)
         ukey, uinv, ucount = np.unique(undirected_keys(d[:, 0], d[:, 1], n),
                                        return_inverse=True, return_counts=True)
-        if len(np.unique(dkey)) != len(dkey) or (ucount > 2).any():
+        sorted_dkey = np.sort(dkey)
+        if (sorted_dkey[1:] == sorted_dkey[:-1]).any() or (ucount > 2).any():
             return "patch not an oriented manifold"
         rev = directed_keys(e_to, e_from, n)
         border = dkey[ucount[uinv] == 1]
@@ -240,7 +242,7 @@ class PatchFiller:
         nref = nref / nref_len
         # any patch's total area vector is the loop's Newell vector: it must face nref too
         rp = p[::-1]
-        if row_cross(rp, np.r_[rp[1:], rp[:1]]).sum(axis=0) @ nref <= 0:
+        if row_cross(rp, np.concatenate((rp[1:], rp[:1]))).sum(axis=0) @ nref <= 0:
             return "loop runs against its faces (outer rim or fold)"
         centre = p.mean(axis=0)
         radius = float(np.linalg.norm(p - centre, axis=1).max())
@@ -285,7 +287,7 @@ class PatchFiller:
         attempts = [(cand_pos, q2)]
         if len(cand_pos):
             # points inside an edge's diametral circle can keep Delaunay from using that edge
-            a, b = poly2[None, :, :], np.roll(poly2, -1, axis=0)[None, :, :]
+            a, b = poly2[None, :, :], np.concatenate((poly2[1:], poly2[:1]))[None, :, :]
             enc = (((a - q2[:, None, :]) * (b - q2[:, None, :])).sum(axis=2) < 0).any(axis=1)
             if enc.any() and not enc.all():
                 attempts.append((cand_pos[~enc], q2[~enc]))
@@ -297,7 +299,7 @@ class PatchFiller:
         its islands and the free points inside: as :meth:`fill`, or the last problem found."""
         poly2 = plane[2]
         e_from = np.concatenate([loop] + [v for _, v, _ in islands])
-        e_to = np.concatenate([np.roll(loop, -1)] + [np.roll(v, -1) for _, v, _ in islands])
+        e_to = np.concatenate([loop[1:], loop[:1]] + [np.concatenate((v[1:], v[:1])) for _, v, _ in islands])
         rims = np.concatenate([rim_normals] + [unit_rows(self._rim_area(c)) for c, _, _ in islands])
         island_polys = [q for _, _, q in islands]
         pts2 = np.concatenate([poly2] + island_polys)
@@ -333,7 +335,7 @@ class PatchFiller:
         if len(local) == 0:
             return f"Delaunay: {problem}; no minimum-area triangulation within the constraints"
         tris = loop[local]
-        dp_problem = self.patch_problem(tris, loop, np.roll(loop, -1), nref, rim_normals)
+        dp_problem = self.patch_problem(tris, loop, np.concatenate((loop[1:], loop[:1])), nref, rim_normals)
         if dp_problem is not None:
             return f"Delaunay: {problem}; minimum-area triangulation: {dp_problem}"
         return tris, np.zeros(0, np.int64), []

@@ -80,7 +80,7 @@ def polygons_touch(p, pid, q, qid, tol):
 def area2(p: np.ndarray) -> float:
     """Twice the signed area of the closed polygon ``p`` (k, 2); positive when counter-clockwise."""
     x, y = p[:, 0], p[:, 1]
-    return float(x @ np.r_[y[1:], y[:1]] - np.r_[x[1:], x[:1]] @ y)
+    return float(x @ np.concatenate((y[1:], y[:1])) - np.concatenate((x[1:], x[:1])) @ y)
 
 
 @numba.njit(**JIT_KERNEL)
