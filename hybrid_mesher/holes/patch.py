@@ -127,7 +127,9 @@ class PatchFiller:
         border = dkey[ucount[uinv] == 1]
         if len(border) != len(rev) or not np.array_equal(np.sort(border), np.sort(rev)):
             return "patch border is not the loop"
-        if len(np.unique(tris)) - len(ukey) + len(tris) != 1 - n_islands:  # Euler characteristic
+        v = np.sort(tris, axis=None)
+        n_vertices = 1 + int(np.count_nonzero(v[1:] != v[:-1]))
+        if n_vertices - len(ukey) + len(tris) != 1 - n_islands:  # Euler characteristic
             return "patch not a disk"
         inner = ukey[ucount == 2]
         if self.edges_exist(inner // n, inner % n).any():

@@ -306,6 +306,6 @@ def sin2_min_angle(points: np.ndarray, tris: np.ndarray, normals: np.ndarray) ->
     """(t,): the squared sine of each triangle's smallest angle, from its area vector
     ``normals`` (t, 3) (0 for a triangle without length)."""
     p = points[tris]
-    l2 = np.sort(((p - np.roll(p, -1, axis=1)) ** 2).sum(axis=2), axis=1)
+    l2 = np.sort(((p - p[:, [1, 2, 0]]) ** 2).sum(axis=2), axis=1)
     longest = l2[:, 1] * l2[:, 2]
     return np.divide((normals**2).sum(axis=1), longest, out=np.zeros(len(tris)), where=longest > 0)
