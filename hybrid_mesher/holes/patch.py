@@ -72,9 +72,18 @@ class PatchFiller:
         self.rim_from = boundary.b_from[rim_edges]
         self.rim_cycle = np.repeat(np.arange(len(lengths)), lengths)[on_rim]
         self.rim_idx, inv = np.unique(self.rim_from, return_inverse=True)
-        self.rim_dir = np.zeros((len(self.rim_idx), 3))
-        np.add.at(self.rim_dir, inv, boundary.b_area[rim_edges])
+        # (summed in edge order, as ``np.add.at`` would, a column at a time)
+        rim_area = boundary.b_area[rim_edges]
+        self.rim_dir = np.stack([np.bincount(inv, rim_area[:, j], len(self.rim_idx)) for j in range(3)], axis=1)
         self.rim_tree = cKDTree(points[self.rim_idx]) if len(self.rim_idx) else None
+        # the rim edges leaving each rim vertex, in a run of their own: which cycles pass a
+        # vertex is then a lookup, not a search of every rim edge
+        self.rim_order = np.argsort(inv, kind="stable")
+        self.rim_ptr = np.concatenate([[0], np.cumsum(np.bincount(inv, minlength=len(self.rim_idx)))])
+        # the vertices of the loop being filled (set and cleared by :meth:`fill`), and a
+        # scratch mask: membership tests of a few points against one loop or patch
+        self.in_loop = np.zeros(len(points), bool)
+        self.scratch = np.zeros(len(points), bool)
 
     # --- mesh edge index ---------------------------------------------------------------------
 
@@ -111,13 +120,16 @@ class PatchFiller:
         dkey = directed_keys(d[:, 0], d[:, 1], n)
         ukey, uinv, ucount = np.unique(undirected_keys(d[:, 0], d[:, 1], n),
                                        return_inverse=True, return_counts=True)
-        if len(np.unique(dkey)) != len(dkey) or (ucount > 2).any():
+        sorted_dkey = np.sort(dkey)
+        if (sorted_dkey[1:] == sorted_dkey[:-1]).any() or (ucount > 2).any():
             return "patch not an oriented manifold"
         rev = directed_keys(e_to, e_from, n)
         border = dkey[ucount[uinv] == 1]
         if len(border) != len(rev) or not np.array_equal(np.sort(border), np.sort(rev)):
             return "patch border is not the loop"
-        if len(np.unique(tris)) - len(ukey) + len(tris) != 1 - n_islands:  # Euler characteristic
+        v = np.sort(tris, axis=None)
+        n_vertices = 1 + int(np.count_nonzero(v[1:] != v[:-1]))
+        if n_vertices - len(ukey) + len(tris) != 1 - n_islands:  # Euler characteristic
             return "patch not a disk"
         inner = ukey[ucount == 2]
         if self.edges_exist(inner // n, inner % n).any():
@@ -138,7 +150,7 @@ class PatchFiller:
             tree.query_ball_point(centre, radius * math.hypot(1.0, PLANE_DISTANCE_FACTOR), return_sorted=True),
             dtype=np.int64,
         )
-        near = near[~np.isin(idx[near], loop)]
+        near = near[~self.in_loop[idx[near]]]
         return near[np.abs((self.points[idx[near]] - centre) @ n) <= PLANE_DISTANCE_FACTOR * radius]
 
     def candidates(self, loop, centre, radius, n, basis, poly2):
@@ -165,13 +177,13 @@ class PatchFiller:
         hit = near[points_in_polygon((self.points[self.rim_idx[near]] - centre) @ basis.T, poly2)]
         out = []
         b = self.b
-        for c in np.unique(self.rim_cycle[np.isin(self.rim_from, self.rim_idx[hit])]).tolist():
+        for c in np.unique(self.rim_cycle[self._rim_edges_at(hit)]).tolist():
             if not b.cycle_closed[c]:
                 return None
             v = b.b_from[b.cycle_edges[b.cycle_starts[c] : b.cycle_starts[c + 1]]]
             x = self.points[v] - centre
             q = x @ basis.T
-            shared = np.isin(v, loop)  # an island may hang on the loop by one vertex
+            shared = self.in_loop[v]  # an island may hang on the loop by one vertex
             if shared.sum() > 1 or any(np.isin(v, o[1]).any() for o in out):
                 return None
             if (np.abs(x @ n) > PLANE_DISTANCE_FACTOR * radius).any():
@@ -184,6 +196,14 @@ class PatchFiller:
                 return None
             out.append((c, v, q))
         return out
+
+    def _rim_edges_at(self, pos: np.ndarray) -> np.ndarray:
+        """The rim edges (positions in ``rim_from``) leaving the rim vertices at positions
+        ``pos`` of ``rim_idx``, vertex by vertex."""
+        lo, hi = self.rim_ptr[pos], self.rim_ptr[pos + 1]
+        counts = hi - lo
+        run_start = np.cumsum(counts) - counts
+        return self.rim_order[np.repeat(lo - run_start, counts) + np.arange(int(counts.sum()))]
 
     # --- one loop ------------------------------------------------------------------------------
 
@@ -209,6 +229,14 @@ class PatchFiller:
     def fill(self, loop, nref, rim_normals):
         """Patch one loop: (triangles (t, 3), candidate positions used, island cycle ids closed
         with it), or the reason why it stays open."""
+        self.in_loop[loop] = True
+        try:
+            return self._fill(loop, nref, rim_normals)
+        finally:
+            self.in_loop[loop] = False
+
+    def _fill(self, loop, nref, rim_normals):
+        """:meth:`fill` while ``in_loop`` marks the loop's vertices."""
         p = self.points[loop]
         nref_len = np.linalg.norm(nref)
         if nref_len == 0:
@@ -216,7 +244,7 @@ class PatchFiller:
         nref = nref / nref_len
         # any patch's total area vector is the loop's Newell vector: it must face nref too
         rp = p[::-1]
-        if row_cross(rp, np.r_[rp[1:], rp[:1]]).sum(axis=0) @ nref <= 0:
+        if row_cross(rp, np.concatenate((rp[1:], rp[:1]))).sum(axis=0) @ nref <= 0:
             return "loop runs against its faces (outer rim or fold)"
         centre = p.mean(axis=0)
         radius = float(np.linalg.norm(p - centre, axis=1).max())
@@ -261,7 +289,7 @@ class PatchFiller:
         attempts = [(cand_pos, q2)]
         if len(cand_pos):
             # points inside an edge's diametral circle can keep Delaunay from using that edge
-            a, b = poly2[None, :, :], np.roll(poly2, -1, axis=0)[None, :, :]
+            a, b = poly2[None, :, :], np.concatenate((poly2[1:], poly2[:1]))[None, :, :]
             enc = (((a - q2[:, None, :]) * (b - q2[:, None, :])).sum(axis=2) < 0).any(axis=1)
             if enc.any() and not enc.all():
                 attempts.append((cand_pos[~enc], q2[~enc]))
@@ -273,7 +301,7 @@ class PatchFiller:
         its islands and the free points inside: as :meth:`fill`, or the last problem found."""
         poly2 = plane[2]
         e_from = np.concatenate([loop] + [v for _, v, _ in islands])
-        e_to = np.concatenate([np.roll(loop, -1)] + [np.roll(v, -1) for _, v, _ in islands])
+        e_to = np.concatenate([loop[1:], loop[:1]] + [np.concatenate((v[1:], v[:1])) for _, v, _ in islands])
         rims = np.concatenate([rim_normals] + [unit_rows(self._rim_area(c)) for c, _, _ in islands])
         island_polys = [q for _, _, q in islands]
         pts2 = np.concatenate([poly2] + island_polys)
@@ -285,7 +313,9 @@ class PatchFiller:
             else:
                 problem = self.patch_problem(tris, e_from, e_to, nref, rims, len(islands))
             if problem is None:
-                used = np.isin(self.free_idx[cp], tris)
+                self.scratch[tris.ravel()] = True
+                used = self.scratch[self.free_idx[cp]]
+                self.scratch[tris.ravel()] = False
                 return tris, cp[used], [c for c, _, _ in islands]
         return problem
 
@@ -307,7 +337,7 @@ class PatchFiller:
         if len(local) == 0:
             return f"Delaunay: {problem}; no minimum-area triangulation within the constraints"
         tris = loop[local]
-        dp_problem = self.patch_problem(tris, loop, np.roll(loop, -1), nref, rim_normals)
+        dp_problem = self.patch_problem(tris, loop, np.concatenate((loop[1:], loop[:1])), nref, rim_normals)
         if dp_problem is not None:
             return f"Delaunay: {problem}; minimum-area triangulation: {dp_problem}"
         return tris, np.zeros(0, np.int64), []

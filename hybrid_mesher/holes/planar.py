@@ -80,7 +80,7 @@ def polygons_touch(p, pid, q, qid, tol):
 def area2(p: np.ndarray) -> float:
     """Twice the signed area of the closed polygon ``p`` (k, 2); positive when counter-clockwise."""
     x, y = p[:, 0], p[:, 1]
-    return float(x @ np.r_[y[1:], y[:1]] - np.r_[x[1:], x[:1]] @ y)
+    return float(x @ np.concatenate((y[1:], y[:1])) - np.concatenate((x[1:], x[:1])) @ y)
 
 
 @numba.njit(**JIT_KERNEL)
@@ -273,9 +273,16 @@ def row_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def plane_basis(n: np.ndarray) -> np.ndarray:
-    """(2, 3) orthonormal rows e1, e2 with e1 x e2 = n (CCW in the plane = facing n)."""
-    e1, e2 = plane_bases(n[None, :])
-    return np.concatenate([e1, e2])
+    """(2, 3) orthonormal rows e1, e2 with e1 x e2 = n (CCW in the plane = facing n): the
+    rows :func:`plane_bases` gives for ``n`` (3,), bit for bit (the same operations in the
+    same order, on scalars: one loop's basis is too small for arrays to pay)."""
+    n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+    a0, a1 = (1.0, 0.0) if abs(n0) < 0.9 else (0.0, 1.0)
+    d = ((0.0 + a0 * n0) + a1 * n1) + 0.0 * n2  # (numpy's sum of a row: left to right from 0)
+    v0, v1, v2 = a0 - d * n0, a1 - d * n1, 0.0 - d * n2
+    length = math.sqrt(((0.0 + v0 * v0) + v1 * v1) + v2 * v2)
+    e0, e1, e2 = (v0 / length, v1 / length, v2 / length) if length > 0 else (0.0, 0.0, 0.0)
+    return np.array([[e0, e1, e2], [n1 * e2 - n2 * e1, n2 * e0 - n0 * e2, n0 * e1 - n1 * e0]])
 
 
 def plane_bases(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -299,6 +306,6 @@ def sin2_min_angle(points: np.ndarray, tris: np.ndarray, normals: np.ndarray) ->
     """(t,): the squared sine of each triangle's smallest angle, from its area vector
     ``normals`` (t, 3) (0 for a triangle without length)."""
     p = points[tris]
-    l2 = np.sort(((p - np.roll(p, -1, axis=1)) ** 2).sum(axis=2), axis=1)
+    l2 = np.sort(((p - p[:, [1, 2, 0]]) ** 2).sum(axis=2), axis=1)
     longest = l2[:, 1] * l2[:, 2]
     return np.divide((normals**2).sum(axis=1), longest, out=np.zeros(len(tris)), where=longest > 0)
