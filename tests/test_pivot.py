@@ -177,6 +177,42 @@ def test_regions_output_does_not_depend_on_threads():
     assert sum(p.triangles_added for p in runs[0].passes) == len(runs[0].faces)
 
 
+def test_later_passes_in_regions_do_not_depend_on_threads(monkeypatch):
+    # a sphere sampled at a third of the density below z = 0.3: the larger balls of the
+    # later passes have front edges to pivot across the whole lower part, in every region
+    import hybrid_mesher.pivot.driver as driver
+
+    points, normals = sphere_cloud(16000, jitter=0.005)
+    keep = (points[:, 2] > 0.3) | (np.arange(len(points)) % 3 == 0)
+    points, normals = points[keep], normals[keep]
+    splits = []
+    split_front = driver.split_front
+
+    def recorded(front, cuts, n_regions):
+        fronts, aside, owner = split_front(front, cuts, n_regions)
+        splits.append([int(np.count_nonzero(f.enf[: f.counters[1]] == 1)) for f in fronts])
+        return fronts, aside, owner
+
+    monkeypatch.setattr(driver, "split_front", recorded)
+    runs = [ball_pivot(points, normals, _diameters(points), region_points=len(points) // 4, workers=w) for w in (1, 2, 3)]
+    # both later passes of each run were split, with front edges in several regions
+    assert len(splits) == 6 and all(len(counts) == 4 and np.count_nonzero(counts) >= 3 for counts in splits)
+    for other in runs[1:]:
+        np.testing.assert_array_equal(runs[0].faces, other.faces)
+        assert runs[0].passes == other.passes
+    assert all(p.triangles_added > 0 for p in runs[0].passes)
+    assert sum(p.triangles_added for p in runs[0].passes) == len(runs[0].faces)
+    report = mesh_report(runs[0].faces, len(points))
+    assert report.is_clean and report.faces_duplicate == 0 and report.edges_orientation_conflict == 0
+    assert runs[0].boundary_edges == report.edges_boundary
+    # the seams of the later passes are closed over all points: about as few holes as the
+    # cloud pivoted whole
+    whole = mesh_report(ball_pivot(points, normals, _diameters(points), region_points=0).faces, len(points))
+    assert report.edges_boundary <= whole.edges_boundary + 30
+    assert report.vertices_used >= whole.vertices_used
+    assert _outward_fraction(points, runs[0].faces) == 1.0
+
+
 def test_region_count_ignores_workers_and_small_clouds_stay_whole():
     # below two regions' worth of points the cloud is pivoted at once, as without regions
     points, normals = torus_cloud(60, 20, jitter=0.05)

@@ -16,6 +16,7 @@ from .fronts import Front, edge_capacity, face_capacity, front_pass, load_front_
 from ..stats import PassStats
 from .grid import MAX_BLOCK_POINTS, Grid, build_grid
 from .order import cell_sorted, permute_rows, renumber
+from .split import join_fronts, split_front
 
 logger = logging.getLogger(__name__)
 
@@ -70,12 +71,12 @@ def _region_ranges(points: np.ndarray, grid: Grid, n_regions: int) -> list[tuple
 
 
 def _pivot_region(
-    P, N, grid: Grid, vhead: np.ndarray, seed_blocked: np.ndarray, faces: np.ndarray, own: tuple[int, int], radius: float,
-    rotate_ball: bool, max_neighbors: int,
+    P, N, grid: Grid, vhead: np.ndarray, seed_blocked: np.ndarray, faces: np.ndarray, owner: np.ndarray, region: int, size: int,
+    radius: float, rotate_ball: bool, max_neighbors: int,
 ):
-    """First pass on one region's points, against the whole cloud; returns (front, seeds)."""
-    front = Front(vhead, seed_blocked, faces, edge_capacity(own[1] - own[0]))
-    _, seeds = front_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, own)
+    """First pass on one region's ``size`` points, against the whole cloud; returns (front, seeds)."""
+    front = Front(vhead, seed_blocked, faces, edge_capacity(size))
+    _, seeds = front_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, owner, region)
     return front, seeds
 
 
@@ -177,7 +178,8 @@ def _pivot_sorted(P, N, perm, held, diameters, initial_faces, rotate_ball, max_n
         buffer, parts, front, added, seeds = _whole_front(n, perm, vhead, seed_blocked, initial_faces)
     first_grid = [first]  # (freed by the first pass: not held beside the next ball's grid)
     del first
-    passes = _passes(P, N, first_grid, front, vhead, diameters, n_regions > 1, (added, seeds), rotate_ball, max_neighbors, on_pass)
+    split = (n_regions, workers, parts) if n_regions > 1 else None
+    passes, front = _passes(P, N, first_grid, front, vhead, diameters, split, (added, seeds), rotate_ball, max_neighbors, on_pass)
     boundary = front.boundary_edges()
     boundary_vertices = perm[front.boundary_vertices()]
     parts.append(front.faces[: front.n_faces])
@@ -197,13 +199,20 @@ def _pivot_regions(P, N, grid: Grid, vhead, seed_blocked, n_regions: int, radius
     caps = [face_capacity(hi - lo) for lo, hi in ranges]
     buffer = np.empty((sum(caps) + max(1024, n // 8), 3), np.int32)
     offsets = np.concatenate([[0], np.cumsum(caps)])
+    owner = np.full(n, -1, np.int8)
+    for r, (lo, hi) in enumerate(ranges):
+        owner[lo:hi] = r
     with ThreadPoolExecutor(max(1, min(int(workers), len(ranges)))) as pool:
         runs = [
-            pool.submit(_pivot_region, P, N, grid, vhead, seed_blocked, buffer[o : o + c], own, radius, rotate_ball, max_neighbors)
-            for own, o, c in zip(ranges, offsets, caps)
+            pool.submit(
+                _pivot_region, P, N, grid, vhead, seed_blocked, buffer[o : o + c], owner, r, hi - lo, radius, rotate_ball, max_neighbors
+            )
+            for r, ((lo, hi), o, c) in enumerate(zip(ranges, offsets, caps))
         ]
         results = [run.result() for run in runs]
     del runs  # (the futures hold the fronts too)
+    # the first pass over all points looks again at the regions' seedless points
+    seed_blocked[seed_blocked == 2] = 0
     fronts = [front for front, _ in results]
     seeds = sum(seeds for _, seeds in results)
     added = sum(f.n_faces for f in fronts)
@@ -233,11 +242,17 @@ def _whole_front(n: int, perm, vhead, seed_blocked, initial_faces):
     return buffer, [], front, 0, 0
 
 
-def _passes(P, N, first_grid: list, front: Front, vhead, diameters, after_regions: bool, region_counts, rotate_ball, max_neighbors, on_pass):
-    """The passes over all points, one per diameter (the first one only for the edges the
-    regions left, ``after_regions``, whose faces and seeds ``region_counts`` it counts);
-    ``first_grid`` holds the first ball's grid, emptied by the first pass."""
+def _passes(P, N, first_grid: list, front: Front, vhead, diameters, split, region_counts, rotate_ball, max_neighbors, on_pass):
+    """The passes over all points, one per diameter: (passes, the last front).
+
+    After a first pass in regions (``split``: regions, workers, the faces parts of the
+    fronts so far, extended here), the first pass over all points pivots only the edges
+    the regions left (its faces and seeds count ``region_counts`` too), and the later
+    passes are pivoted region by region as well (:func:`_split_pass`). ``first_grid``
+    holds the first ball's grid, emptied by the first pass."""
     n = len(P)
+    after_regions = split is not None
+    no_owner = np.zeros(0, np.int8)
     passes: list[PivotPass] = []
     # points of given faces were reached before the first pass; the regions' ones by it
     reached_before = 0 if after_regions else int(np.count_nonzero(vhead != -1))
@@ -250,10 +265,13 @@ def _passes(P, N, first_grid: list, front: Front, vhead, diameters, after_region
             t0 = time.perf_counter()
             grid = first_grid[0] if i == 0 else build_grid(P, 2.0 * radius)
             # the larger balls of later passes only go where the spacing calls for them
-            added, seeds = front_pass(
-                P, N, radius, grid, front, rotate_ball, max_neighbors, (0, n), MAX_BLOCK_POINTS if i else -1,
-                only_deferred=(i == 0 and after_regions),
-            )
+            if i and after_regions:
+                front, added, seeds = _split_pass(P, N, radius, grid, front, split, rotate_ball, max_neighbors)
+            else:
+                added, seeds = front_pass(
+                    P, N, radius, grid, front, rotate_ball, max_neighbors, no_owner, -1, MAX_BLOCK_POINTS if i else -1,
+                    only_deferred=(i == 0 and after_regions),
+                )
             del grid
             logger.debug("pass over all points, diameter %.6g: %.2f s", d, time.perf_counter() - t0)
         if i == 0:
@@ -265,7 +283,54 @@ def _passes(P, N, first_grid: list, front: Front, vhead, diameters, after_region
         logger.info("pass diameter %.6g: %d triangles (%d seeds)", d, added, seeds)
         if on_pass is not None:
             on_pass(len(passes), len(diameters))
-    return passes
+    return passes, front
+
+
+def _split_pass(P, N, radius: float, grid: Grid, front: Front, split, rotate_ball, max_neighbors):
+    """A later pass region by region, up to ``workers`` threads at once, then over all
+    points for the edges the regions left: (joined front, triangles added, seeds).
+
+    The regions are ranges of the sorted points with about equal numbers of front edges
+    (the work of a later pass is mostly at them); they depend on the front only."""
+    t0 = time.perf_counter()
+    n_regions, workers, parts = split
+    ne = int(front.counters[1])
+    starts = np.sort(front.ev[:ne, 0][front.enf[:ne] == 1])
+    if len(starts) >= n_regions:
+        cuts = starts[len(starts) * np.arange(1, n_regions) // n_regions]
+    else:
+        cuts = len(P) * np.arange(1, n_regions) // n_regions
+    parts.append(front.faces[: front.n_faces])
+    fronts, aside, owner = split_front(front, cuts, n_regions)
+    del front
+    with ThreadPoolExecutor(max(1, min(int(workers), n_regions))) as pool:
+        runs = [
+            pool.submit(_timed_pass, P, N, radius, grid, f, rotate_ball, max_neighbors, owner, r)
+            for r, f in enumerate(fronts)
+        ]
+        counts = np.array([run.result() for run in runs]).reshape(-1, 3)
+    del runs
+    parts.extend(f.faces[: f.n_faces] for f in fronts)
+    total = sum(int(f.counters[1]) for f in fronts) + len(aside["ev"])
+    front = join_fronts(fronts, aside, np.empty((total // 16 + 1024, 3), np.int32))
+    del fronts, aside
+    t1 = time.perf_counter()
+    left = int(np.count_nonzero(front.deferred[: front.counters[1]] & (front.enf[: front.counters[1]] == 1)))
+    added, seeds = front_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, owner, -1, MAX_BLOCK_POINTS, only_deferred=True)
+    front.seed_blocked[front.seed_blocked == 2] = 0  # (the next ball looks again)
+    logger.debug(
+        "  in %d regions: %d triangles (%.2f s; CPU s by region: %s); %d edges left to all points: %d triangles (%.2f s)",
+        n_regions, int(counts[:, 0].sum()), t1 - t0, " ".join(f"{c:.2f}" for c in counts[:, 2]), left, added,
+        time.perf_counter() - t1,
+    )
+    return front, int(counts[:, 0].sum()) + added, int(counts[:, 1].sum()) + seeds
+
+
+def _timed_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, owner, region):
+    """A later pass on one region's front: (triangles added, seeds, CPU seconds)."""
+    t0 = time.thread_time()
+    added, seeds = front_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, owner, region, MAX_BLOCK_POINTS)
+    return added, seeds, time.thread_time() - t0
 
 
 def _compact(buffer: np.ndarray, parts: list[np.ndarray]) -> np.ndarray:

@@ -98,10 +98,13 @@ def queue_front(front: Front, only_deferred: bool = False) -> None:
 
 
 def front_pass(
-    P, N, radius: float, grid: Grid, front: Front, rotate_ball: bool, max_neighbors: int, own: tuple[int, int],
+    P, N, radius: float, grid: Grid, front: Front, rotate_ball: bool, max_neighbors: int, owner: np.ndarray, region: int,
     max_block: int = -1, only_deferred: bool = False,
 ):
     """One pivoting pass on a front, growing it as needed; returns (triangles added, seeds).
+
+    With ``region`` >= 0, only the points ``owner`` (n,) int8 gives it get faces (a
+    region's front); ``region`` -1 pivots over all points (``owner`` is not read).
 
     With ``max_block`` >= 0, an edge or seed whose 3 x 3 x 3 grid cells hold more points is
     left alone: there the spacing is much finer than this ball needs (or the points are
@@ -125,8 +128,8 @@ def front_pass(
             grid.rows,
             grid.order,
             *front.arrays(),
-            own[0],
-            own[1],
+            owner,
+            np.int64(region),
             rotate_ball,
             -0.5,
             TOLERANCES.angle_epsilon,

@@ -17,18 +17,21 @@ SEED_NEIGHBOURS = 16
 
 @numba.njit(**JIT_HELPER)
 def _find_seed(
-    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, near, own_lo, own_hi,
+    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, seed_agreement, nb, nbd, near, owner, region,
     max_block, seed_blocked,
 ):
-    """A seed triangle at unused vertex v: two unused neighbours in the owned range
-    [own_lo, own_hi), normals agreeing, an empty ball on the normal side (all points count).
+    """A seed triangle at unused vertex v: two unused neighbours owned by ``region``
+    (``owner[q] == region``; every point when ``region`` < 0), normals agreeing, an empty ball on the normal side (all points count).
     Returns (v, u, w) counter-clockwise or (-1, -1, -1).
 
     Where a ball of this radius fits on v and two neighbours but holds other points
     whichever pair it rests on, ``seed_blocked[v]`` is set and v is not tried again, by
     this ball or a larger one: the points there are crowded, not sparse (a larger ball
     through the same three points holds all that the smaller one holds on its side), so
-    only a need for a larger ball (no pair it fits) brings a vertex back to a later pass."""
+    only a need for a larger ball (no pair it fits) brings a vertex back to a later pass.
+    A region (``region`` >= 0) that found no seed at v without looking at another region's
+    points sets ``seed_blocked[v]`` to 2: the pass over all points after the regions need not
+    look again (the caller clears the 2s before the next ball, or where it wants that look)."""
     if seed_blocked[v]:
         return -1, -1, -1
     reach2 = 4.0 * radius * radius
@@ -66,7 +69,7 @@ def _find_seed(
                 near[n_near] = q
                 n_near += 1
             # (another region's vertices are not looked at: their state belongs to its thread)
-            if q < own_lo or q >= own_hi:
+            if region >= 0 and owner[q] != region:
                 foreign = True
                 continue
             if q == v or vhead[q] != -1 or d2 == 0.0:
@@ -84,6 +87,8 @@ def _find_seed(
     # no unit normal can agree with the neighbourhood better than its mean does: where the
     # normals scatter (vegetation, clutter) no seed is possible, and none is looked for
     if rx * rx + ry * ry + rz * rz <= (seed_agreement * n_ref) ** 2:
+        if region >= 0 and not foreign:
+            seed_blocked[v] = 2
         return -1, -1, -1
     # a seed lies among the nearest neighbours: farther pairs only cost empty-ball tests
     count = min(count, SEED_NEIGHBOURS)
@@ -114,6 +119,8 @@ def _find_seed(
                 return v, u, w
     if fits and not foreign:
         seed_blocked[v] = 1
+    elif region >= 0 and not foreign:
+        seed_blocked[v] = 2
     return -1, -1, -1
 
 
@@ -146,8 +153,8 @@ def run_pass(
     queue,
     inq,
     stamp,
-    own_lo,
-    own_hi,
+    owner,
+    region,
     rotate,
     fold_cos,
     eps,
@@ -160,9 +167,11 @@ def run_pass(
     """One pass at one ball radius: pivot every queued front edge, then seed new components
     (the caller queues the front first, :func:`queue_front`).
 
-    Only vertices in [own_lo, own_hi) get faces; where the ball first touches another
-    point, the edge stays on the front for a later pass over all points. Runs without the
-    GIL, so regions (disjoint owned ranges) can be pivoted by parallel threads.
+    With ``region`` >= 0, only the vertices it owns (``owner[v] == region``) get faces: an
+    edge with an end it does not own, or whose ball first touches another region's point,
+    stays on the front (``deferred``) for a later pass over all points. Runs without the
+    GIL, so regions (disjoint owned sets, each with its own front) can be pivoted by
+    parallel threads.
     Returns (triangles added, seeds, status) with status 1 when the capacity ran out before
     the next step: the caller grows the arrays and calls again, which goes on exactly where
     this call stopped."""
@@ -187,18 +196,24 @@ def run_pass(
                 continue
             a = ev[e, 0]
             b = ev[e, 1]
+            if region >= 0 and (owner[a] != region or owner[b] != region):
+                deferred[e] = 1  # (an edge at the seam of later passes' regions)
+                continue
             k = pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, np.int64(3), fold_cos, eps, max_block)
-            if k >= 0 and (k < own_lo or k >= own_hi):
+            if k >= 0 and region >= 0 and owner[k] != region:
                 deferred[e] = 1
                 continue  # another region's point: the pass over all points decides
             if k < 0 and rotate:
                 k = pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, np.int64(2), fold_cos, eps, max_block)
-                if k >= 0 and (k < own_lo or k >= own_hi):
+                if k >= 0 and region >= 0 and owner[k] != region:
                     deferred[e] = 1
                     continue
             if k < 0 or not face_allowed(P, N, np.int64(b), np.int64(a), np.int64(k), vhead, ev, eopp, eopp2, enext, enf):
                 k = close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos)
                 if k < 0:
+                    continue
+                if region >= 0 and owner[k] != region:
+                    deferred[e] = 1  # (a front neighbour at a seam)
                     continue
             add_face(
                 np.int64(b), np.int64(a), np.int64(k), faces, ev, eopp, eopp2, enf, enext, vhead, counters, queue, inq, stamp, np.bool_(True)
@@ -208,9 +223,9 @@ def run_pass(
         found = False
         while counters[5] < order.shape[0]:
             v = order[counters[5]]
-            if own_lo <= v < own_hi and vhead[v] == -1:
+            if (region < 0 or owner[v] == region) and vhead[v] == -1:
                 s0, s1, s2 = _find_seed(
-                    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd, near, own_lo, own_hi,
+                    P, N, v, radius, vhead, origin, cell, dims, keys, starts, rows, order, margin, 0.3, nb, nbd, near, owner, region,
                     max_block, seed_blocked,
                 )
                 if s0 >= 0:
