@@ -250,7 +250,6 @@ def _passes(P, N, first_grid: list, front: Front, vhead, diameters, split, regio
     the regions left (its faces and seeds count ``region_counts`` too), and the later
     passes are pivoted region by region as well (:func:`_split_pass`). ``first_grid``
     holds the first ball's grid, emptied by the first pass."""
-    n = len(P)
     after_regions = split is not None
     no_owner = np.zeros(0, np.int8)
     passes: list[PivotPass] = []
@@ -315,7 +314,8 @@ def _split_pass(P, N, radius: float, grid: Grid, front: Front, split, rotate_bal
     front = join_fronts(fronts, aside, np.empty((total // 16 + 1024, 3), np.int32))
     del fronts, aside
     t1 = time.perf_counter()
-    left = int(np.count_nonzero(front.deferred[: front.counters[1]] & (front.enf[: front.counters[1]] == 1)))
+    ne = int(front.counters[1])
+    left = int(np.count_nonzero((front.deferred[:ne] != 0) & (front.enf[:ne] == 1)))
     added, seeds = front_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, owner, -1, MAX_BLOCK_POINTS, only_deferred=True)
     front.seed_blocked[front.seed_blocked == 2] = 0  # (the next ball looks again)
     logger.debug(
@@ -354,4 +354,7 @@ def warm_up(initial_faces: bool = False) -> None:
     grid = np.stack(np.meshgrid(t, t), axis=-1).reshape(-1, 2)
     points = np.column_stack([grid, np.zeros(len(grid))])
     normals = np.tile([0.0, 0.0, 1.0], (len(grid), 1))
-    ball_pivot(points, normals, [0.5], initial_faces=np.array([[0, 1, 5]]) if initial_faces else None)
+    # in two regions and with a second ball: the fronts of large clouds split and joined too
+    ball_pivot(points, normals, [0.5, 0.75], region_points=10)
+    if initial_faces:
+        ball_pivot(points, normals, [0.5], initial_faces=np.array([[0, 1, 5]]))
