@@ -265,7 +265,9 @@ def _passes(P, N, first_grid: list, front: Front, vhead, diameters, split, regio
             grid = first_grid[0] if i == 0 else build_grid(P, 2.0 * radius)
             # the larger balls of later passes only go where the spacing calls for them
             if i and after_regions:
-                front, added, seeds = _split_pass(P, N, radius, grid, front, split, rotate_ball, max_neighbors)
+                held = [front]  # (freed once split: not held beside the regions' fronts)
+                del front
+                front, added, seeds = _split_pass(P, N, radius, grid, held, split, rotate_ball, max_neighbors)
             else:
                 added, seeds = front_pass(
                     P, N, radius, grid, front, rotate_ball, max_neighbors, no_owner, -1, MAX_BLOCK_POINTS if i else -1,
@@ -285,14 +287,16 @@ def _passes(P, N, first_grid: list, front: Front, vhead, diameters, split, regio
     return passes, front
 
 
-def _split_pass(P, N, radius: float, grid: Grid, front: Front, split, rotate_ball, max_neighbors):
+def _split_pass(P, N, radius: float, grid: Grid, held: list, split, rotate_ball, max_neighbors):
     """A later pass region by region, up to ``workers`` threads at once, then over all
     points for the edges the regions left: (joined front, triangles added, seeds).
+    ``held``: a list holding the front, emptied here.
 
     The regions are ranges of the sorted points with about equal numbers of front edges
     (the work of a later pass is mostly at them); they depend on the front only."""
     t0 = time.perf_counter()
     n_regions, workers, parts = split
+    front = held.pop()
     ne = int(front.counters[1])
     starts = np.sort(front.ev[:ne, 0][front.enf[:ne] == 1])
     if len(starts) >= n_regions:
