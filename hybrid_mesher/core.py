@@ -75,7 +75,7 @@ class ReconstructionResult:
     faces : (m, 3) int32
         Triangles as indices into the input points, counter-clockwise seen from the
         side the normals point to.
-    normals : (n, 3) float64
+    normals : (n, 3) float32
         Unit normals used (given and normalised, or estimated and oriented); a new
         array, NaN in the rows not meshed (non-finite or repeated points).
     stats : ReconstructionStats
@@ -255,7 +255,8 @@ def insert_unreached(
 
     Parameters
     ----------
-    points, normals : (n, 3) float64
+    points : (n, 3) float64
+    normals : (n, 3) float32
     faces : (m, 3) int
     max_distance : float
         Largest distance from a point to its face along the point's normal.

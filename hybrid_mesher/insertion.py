@@ -539,7 +539,7 @@ def insert_points(
     ----------
     points : (n, 3) float64
         All points: the mesh's vertices and the candidates.
-    normals : (n, 3) float64
+    normals : (n, 3) float32 or float64
         Oriented unit normals; a point is only inserted into a face on its normal side.
     faces : (m, 3) int
         Edge-manifold, consistently oriented triangles.

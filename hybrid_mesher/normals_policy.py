@@ -160,7 +160,7 @@ def resolve_normals(
     ----------
     points : (n, 3) float64
         The points, less ``centre``.
-    normals : (n, 3) float64, optional
+    normals : (n, 3) float32, optional
         The run's own copy of the input normals (normalised in place when used), or
         ``None`` to estimate them.
     policy : NormalsPolicy
@@ -214,7 +214,7 @@ def meshing_normals(points: np.ndarray, resolved: ResolvedNormals, policy: Norma
 
     Returns
     -------
-    normals : (n, 3) float64
+    normals : (n, 3) float32
         ``resolved.normals``, or all +z.
     height_field : bool
     """

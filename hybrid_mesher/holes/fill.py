@@ -189,8 +189,10 @@ def fill_holes(
     s.points_added = points_added
     if failed:
         remove_flaps(points, normals, s, b, failed, max_hole_edges, insert_later)
+    changed = None
     for _ in range(RING_ROUNDS if failed else 0):
-        if not open_up_round(points, normals, s, max_hole_edges, max_width, insert_later):
+        changed = open_up_round(points, normals, s, max_hole_edges, max_width, insert_later, changed)
+        if changed is None:
             break
     unreached_out = _unreached_after(s) if unreached is not None else None
     out, removed = _output_faces(faces, region_rows, s)

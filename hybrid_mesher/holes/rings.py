@@ -29,11 +29,16 @@ RING_ROUNDS = 2
 LOCAL_RINGS = RING_ROUNDS + 2
 
 
-def open_up_round(points, normals, s: FillState, max_hole_edges: int, max_width, insert_later: bool = False) -> bool:
+def open_up_round(
+    points, normals, s: FillState, max_hole_edges: int, max_width, insert_later: bool = False, changed: np.ndarray | None = None,
+) -> np.ndarray | None:
     """One round of :func:`ring_round` over the faces one ring around ``s.near``, applied to
-    ``s``; False when it removed nothing (no later round would either). The patches so far
-    may lose faces too (a ring of a loop left open often takes a face of the patch beside
-    it): a patch that loses faces merges with the one replacing them."""
+    ``s``. The patches so far may lose faces too (a ring of a loop left open often takes a
+    face of the patch beside it): a patch that loses faces merges with the one replacing them.
+
+    ``changed`` ((n,) bool): the vertices the round before changed; only the loops through
+    them are opened up (the others are as that round left them, and would be left so again). Returns the vertices this round changed, or None when it removed nothing (no
+    later round would either)."""
     n = s.n
     alive = np.ones(len(s.faces) + len(s.removed), bool)
     alive[s.removed] = False
@@ -51,18 +56,19 @@ def open_up_round(points, normals, s: FillState, max_hole_edges: int, max_width,
     used = s.used_points(s.faces, *s.patches)
     gone, gone_label, new = ring_round(
         points, normals, current, can_go | patch_faces, s.free_points(used), max_hole_edges, max_width, near=s.near,
-        patch_faces=patch_faces, keep_points=not insert_later,
+        patch_faces=patch_faces, keep_points=not insert_later, only_through=changed,
     )
     del current, can_go, patch_faces
     if not len(gone):
-        return False
+        return None
     in_patch = gone >= len(local_rows)
     if in_patch.any():
         s.patches, new, gone_label, s.removed_label = _merge_patches(
             s.patches, new, gone[in_patch] - len(local_rows), gone_label, in_patch, s.removed_label
         )
     gone = local_rows[gone[~in_patch]]  # rows of ``s.faces``
-    s.near |= vertex_mask(n, s.faces[gone], *new)
+    changed = vertex_mask(n, s.faces[gone], *new)
+    s.near |= changed
     keep = np.ones(len(s.faces), bool)
     keep[gone] = False
     s.removed = np.concatenate([s.removed, kept_rows[gone]])
@@ -73,7 +79,7 @@ def open_up_round(points, normals, s: FillState, max_hole_edges: int, max_width,
     inserted = np.zeros(n, bool)
     inserted[np.concatenate(new).ravel()] = True
     s.points_added += int((inserted & ~used).sum())
-    return True
+    return changed
 
 
 def _merge_patches(new, new3, taken, gone_label, in_patch, removed_label):
@@ -125,7 +131,7 @@ def _merge_patches(new, new3, taken, gone_label, in_patch, removed_label):
 
 def ring_round(
     points, normals, faces, removable, unreached, max_hole_edges, max_width=None, near=None, patch_faces=None,
-    keep_points=True,
+    keep_points=True, only_through=None,
 ):
     """Close small loops that no patch fits as they are (a diagonal the patch needs is already
     an edge elsewhere, a loop pinched or folded by noise) by opening them up: the faces around
@@ -148,12 +154,17 @@ def ring_round(
     ``patch_faces``: (m,) bool, the faces of patches made earlier (removable too). With
     ``keep_points``, loops opened together or through such faces are opened only if every
     point their faces used stays used (without, the points left out are inserted afterwards).
+    ``only_through``: (n,) bool, only the loops through one of these vertices are opened.
     """
     empty = np.zeros(0, np.int64)
     n = len(points)
     b = boundary_walk(points, faces, near)
     sizes = np.diff(b.cycle_starts)
     small = b.cycle_closed & (sizes >= 3) & (sizes <= max_hole_edges)
+    if only_through is not None:
+        through = np.zeros(len(sizes), bool)
+        through[np.repeat(np.arange(len(sizes)), sizes)[only_through[b.b_from[b.cycle_edges]]]] = True
+        small &= through
     if max_width is not None and small.any():
         small &= loop_widths(points, b) <= max_width
     if not small.any():
