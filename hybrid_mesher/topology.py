@@ -57,20 +57,33 @@ def half_edge_twins(keys, reversed_keys):
     first = np.empty(size, np.int64)
     count = np.zeros(size, np.int8)  # 0, 1, or 2 for "more than one" (a byte, not eight)
     for h in range(m):
-        s = table_slot(table, keys[h])
-        if table[s] == -1:
-            table[s] = keys[h]
-            first[s] = h
-        if count[s] < 2:
-            count[s] += 1
+        _enter_key(table, first, count, keys[h], h)
     twin = np.full(m, -1, np.int64)
     for h in range(m):
-        if count[table_slot(table, keys[h])] != 1:
-            continue
-        s = table_slot(table, reversed_keys[h])
-        if table[s] == reversed_keys[h] and count[s] == 1:
-            twin[h] = first[s]
+        twin[h] = _unique_twin(table, first, count, keys[h], reversed_keys[h])
     return twin
+
+
+@numba.njit(**JIT_HELPER)
+def _enter_key(table, first, count, key, h):
+    """Count half-edge ``h`` under its ``key`` (the first one of a key is kept)."""
+    s = table_slot(table, key)
+    if table[s] == -1:
+        table[s] = key
+        first[s] = h
+    if count[s] < 2:
+        count[s] += 1
+
+
+@numba.njit(**JIT_HELPER)
+def _unique_twin(table, first, count, key, reversed_key):
+    """The one half-edge of ``reversed_key`` when both keys occur once, else -1."""
+    if count[table_slot(table, key)] != 1:
+        return -1
+    s = table_slot(table, reversed_key)
+    if table[s] == reversed_key and count[s] == 1:
+        return first[s]
+    return -1
 
 
 @numba.njit(**JIT_KERNEL)
@@ -138,24 +151,16 @@ def _face_adjacency(faces, n):
     for h in range(3 * m):
         f = h // 3
         k = h - 3 * f
-        key = np.int64(faces[f, k]) * n + faces[f, (k + 1) % 3]
-        s = table_slot(table, key)
-        if table[s] == -1:
-            table[s] = key
-            first[s] = h
-        if count[s] < 2:
-            count[s] += 1
+        _enter_key(table, first, count, np.int64(faces[f, k]) * n + faces[f, (k + 1) % 3], h)
     out = np.full((m, 3), -1, np.int32)
     for h in range(3 * m):
         f = h // 3
         k = h - 3 * f
         a = np.int64(faces[f, k])
         b = np.int64(faces[f, (k + 1) % 3])
-        if count[table_slot(table, a * n + b)] != 1:
-            continue
-        s = table_slot(table, b * n + a)
-        if table[s] == b * n + a and count[s] == 1:
-            out[f, k] = first[s] // 3
+        twin = _unique_twin(table, first, count, a * n + b, b * n + a)
+        if twin >= 0:
+            out[f, k] = twin // 3
     return out
 
 

@@ -189,16 +189,22 @@ def fill_holes(
     s.points_added = points_added
     if failed:
         remove_flaps(points, normals, s, b, failed, max_hole_edges, insert_later)
-    changed = None
-    for _ in range(RING_ROUNDS if failed else 0):
-        changed = open_up_round(points, normals, s, max_hole_edges, max_width, insert_later, changed)
-        if changed is None:
-            break
+        _open_up_stubborn(points, normals, s, max_hole_edges, max_width, insert_later)
     unreached_out = _unreached_after(s) if unreached is not None else None
     out, removed = _output_faces(faces, region_rows, s)
     result = _result(b, joined, max_hole_edges, s, out, removed, unreached_out)
     _log_summary(result, int(eligible.sum()), max_hole_edges, int((~b.cycle_closed).sum()))
     return result
+
+
+def _open_up_stubborn(points, normals, s: FillState, max_hole_edges: int, max_width, insert_later: bool) -> None:
+    """Up to ``RING_ROUNDS`` rounds of :func:`open_up_round` on ``s``: each after the first
+    looks only at the loops through what the one before changed."""
+    changed = None
+    for _ in range(RING_ROUNDS):
+        changed = open_up_round(points, normals, s, max_hole_edges, max_width, insert_later, changed)
+        if changed is None:
+            return
 
 
 def _result(b, joined, max_hole_edges: int, s: FillState, out, removed, unreached_out) -> HoleFillResult:

@@ -100,9 +100,9 @@ def _wedge_clear(P, N, v, p, q, vhead, ev, enext):
     Directions are compared in v's tangent plane: the corner's own plane tilts wherever v or
     a neighbour lies off the surface by noise, and would show neighbours inside it that are not."""
     ax, ay, az, bx, by, bz, fx, fy, fz = triangle_edges(P, np.int64(v), np.int64(p), np.int64(q))
-    nx = N[v, 0]
-    ny = N[v, 1]
-    nz = N[v, 2]
+    nx = np.float64(N[v, 0])  # (float64 like the edges: one version of in_plane)
+    ny = np.float64(N[v, 1])
+    nz = np.float64(N[v, 2])
     if nx * fx + ny * fy + nz * fz < 0.0:  # the face was made by the rotated ball
         nx = -nx
         ny = -ny
