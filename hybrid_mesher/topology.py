@@ -50,18 +50,24 @@ def half_edge_twins(keys, reversed_keys):
     its reversed key, or -1 when there is none or several, or when its own key repeats
     (an orientation conflict links nothing). A hash table instead of a sort of all keys."""
     m = keys.shape[0]
-    size = 16
-    while size < 2 * m:
-        size *= 2
-    table = np.full(size, -1, np.int64)
-    first = np.empty(size, np.int64)
-    count = np.zeros(size, np.int8)  # 0, 1, or 2 for "more than one" (a byte, not eight)
+    table, count = _key_table(m)
+    first = np.empty(table.shape[0], np.int64)
     for h in range(m):
         _enter_key(table, first, count, keys[h], h)
     twin = np.full(m, -1, np.int64)
     for h in range(m):
         twin[h] = _unique_twin(table, first, count, keys[h], reversed_keys[h])
     return twin
+
+
+@numba.njit(**JIT_HELPER)
+def _key_table(n_keys):
+    """An empty table for ``n_keys`` half-edge keys, under half full: (keys, counts), the
+    counts 0, 1, or 2 for "more than one" (a byte, not eight)."""
+    size = 16
+    while size < 2 * n_keys:
+        size *= 2
+    return np.full(size, -1, np.int64), np.zeros(size, np.int8)
 
 
 @numba.njit(**JIT_HELPER)
@@ -142,12 +148,8 @@ def _face_adjacency(faces, n):
     keys are made on the fly, and the first half-edge of a key is held in int32 (about a
     third of the memory of the keys, their reverses and the table of int64)."""
     m = faces.shape[0]
-    size = 16
-    while size < 6 * m:
-        size *= 2
-    table = np.full(size, -1, np.int64)
-    first = np.empty(size, np.int32)
-    count = np.zeros(size, np.int8)
+    table, count = _key_table(3 * m)
+    first = np.empty(table.shape[0], np.int32)
     for h in range(3 * m):
         f = h // 3
         k = h - 3 * f
