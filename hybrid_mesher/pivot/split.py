@@ -16,6 +16,7 @@ import numba
 import numpy as np
 
 from ..kernels import JIT_KERNEL
+from ..stats import return_free_pages
 from .fronts import Front
 
 #: edge arrays moved between fronts, besides the end points ``ev``
@@ -93,25 +94,38 @@ def split_front(front: Front, cuts: np.ndarray, n_regions: int):
     aside = _take(front, ids[set_aside])
     # the pass over all points pivots the set-aside front edges: no region does
     aside["deferred"][:] = aside["enf"] == 1
+    taken = [_take(front, ids[~set_aside & (r0 == r)]) for r in range(n_regions)]
+    del ids, ev, r0, r1, set_aside
+    _free_edges(front)  # (before the regions' fronts are made: not held beside them)
+    return_free_pages()
     fronts = []
-    for r in range(n_regions):
-        mine = _take(front, ids[~set_aside & (r0 == r)])
+    for mine in taken:
         mine["deferred"][:] = 0
         m = len(mine["ev"])
         fronts.append(front_of_edges(vhead, front.seed_blocked, np.empty((m // 4 + 1024, 3), np.int32), mine, m // 8 + 1024))
     return fronts, aside, owner
 
 
+def _free_edges(front: Front) -> None:
+    """Let go of a front's edge arrays (its faces stay: the caller keeps them)."""
+    for name in ("ev", "eopp", "eopp2", "enf", "enext", "queue", "inq", "stamp", "deferred"):
+        setattr(front, name, None)
+
+
 def join_fronts(fronts: list[Front], aside: dict[str, np.ndarray], faces: np.ndarray) -> Front:
     """One front holding the seam's edges set aside and the live edges of the regions'
     fronts (in that order, each oldest first), none of their faces; ``faces`` its room."""
-    vhead = fronts[0].vhead
-    parts = [aside] + [_take(f, _live_edges(f)) for f in fronts]
+    vhead, seed_blocked = fronts[0].vhead, fronts[0].seed_blocked
+    parts = [aside]
+    for f in fronts:
+        parts.append(_take(f, _live_edges(f)))
+        _free_edges(f)  # (each region's edges go as they are taken)
     edges = _concat(parts)
     del parts
+    return_free_pages()
     had = vhead >= 0  # (a vertex whose edges were all released is -2 already)
     total = len(edges["ev"])
-    merged = front_of_edges(vhead, fronts[0].seed_blocked, faces, edges, total // 8 + 1024)
+    merged = front_of_edges(vhead, seed_blocked, faces, edges, total // 8 + 1024)
     linked = np.zeros(len(vhead), np.bool_)
     linked[edges["ev"].ravel()] = True
     vhead[had & ~linked] = -2
