@@ -248,7 +248,7 @@ def take_fragments(faces: np.ndarray, n_points: int) -> tuple[np.ndarray, np.nda
 
 def insert_unreached(
     points: np.ndarray, normals: np.ndarray, faces: np.ndarray, max_distance: float, fragments: np.ndarray,
-    unreached: np.ndarray | None = None,
+    unreached: np.ndarray | None = None, overwrite_faces: bool = False,
 ) -> tuple[np.ndarray, int]:
     """Insert the points no face uses into the faces they lie on, those of the fragments
     taken out (:func:`take_fragments`) among them.
@@ -264,6 +264,9 @@ def insert_unreached(
         The fragments' faces: those whose points all stay out of the surface are added back.
     unreached : (n,) bool or None
         The points no face uses, when known (else found here).
+    overwrite_faces : bool
+        The caller gives ``faces`` up: the output may be written over them and after them
+        (see :func:`~hybrid_mesher.topology.append_rows`).
 
     Returns
     -------
@@ -271,7 +274,7 @@ def insert_unreached(
         ``faces`` with the faces split by the inserted points (two more per point).
     inserted : int
     """
-    from .topology import faces_touching, vertex_mask
+    from .topology import append_rows, faces_touching, vertex_mask
 
     if unreached is None:
         unreached = ~vertex_mask(len(points), faces)
@@ -281,7 +284,8 @@ def insert_unreached(
     if len(candidates):
         from .insertion import INSERTED, insert_points
 
-        result = insert_points(points, normals, faces, candidates, max_distance=max_distance, candidates_unused=True)
+        result = insert_points(points, normals, faces, candidates, max_distance=max_distance, candidates_unused=True,
+                               overwrite_faces=overwrite_faces)
         faces, went_in = result.faces, candidates[result.status == INSERTED]
         inserted = len(went_in)
     if len(fragments):
@@ -292,7 +296,7 @@ def insert_unreached(
         kept = ~faces_touching(now_used, fragments)
         logger.debug("%d fragment faces dissolved, %d kept", int((~kept).sum()), int(kept.sum()))
         if kept.any():
-            faces = np.concatenate([faces, fragments[kept].astype(faces.dtype)])
+            faces = append_rows(faces, fragments[kept], in_place=overwrite_faces)
     return faces, inserted
 
 
@@ -490,9 +494,11 @@ def close_holes(
     insert_later: bool,
     boundary_vertices: np.ndarray | None = None,
     removable: np.ndarray | None = None,
+    overwrite_faces: bool = False,
 ) -> Any:
     """The hole-filling stage: :func:`~hybrid_mesher.holes.fill_holes` with the loops and
-    widths ``settings`` allow (see :func:`hole_width_limit`).
+    widths ``settings`` allow (see :func:`hole_width_limit`); ``overwrite_faces``: the
+    caller gives ``faces`` up (the output may be written over them).
 
     Returns
     -------
@@ -503,7 +509,7 @@ def close_holes(
     return fill_holes(
         points, normals, faces, max_hole_edges=settings.max_hole, unreached=unreached, removable=removable,
         insert_later=insert_later, max_width=hole_width_limit(settings, largest_diameter),
-        boundary_vertices=boundary_vertices,
+        boundary_vertices=boundary_vertices, overwrite_faces=overwrite_faces,
     )
 
 
@@ -535,8 +541,10 @@ def _pivot_and_fill(
         unreached[faces.ravel()] = False
         # points no ball reached are inserted afterwards anyway: small loops need not take
         # them (which keeps nearly every loop on the compiled path)
+        # (the faces are the pivot's: the output may go over them and the room after them)
         filled = close_holes(local, along, faces, settings, diameters[-1], unreached=unreached,
-                             insert_later=settings.insert_unreached, boundary_vertices=boundary_vertices)
+                             insert_later=settings.insert_unreached, boundary_vertices=boundary_vertices,
+                             overwrite_faces=True)
         faces, unreached = np.asarray(filled.faces), filled.unreached
         if stats.height_field:
             kept = len(faces)
@@ -595,7 +603,7 @@ def mesh_points(
                                                   initial_faces=initial_faces, workers=workers, progress=progress)
     if settings.insert_unreached and (len(faces) or len(fragments)):
         faces, stats.points_inserted = insert_unreached(
-            prepared.points, along, faces, INSERT_DISTANCE * diameters[0], fragments, unreached
+            prepared.points, along, faces, INSERT_DISTANCE * diameters[0], fragments, unreached, overwrite_faces=True
         )
     del fragments, unreached, along
     return _result(prepared, faces, resolved, stats)

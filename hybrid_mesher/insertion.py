@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from .geometry import cross, in_plane, triangle_edges
 from .hashing import key_in_sorted, key_set_add, key_set_find, key_set_remove
 from .kernels import JIT_HELPER, JIT_KERNEL, JIT_TYPED_HELPER
-from .topology import face_adjacency, faces_touching, vertex_mask
+from .topology import append_rows, face_adjacency, faces_touching, vertex_mask
 
 logger = logging.getLogger(__name__)
 
@@ -520,6 +520,7 @@ def insert_points(
     min_cos: float = INSERT_MIN_COS,
     edge_fraction: float = EDGE_FRACTION,
     candidates_unused: bool = False,
+    overwrite_faces: bool = False,
 ) -> InsertResult:
     """Insert points into the triangle mesh they lie on, keeping it manifold and oriented.
 
@@ -555,6 +556,9 @@ def insert_points(
         splits the opposite edge instead of the face (no sliver along that edge).
     candidates_unused : bool
         The caller knows that no face uses a candidate: they are not looked up in the mesh.
+    overwrite_faces : bool
+        ``faces`` (int32) is the caller's to give up: the output is written over it, and
+        after it in the array it leads when that has room (no second copy of the mesh).
 
     Returns
     -------
@@ -576,7 +580,8 @@ def insert_points(
         status[todo] = OFF_SURFACE
         return InsertResult(f_in.astype(np.int32), status)
     faces_out, status[todo] = _insert_into_part(
-        p, nrm, cand[todo], f_in, rows, ring, float(max_distance), float(min_cos), float(edge_fraction)
+        p, nrm, cand[todo], f_in, rows, ring, float(max_distance), float(min_cos), float(edge_fraction),
+        overwrite_faces and f_in.dtype == np.int32,
     )
     result = InsertResult(faces_out, status)
     logger.info("inserted points: %s", ", ".join(f"{k} {v}" for k, v in result.counts().items() if v))
@@ -585,7 +590,7 @@ def insert_points(
 
 def _insert_into_part(
     points: np.ndarray, normals: np.ndarray, targets: np.ndarray, faces: np.ndarray, rows: np.ndarray,
-    ring: np.ndarray, max_distance: float, min_cos: float, edge_fraction: float,
+    ring: np.ndarray, max_distance: float, min_cos: float, edge_fraction: float, in_place: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Insert the points ``targets`` into the indexed part ``faces[rows]`` of the mesh
     (``faces[ring]``: the faces at its vertices) by :func:`_insert_kernel`; the other
@@ -612,7 +617,7 @@ def _insert_into_part(
         np.empty(4096, dtype=np.int64), status,
     )
     del table, fill, nbr, start  # (not held beside the output)
-    return _put_back(faces, rows, out, nf), status
+    return _put_back(faces, rows, out, nf, in_place), status
 
 
 def _to_try(cand: np.ndarray, faces: np.ndarray, n_points: int, unused: bool) -> np.ndarray:
@@ -653,11 +658,15 @@ def _edge_set(faces: np.ndarray, ring: np.ndarray, n_new: int, n_points: int) ->
     return table, fill
 
 
-def _put_back(faces: np.ndarray, rows: np.ndarray, out: np.ndarray, nf: int) -> np.ndarray:
+def _put_back(faces: np.ndarray, rows: np.ndarray, out: np.ndarray, nf: int, in_place: bool = False) -> np.ndarray:
     """(m + added, 3) int32: ``faces`` with its rows ``rows`` replaced by the first
     ``len(rows)`` of the kernel's ``out`` (changed by splits and flips), then the new faces
-    ``out[len(rows):nf]``."""
+    ``out[len(rows):nf]``; with ``in_place``, written over ``faces`` and after them (see
+    :func:`~hybrid_mesher.topology.append_rows`)."""
     m = len(rows)
+    if in_place:
+        faces[rows] = out[:m]
+        return append_rows(faces, out[m:nf], in_place=True)
     if m == len(faces):
         return out[:nf].copy()
     faces_out = np.empty((len(faces) + nf - m, 3), np.int32)

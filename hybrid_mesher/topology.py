@@ -21,7 +21,7 @@ from .kernels import JIT_HELPER, JIT_KERNEL
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
            "faces_touching", "keep_rows_in_place", "copy_kept_rows", "boundary_edges", "boundary_loops",
-           "directed_keys", "undirected_keys", "face_adjacency", "is_oriented_manifold", "faces_within_a_ring", "rows_within_rings",
+           "directed_keys", "undirected_keys", "face_adjacency", "leading_room", "append_rows", "is_oriented_manifold", "faces_within_a_ring", "rows_within_rings",
            "replacement_keeps_manifold", "Boundary", "boundary_walk", "open_boundary_edges"]
 
 logger = logging.getLogger(__name__)
@@ -205,6 +205,32 @@ def keep_rows_in_place(rows: np.ndarray, keep: np.ndarray) -> np.ndarray:
     keep : (m,) bool
     """
     return rows[: copy_kept_rows(rows, keep, rows)]
+
+
+def leading_room(rows: np.ndarray) -> np.ndarray | None:
+    """The array that ``rows`` (m, k) is the leading part of (its base, same dtype and row
+    layout), whose rows after the first m are room to write more in place; None if none.
+    (A mesher's faces are often the start of the buffer it filled.)"""
+    base = rows.base
+    if (
+        not isinstance(base, np.ndarray) or base.ndim != rows.ndim or base.dtype != rows.dtype
+        or base.shape[1:] != rows.shape[1:] or not base.flags.c_contiguous or not rows.flags.c_contiguous
+        or base.ctypes.data != rows.ctypes.data or not base.flags.writeable
+    ):
+        return None
+    return base
+
+
+def append_rows(rows: np.ndarray, more: np.ndarray, in_place: bool = False) -> np.ndarray:
+    """``rows`` followed by ``more``: with ``in_place``, written after ``rows`` in the array
+    it leads when that has room (:func:`leading_room`: no second copy of a large mesh; the
+    caller gives that room up), else a new array."""
+    room = leading_room(rows) if in_place else None
+    n, k = len(rows), len(more)
+    if room is None or len(room) < n + k:
+        return np.concatenate([rows, np.asarray(more).astype(rows.dtype, copy=False)])
+    room[n : n + k] = more
+    return room[: n + k]
 
 
 def copy_kept_rows(rows: np.ndarray, keep: np.ndarray, out: np.ndarray) -> int:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ConfigError, InputError
-from ..topology import boundary_walk, copy_kept_rows, open_boundary_edges, rows_within_rings, vertex_mask
+from ..topology import boundary_walk, copy_kept_rows, leading_room, open_boundary_edges, rows_within_rings, vertex_mask
 from .flaps import remove_flaps
 from .rings import LOCAL_RINGS, RING_ROUNDS, open_up_round
 from .rounds import fill_round
@@ -120,7 +120,7 @@ def boundary_cycles(points: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
 def fill_holes(
     points: np.ndarray, normals: np.ndarray | None, faces: np.ndarray, *, max_hole_edges: int,
     unreached: np.ndarray | None = None, removable: np.ndarray | None = None, insert_later: bool = False,
-    max_width: float | None = None, boundary_vertices: np.ndarray | None = None,
+    max_width: float | None = None, boundary_vertices: np.ndarray | None = None, overwrite_faces: bool = False,
 ) -> HoleFillResult:
     """Close the small holes of a triangle mesh with Delaunay patches.
 
@@ -158,6 +158,8 @@ def fill_holes(
         Every vertex on the boundary of ``faces`` (more may be given), as a mesher that
         tracked its front knows them: the work then follows the holes, not the mesh size.
         None: found here, in one pass over all edges.
+    overwrite_faces : bool
+        The caller gives ``faces`` up: the output goes over it (and after, in room it leads).
 
     Returns
     -------
@@ -191,7 +193,7 @@ def fill_holes(
         remove_flaps(points, normals, s, b, failed, max_hole_edges, insert_later)
         _open_up_stubborn(points, normals, s, max_hole_edges, max_width, insert_later)
     unreached_out = _unreached_after(s) if unreached is not None else None
-    out, removed = _output_faces(faces, region_rows, s)
+    out, removed = _output_faces(faces, region_rows, s, overwrite_faces)
     result = _result(b, joined, max_hole_edges, s, out, removed, unreached_out)
     _log_summary(result, int(eligible.sum()), max_hole_edges, int((~b.cycle_closed).sum()))
     return result
@@ -267,15 +269,21 @@ def _unreached_after(s: FillState) -> np.ndarray:
     return out
 
 
-def _output_faces(given: np.ndarray, region_rows: np.ndarray, s: FillState) -> tuple[np.ndarray, np.ndarray]:
+def _output_faces(given: np.ndarray, region_rows: np.ndarray, s: FillState, in_place: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The output faces in one array, written from the input rows that stay (no third copy
-    of a large mesh beside the input and the output), and the input rows removed."""
+    of a large mesh beside the input and the output; with ``in_place``, over the input
+    and after it, where it leads an array with room), and the input rows removed."""
     s.faces = None  # (the local copy goes before the output is allocated)
     removed = region_rows[s.removed]  # rows of the input
     stays = np.ones(len(given), bool)
     stays[removed] = False
     n_stay = int(np.count_nonzero(stays))
-    out = np.empty((n_stay + sum(len(t) for t in s.patches), 3), given.dtype)
+    size = n_stay + sum(len(t) for t in s.patches)
+    room = leading_room(given) if in_place else None
+    if room is not None and len(room) >= size:
+        out = room[:size]  # (a row is written at or before the place it is read from)
+    else:
+        out = np.empty((size, 3), given.dtype)
     copy_kept_rows(given, stays, out)
     del stays
     if s.patches:

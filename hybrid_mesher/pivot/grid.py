@@ -52,6 +52,10 @@ def _cell_keys(points, origin, cell, strides, keys):
         )
 
 
+#: most occupied cells per slot of the grid's hash table (linear probing: about 2 probes a
+#: lookup of an occupied cell at this load, against 1.3 at a half)
+GRID_TABLE_LOAD = 0.7
+
 #: :func:`build_grid` sorts (key, index) packed in one int64 when the keys are below this
 #: and the indices at most ``_PACKED_INDEX``
 _PACKED_KEYS = 1 << 32
@@ -200,7 +204,7 @@ def build_grid(points: np.ndarray, cell: float) -> Grid:
         logger.debug("hashed cell keys (salt %d) not one-to-one; trying other strides", salt)
     if not exact:
         logger.debug("grid of %s cells: hashed cell keys", "x".join(str(int(v)) for v in dims))
-    size = 1 << max(4, int(np.ceil(np.log2(2 * len(uniq) + 1))))  # load factor at most 1/2
+    size = 1 << max(4, int(np.ceil(np.log2(len(uniq) / GRID_TABLE_LOAD + 1))))
     table = np.full((size, 2), -1, np.int64)
     fill_pair_table(table, uniq)
     # one lookup of the midpoint's cell then gives all 27 neighbours in 9 ranges, instead of

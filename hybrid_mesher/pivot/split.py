@@ -90,20 +90,37 @@ def split_front(front: Front, cuts: np.ndarray, n_regions: int):
         touch = near[ev[:, 0]] | near[ev[:, 1]]
         near[ev[touch].ravel()] = True
     owner = np.where(near, np.int8(-1), region)
-    del near, seam
-    aside = _take(front, ids[set_aside])
+    del near, seam, region
+    picks = [ids[set_aside]] + [ids[~set_aside & (r0 == r)] for r in range(n_regions)]
+    del ids, ev, r0, r1, set_aside
+    aside, *taken = _take_all(front, picks)
     # the pass over all points pivots the set-aside front edges: no region does
     aside["deferred"][:] = aside["enf"] == 1
-    taken = [_take(front, ids[~set_aside & (r0 == r)]) for r in range(n_regions)]
-    del ids, ev, r0, r1, set_aside
-    _free_edges(front)  # (before the regions' fronts are made: not held beside them)
-    return_free_pages()
     fronts = []
-    for mine in taken:
+    for r in range(n_regions):
+        mine, taken[r] = taken[r], None  # (each region's copies go once its front holds them)
         mine["deferred"][:] = 0
         m = len(mine["ev"])
         fronts.append(front_of_edges(vhead, front.seed_blocked, np.empty((m // 4 + 1024, 3), np.int32), mine, m // 8 + 1024))
+        del mine
     return fronts, aside, owner
+
+
+def _take_all(front: Front, picks: list[np.ndarray]) -> list[dict[str, np.ndarray]]:
+    """The edges ``picks`` (slot lists) of ``front``, each kind of array taken for all of
+    them and then let go (the arrays not taken go first): the split's copies are never
+    held beside the whole front, nor the regions' fronts beside it (see :func:`_free_edges`)."""
+    for name in ("enext", "queue", "inq", "stamp"):
+        setattr(front, name, None)
+    taken: list[dict[str, np.ndarray]] = [{} for _ in picks]
+    for name in ("ev",) + _FIELDS:
+        arr = getattr(front, name)
+        setattr(front, name, None)
+        for t, pick in zip(taken, picks):
+            t[name] = arr[pick]
+        del arr
+    return_free_pages()
+    return taken
 
 
 def _free_edges(front: Front) -> None:
