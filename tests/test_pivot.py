@@ -296,3 +296,21 @@ def test_in_place_restores_the_arrays_and_gives_the_same_faces():
         ball_pivot(points.astype(np.float32), n, _diameters(points), in_place=True)
     with pytest.raises(ValueError, match="float32 normals"):
         ball_pivot(p, normals, _diameters(points), in_place=True)
+
+
+def test_compacting_a_grown_front_before_one_in_the_buffer_keeps_both():
+    # the first front outgrew its room (its faces have their own array, longer than the
+    # room): moving them first would overwrite the second front's faces, still in the buffer
+    from hybrid_mesher.pivot.driver import _compact
+
+    buffer = np.zeros((12, 3), np.int32)
+    buffer[4:7] = [[7, 8, 9], [10, 11, 12], [13, 14, 15]]
+    grown = np.arange(18, dtype=np.int32).reshape(6, 3) + 100
+    parts = [grown, buffer[4:7]]
+    expected = np.concatenate([grown, buffer[4:7].copy()])
+    np.testing.assert_array_equal(_compact(buffer, parts), expected)
+    # parts that fit their room move back in place
+    buffer2 = np.zeros((12, 3), np.int32)
+    buffer2[5:7] = [[1, 2, 3], [4, 5, 6]]
+    out = _compact(buffer2, [buffer2[0:2], buffer2[5:7]])
+    assert out.base is buffer2 and out.tolist()[2:] == [[1, 2, 3], [4, 5, 6]]

@@ -333,7 +333,17 @@ def _timed_pass(P, N, radius, grid, front, rotate_ball, max_neighbors, owner, re
 
 
 def _compact(buffer: np.ndarray, parts: list[np.ndarray]) -> np.ndarray:
-    """The fronts' faces ``parts`` moved to the start of ``buffer``, in order: that view."""
+    """The fronts' faces ``parts`` moved to the start of ``buffer``, in order: that view.
+
+    A part still in the buffer only moves back (the parts before it fit their room), and
+    a front that grew has its own array; where such an array comes before a part still in
+    the buffer, writing it could overwrite that part, and the parts go to a new array."""
+    lo, hi = buffer.ctypes.data, buffer.ctypes.data + buffer.nbytes
+    inside = [len(p) > 0 and lo <= p.ctypes.data < hi for p in parts]
+    last_inside = max((i for i, b in enumerate(inside) if b), default=-1)
+    grown_before = any(len(p) and not b for p, b in zip(parts[:last_inside], inside[:last_inside]))
+    if grown_before or sum(len(p) for p in parts) > len(buffer):
+        return np.concatenate(parts) if parts else buffer[:0]
     o = 0
     for part in parts:
         if len(part) and part.ctypes.data != buffer[o:].ctypes.data:
