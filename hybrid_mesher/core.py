@@ -18,7 +18,7 @@ import numpy as np
 
 from .config import Settings
 from .errors import ConfigError, InputError, ReconstructionError
-from .normals_policy import NormalsPolicy, ResolvedNormals, meshing_normals, resolve_normals
+from .normals_policy import MESHING_NORMALS, NormalsPolicy, ResolvedNormals, meshing_normals, resolve_normals
 from .stats import PassStats, ProgressCallback
 
 __all__ = [
@@ -172,24 +172,16 @@ def no_triangle_error(path: str, diameters: list[float]) -> ReconstructionError:
     return ReconstructionError.naming(f"no triangle could be made with ball diameters {span} (see $diameter)", path)
 
 
-def _own_float64(a: np.ndarray, rows: np.ndarray | None = None, copy: bool = True) -> np.ndarray:
-    """A new C-contiguous float64 copy of ``a`` (n, 3), or of its ``rows`` only; without
-    ``copy``, ``a`` itself when it already is a writeable C-contiguous float64 array."""
+def _own_copy(a: np.ndarray, dtype, rows: np.ndarray | None = None, copy: bool = True) -> np.ndarray:
+    """A new C-contiguous copy of ``a`` (n, 3) in ``dtype``, or of its ``rows`` only; without
+    ``copy``, ``a`` itself when it already is a writeable C-contiguous array of ``dtype``.
+    (float64 for the points; float32 for the normals, see
+    :data:`~hybrid_mesher.normals_policy.MESHING_NORMALS`.)"""
     if rows is None:
-        if not copy and a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+        if not copy and a.dtype == dtype and a.flags.c_contiguous and a.flags.writeable:
             return a
-        return np.array(a, dtype=np.float64, order="C")  # np.array copies, even float64 input
-    return np.take(a, rows, axis=0).astype(np.float64, copy=False)
-
-
-def _own_float32(a: np.ndarray, rows: np.ndarray | None = None, copy: bool = True) -> np.ndarray:
-    """As :func:`_own_float64`, in float32: the precision of the normals the pipeline
-    meshes with (see :data:`~hybrid_mesher.normals_policy.MESHING_NORMALS`)."""
-    if rows is None:
-        if not copy and a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable:
-            return a
-        return np.array(a, dtype=np.float32, order="C")
-    return np.take(a, rows, axis=0).astype(np.float32, copy=False)
+        return np.array(a, dtype=dtype, order="C")  # np.array copies, even input of that dtype
+    return np.take(a, rows, axis=0).astype(dtype, copy=False)
 
 
 def _as_float(a: np.ndarray) -> np.ndarray:
@@ -416,7 +408,7 @@ def prepare_points(points: np.ndarray, normals: np.ndarray | None = None, *, cop
         raise InputError(f"too few usable points: {len(keep_idx)} (at least 3 are needed)")
     rows = None if len(keep_idx) == n_total else keep_idx
     del keep_idx  # (not held through the pivot when every row is meshed)
-    local = _own_float64(pts, rows, copy)
+    local = _own_copy(pts, np.float64, rows, copy)
     del pts
     # (max(max, -min): |local| without an (n, 3) temporary)
     centre = np.round(local.mean(axis=0), 0) if max(local.max(), -local.min()) > 1e3 else np.zeros(3)
@@ -428,7 +420,7 @@ def prepare_points(points: np.ndarray, normals: np.ndarray | None = None, *, cop
     s = np.linalg.svd(local - local.mean(axis=0), compute_uv=False)
     if s[1] <= 1e-12 * s[0]:
         raise InputError("all points are collinear")
-    given = None if normals is None else _own_float32(_as_float(normals), rows, copy)  # normalised in place
+    given = None if normals is None else _own_copy(_as_float(normals), MESHING_NORMALS, rows, copy)  # normalised in place
     return PreparedPoints(local, given, rows, n_total, centre, float(np.linalg.norm(extent)))
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -91,24 +92,28 @@ def _maxrss_bytes(who: int) -> int:
 LARGE_BLOCK_BYTES = 4 << 20
 
 
-def release_freed_memory_promptly() -> bool:
-    """Have the C allocator return large freed blocks to the system (glibc only): the peak
-    memory then measures what a run holds, not what it once held. Process-wide, so it is
-    the command's (and its workers') choice, not the library's. Returns whether it applied."""
+@functools.lru_cache(maxsize=1)
+def _libc() -> Any:
+    """The C library when it is glibc's (it has ``mallopt`` and ``malloc_trim``), else None."""
     if not sys.platform.startswith("linux"):
-        return False
+        return None
     import ctypes
     import ctypes.util
 
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        m_mmap_threshold = -3
-        return bool(libc.mallopt(m_mmap_threshold, LARGE_BLOCK_BYTES))
-    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
-        return False
+    except OSError:
+        return None
+    return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None  # (musl has neither)
 
 
-_LIBC: Any = None  # glibc, once loaded by :func:`return_free_pages` (False: not available)
+def release_freed_memory_promptly() -> bool:
+    """Have the C allocator return large freed blocks to the system (glibc only): the peak
+    memory then measures what a run holds, not what it once held. Process-wide, so it is
+    the command's (and its workers') choice, not the library's. Returns whether it applied."""
+    libc = _libc()
+    m_mmap_threshold = -3
+    return libc is not None and bool(libc.mallopt(m_mmap_threshold, LARGE_BLOCK_BYTES))
 
 
 def return_free_pages() -> None:
@@ -117,20 +122,9 @@ def return_free_pages() -> None:
     :func:`release_freed_memory_promptly`, and the free chunks they leave between live
     ones would otherwise stay counted in the RSS while the next stage allocates anew.
     A no-op elsewhere; costs about a millisecond."""
-    global _LIBC
-    if _LIBC is None:
-        _LIBC = False
-        if sys.platform.startswith("linux"):
-            import ctypes
-            import ctypes.util
-
-            try:
-                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-                _LIBC = libc if hasattr(libc, "malloc_trim") else False
-            except OSError:
-                pass
-    if _LIBC:
-        _LIBC.malloc_trim(0)
+    libc = _libc()
+    if libc is not None:
+        libc.malloc_trim(0)
 
 
 #: seconds between two searches for the process's children while sampling: a search

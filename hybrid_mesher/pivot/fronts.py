@@ -16,6 +16,14 @@ def stamp_dtype(n_points: int) -> type:
     return np.int32 if n_points < 1 << 27 else np.int64
 
 
+#: a front's arrays of one entry per edge slot, and the fill of the slots not in use (None:
+#: left undefined); the ring buffer ``queue`` is apart (a grown one starts over at 0)
+EDGE_ARRAYS = (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None),
+               ("deferred", 0))
+#: those :func:`merge_fronts` carries over (the queue flags restart, the stamps are made anew)
+CARRIED_ARRAYS = tuple((name, fill) for name, fill in EDGE_ARRAYS if name not in ("inq", "stamp"))
+
+
 class Front:
     """Kernel state of one pivoting front (shapes as in :mod:`hybrid_mesher.pivot`), growable.
 
@@ -61,8 +69,7 @@ class Front:
         if len(self.ev) - ne + int(c[7]) < edges_needed:
             # (by half: the old and the new arrays are held at once while copying)
             cap = max(len(self.ev) + len(self.ev) // 2 + 1024, ne + edges_needed)
-            for name, fill in (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None),
-                               ("deferred", 0)):
+            for name, fill in EDGE_ARRAYS:
                 old = getattr(self, name)
                 new = np.empty((cap,) + old.shape[1:], old.dtype) if fill is None else np.full((cap,) + old.shape[1:], fill, old.dtype)
                 new[:ne] = old[:ne]
@@ -73,6 +80,12 @@ class Front:
             queue[:size] = self.queue[(head + np.arange(size)) % old_cap]
             self.queue = queue
             c[2] = 0
+
+    def release_edges(self) -> None:
+        """Let go of the edge arrays (the faces stay: a caller may still hold them)."""
+        for name, _ in EDGE_ARRAYS:
+            setattr(self, name, None)
+        self.queue = None
 
     def boundary_edges(self) -> int:
         return int(np.count_nonzero(self.enf[: self.counters[1]] == 1))
@@ -209,7 +222,7 @@ def merge_fronts(fronts: list[Front], ranges: list[tuple[int, int]], vhead: np.n
     # the pass over all points that follows adds few edges beyond the live ones
     merged = Front(vhead, seed_blocked, faces, 0)
     cap = total + total // 8 + 1024
-    for name, fill in _MERGED_FIELDS:
+    for name, fill in CARRIED_ARRAYS:
         like = getattr(fronts[0], name)
         shape, dtype = (cap,) + like.shape[1:], like.dtype
         del like
@@ -233,8 +246,3 @@ def merge_fronts(fronts: list[Front], ranges: list[tuple[int, int]], vhead: np.n
     merged.stamp[:total] = np.arange(total)
     merged.counters[1] = merged.counters[6] = total
     return merged
-
-
-#: the arrays :func:`merge_fronts` carries over, and the fill of their free slots (None:
-#: left undefined, as :class:`Front` leaves them)
-_MERGED_FIELDS = (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("deferred", 0))

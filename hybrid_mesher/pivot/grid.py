@@ -41,15 +41,21 @@ class Grid:
     rows: np.ndarray
 
 
+@numba.njit(**JIT_HELPER)
+def _cell_key(points, p, origin, cell, strides):
+    """Key of the cell of point p."""
+    return (
+        np.int64(math.floor((points[p, 0] - origin[0]) / cell)) * strides[0]
+        + np.int64(math.floor((points[p, 1] - origin[1]) / cell)) * strides[1]
+        + np.int64(math.floor((points[p, 2] - origin[2]) / cell)) * strides[2]
+    )
+
+
 @numba.njit(**JIT_KERNEL)
 def _cell_keys(points, origin, cell, strides, keys):
     """Key of each point's cell (one loop instead of several (n, 3) temporaries)."""
     for p in range(points.shape[0]):
-        keys[p] = (
-            np.int64(math.floor((points[p, 0] - origin[0]) / cell)) * strides[0]
-            + np.int64(math.floor((points[p, 1] - origin[1]) / cell)) * strides[1]
-            + np.int64(math.floor((points[p, 2] - origin[2]) / cell)) * strides[2]
-        )
+        keys[p] = _cell_key(points, p, origin, cell, strides)
 
 
 #: most occupied cells per slot of the grid's hash table (linear probing: about 2 probes a
@@ -66,12 +72,7 @@ _PACKED_INDEX = (1 << 31) - 1
 def _packed_cell_keys(points, origin, cell, strides, keys):
     """As :func:`_cell_keys`, each key shifted past 31 bits holding the point's index."""
     for p in range(points.shape[0]):
-        key = (
-            np.int64(math.floor((points[p, 0] - origin[0]) / cell)) * strides[0]
-            + np.int64(math.floor((points[p, 1] - origin[1]) / cell)) * strides[1]
-            + np.int64(math.floor((points[p, 2] - origin[2]) / cell)) * strides[2]
-        )
-        keys[p] = (key << 31) | p
+        keys[p] = (_cell_key(points, p, origin, cell, strides) << 31) | p
 
 
 @numba.njit(**JIT_KERNEL)

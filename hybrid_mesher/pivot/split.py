@@ -17,10 +17,11 @@ import numpy as np
 
 from ..kernels import JIT_KERNEL
 from ..stats import return_free_pages
-from .fronts import Front
+from .fronts import CARRIED_ARRAYS, Front
 
-#: edge arrays moved between fronts, besides the end points ``ev``
-_FIELDS = ("eopp", "eopp2", "enf", "deferred")
+#: edge arrays moved between fronts, besides the end points ``ev`` (the vertices' lists,
+#: ``enext``, are linked anew)
+_FIELDS = tuple(name for name, _ in CARRIED_ARRAYS if name not in ("ev", "enext"))
 
 
 def _live_edges(front: Front) -> np.ndarray:
@@ -109,7 +110,7 @@ def split_front(front: Front, cuts: np.ndarray, n_regions: int):
 def _take_all(front: Front, picks: list[np.ndarray]) -> list[dict[str, np.ndarray]]:
     """The edges ``picks`` (slot lists) of ``front``, each kind of array taken for all of
     them and then let go (the arrays not taken go first): the split's copies are never
-    held beside the whole front, nor the regions' fronts beside it (see :func:`_free_edges`)."""
+    held beside the whole front, nor the regions' fronts beside it."""
     for name in ("enext", "queue", "inq", "stamp"):
         setattr(front, name, None)
     taken: list[dict[str, np.ndarray]] = [{} for _ in picks]
@@ -123,12 +124,6 @@ def _take_all(front: Front, picks: list[np.ndarray]) -> list[dict[str, np.ndarra
     return taken
 
 
-def _free_edges(front: Front) -> None:
-    """Let go of a front's edge arrays (its faces stay: the caller keeps them)."""
-    for name in ("ev", "eopp", "eopp2", "enf", "enext", "queue", "inq", "stamp", "deferred"):
-        setattr(front, name, None)
-
-
 def join_fronts(fronts: list[Front], aside: dict[str, np.ndarray], faces: np.ndarray) -> Front:
     """One front holding the seam's edges set aside and the live edges of the regions'
     fronts (in that order, each oldest first), none of their faces; ``faces`` its room."""
@@ -136,7 +131,7 @@ def join_fronts(fronts: list[Front], aside: dict[str, np.ndarray], faces: np.nda
     parts = [aside]
     for f in fronts:
         parts.append(_take(f, _live_edges(f)))
-        _free_edges(f)  # (each region's edges go as they are taken)
+        f.release_edges()  # (each region's edges go as they are taken)
     edges = _concat(parts)
     del parts
     return_free_pages()
