@@ -16,7 +16,6 @@ import numba
 import numpy as np
 
 from .geometry import cross, in_plane
-from .hashing import table_slot
 from .kernels import JIT_HELPER, JIT_KERNEL
 
 __all__ = ["MeshReport", "mesh_report", "directed_edges", "half_edge_twins", "open_half_edges", "vertex_mask",
@@ -44,59 +43,34 @@ def directed_edges(faces: np.ndarray) -> np.ndarray:
     return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
 
 
-@numba.njit(**JIT_KERNEL)
-def half_edge_twins(keys, reversed_keys):
-    """For each half-edge (directed key ``from * n + to``, all >= 0), the one half-edge with
-    its reversed key, or -1 when there is none or several, or when its own key repeats
-    (an orientation conflict links nothing). A hash table instead of a sort of all keys."""
-    m = keys.shape[0]
-    table, count = _key_table(m)
-    first = np.empty(table.shape[0], np.int64)
-    for h in range(m):
-        _enter_key(table, first, count, keys[h], h)
-    twin = np.full(m, -1, np.int64)
-    for h in range(m):
-        twin[h] = _unique_twin(table, first, count, keys[h], reversed_keys[h])
-    return twin
+def half_edge_twins(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """For edge ``k`` of each face ``f`` (``faces[f, k] -> faces[f, (k + 1) % 3]``), the one
+    half-edge running the other way.
+
+    Parameters
+    ----------
+    faces : (m, 3) int
+        Triangles over ``n_vertices`` vertices.
+
+    Returns
+    -------
+    (m, 3) int32 (int64 from 2**31 half-edges or vertices)
+        ``3 g + kk`` for edge ``kk`` of face ``g``, or -1 when there is none or several,
+        or when the edge itself repeats (an orientation conflict links nothing).
+    """
+    f = np.asarray(faces)
+    small = 3 * len(f) < 2**31 and n_vertices < 2**31
+    f = np.ascontiguousarray(f, np.int32 if small else np.int64)  # (one compiled version)
+    out = np.full((len(f), 3), -1, np.int32 if small else np.int64)
+    if len(f):
+        _twin_codes(f, np.int64(n_vertices), out)
+    return out
 
 
 @numba.njit(**JIT_HELPER)
-def _key_table(n_keys):
-    """An empty table for ``n_keys`` half-edge keys, under half full: (keys, counts), the
-    counts 0, 1, or 2 for "more than one" (a byte, not eight)."""
-    size = 16
-    while size < 2 * n_keys:
-        size *= 2
-    return np.full(size, -1, np.int64), np.zeros(size, np.int8)
-
-
-@numba.njit(**JIT_HELPER)
-def _enter_key(table, first, count, key, h):
-    """Count half-edge ``h`` under its ``key`` (the first one of a key is kept)."""
-    s = table_slot(table, key)
-    if table[s] == -1:
-        table[s] = key
-        first[s] = h
-    if count[s] < 2:
-        count[s] += 1
-
-
-@numba.njit(**JIT_HELPER)
-def _unique_twin(table, first, count, key, reversed_key):
-    """The one half-edge of ``reversed_key`` when both keys occur once, else -1."""
-    if count[table_slot(table, key)] != 1:
-        return -1
-    s = table_slot(table, reversed_key)
-    if table[s] == reversed_key and count[s] == 1:
-        return first[s]
-    return -1
-
-
-@numba.njit(**JIT_KERNEL)
-def open_half_edges(faces, n):
-    """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j) lies in no other
-    face. Faces are listed by vertex (a counting sort), and each edge a -> b is looked
-    for among the faces at a: a few memory reads per edge, no sort of all edge keys."""
+def _faces_by_vertex(faces, n):
+    """The faces at each vertex, by a counting sort: those at ``v`` are
+    ``at_vertex[start[v] : start[v + 1]]``, in face order, once per corner at ``v``."""
     m = faces.shape[0]
     start = np.zeros(n + 1, np.int64)
     for f in range(m):
@@ -111,6 +85,53 @@ def open_half_edges(faces, n):
             v = faces[f, k]
             at_vertex[fill[v]] = f
             fill[v] += 1
+    return start, at_vertex
+
+
+@numba.njit(**JIT_KERNEL)
+def _twin_codes(faces, n, out):
+    """Writes :func:`half_edge_twins` into ``out`` ((m, 3), -1 filled).
+
+    The faces are listed by vertex (a counting sort) and each edge a -> b is looked for
+    among the faces at a: a few reads of nearby rows per edge, where a hash table of all
+    edge keys misses the cache at every look-up."""
+    m = faces.shape[0]
+    start, at_vertex = _faces_by_vertex(faces, n)
+    for f in range(m):
+        for k in range(3):
+            a = faces[f, k]
+            b = faces[f, (k + 1) % 3]
+            same = 0
+            back = 0
+            code = -1
+            last = -1
+            for i in range(start[a], start[a + 1]):
+                g = at_vertex[i]
+                if g == last:  # (a face with a twice is listed twice in a row)
+                    continue
+                last = g
+                for kk in range(3):
+                    u = faces[g, kk]
+                    w = faces[g, (kk + 1) % 3]
+                    if u == a and w == b:
+                        same += 1
+                    elif u == b and w == a:
+                        back += 1
+                        code = 3 * g + kk
+            if a == b:  # (a degenerate edge is its own reverse)
+                back = same
+                code = 3 * f + k
+            if same == 1 and back == 1:
+                out[f, k] = code
+
+
+@numba.njit(**JIT_KERNEL)
+def open_half_edges(faces, n):
+    """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j) lies in no other
+    face. Faces are listed by vertex (a counting sort), and each edge a -> b is looked
+    for among the faces at a: a few memory reads per edge, no sort of all edge keys."""
+    m = faces.shape[0]
+    start, at_vertex = _faces_by_vertex(faces, n)
     open_edge = np.zeros(3 * m, np.bool_)
     for f in range(m):
         for k in range(3):
@@ -134,36 +155,9 @@ def face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     of a non-manifold or inconsistently oriented spot count as boundary (as for
     :func:`half_edge_twins`).
     """
-    f = np.asarray(faces)
-    if len(f) == 0:
-        return np.zeros((0, 3), np.int32)
-    if f.dtype != np.int32:
-        f = f.astype(np.int64, copy=False)
-    return _face_adjacency(np.ascontiguousarray(f), np.int64(n_vertices))
-
-
-@numba.njit(**JIT_KERNEL)
-def _face_adjacency(faces, n):
-    """:func:`half_edge_twins` of the half-edges ``3 f + k`` of ``faces``, as faces: their
-    keys are made on the fly, and the first half-edge of a key is held in int32 (about a
-    third of the memory of the keys, their reverses and the table of int64)."""
-    m = faces.shape[0]
-    table, count = _key_table(3 * m)
-    first = np.empty(table.shape[0], np.int32)
-    for h in range(3 * m):
-        f = h // 3
-        k = h - 3 * f
-        _enter_key(table, first, count, np.int64(faces[f, k]) * n + faces[f, (k + 1) % 3], h)
-    out = np.full((m, 3), -1, np.int32)
-    for h in range(3 * m):
-        f = h // 3
-        k = h - 3 * f
-        a = np.int64(faces[f, k])
-        b = np.int64(faces[f, (k + 1) % 3])
-        twin = _unique_twin(table, first, count, a * n + b, b * n + a)
-        if twin >= 0:
-            out[f, k] = twin // 3
-    return out
+    out = half_edge_twins(faces, n_vertices)
+    np.floor_divide(out, 3, out=out)  # (-1 stays -1)
+    return out.astype(np.int32, copy=False)
 
 
 def vertex_mask(n: int, *arrays: np.ndarray) -> np.ndarray:
@@ -594,7 +588,9 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
     b_he = np.flatnonzero(is_boundary[:, sel].ravel())  # same (k, face) order as topology.boundary_edges
 
     # twins: the unique half-edge running the other way, when this one is unique too
-    he_twin = half_edge_twins(directed_keys(ds[:, 0], ds[:, 1], nk), directed_keys(ds[:, 1], ds[:, 0], nk))
+    code = half_edge_twins(faces[sel], n).T.ravel().astype(np.int64)  # (3 g + kk, in the order h)
+    he_twin = np.where(code >= 0, (code % 3) * ms + code // 3, -1)
+    del code
     he_next = (np.arange(3 * ms, dtype=np.int64) + ms) % (3 * ms)
     he_bid = np.full(3 * ms, -1, dtype=np.int64)
     he_bid[b_he] = np.arange(len(b_he))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hybrid_mesher.topology import boundary_walk, face_adjacency, is_oriented_manifold
+from hybrid_mesher.topology import boundary_walk, face_adjacency, half_edge_twins, is_oriented_manifold
 
 # a closed tetrahedron, every face counter-clockwise seen from outside
 TETRA = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
@@ -32,6 +32,32 @@ def test_face_adjacency_leaves_open_and_conflicting_edges_unlinked():
     adj = face_adjacency(flipped, 4)
     assert (adj[3] == -1).all()
     assert face_adjacency(np.zeros((0, 3), np.int64), 0).shape == (0, 3)
+
+
+def _twins_by_counting_keys(faces: np.ndarray, n: int) -> np.ndarray:
+    """half_edge_twins written out from the definition: directed keys counted, one by one."""
+    keys = [(int(f[k]), int(f[(k + 1) % 3])) for f in faces for k in range(3)]  # h = 3 f + k
+    out = np.full(len(keys), -1)
+    for h, (a, b) in enumerate(keys):
+        back = [g for g, key in enumerate(keys) if key == (b, a)]
+        if keys.count((a, b)) == 1 and len(back) == 1:
+            out[h] = back[0]
+    return out.reshape(-1, 3)
+
+
+def test_half_edge_twins_match_a_count_of_the_directed_keys():
+    # small random soups: open edges, conflicts, edges in three faces, repeated vertices
+    rng = np.random.default_rng(7)
+    linked = 0
+    for trial in range(200):
+        n = int(rng.integers(3, 9))
+        faces = rng.integers(0, n, (int(rng.integers(1, 16)), 3))
+        expected = _twins_by_counting_keys(faces, n)
+        got = half_edge_twins(faces, n)
+        assert np.array_equal(got, expected), faces
+        assert np.array_equal(face_adjacency(faces, n), np.where(expected >= 0, expected // 3, -1))
+        linked += int((expected >= 0).sum())
+    assert linked > 100  # (the soups do link edges: the comparison is not all -1)
 
 
 def test_oriented_manifold_check():
