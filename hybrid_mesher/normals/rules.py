@@ -26,8 +26,11 @@ ORIENT_RULES = ORIENT_MODES
 #: (aerial tiles, a terrestrial forest scan, range maps)
 OPEN_BALANCE = 0.15
 #: ``auto`` decides on at most this many points (a fixed pseudo-random sample), so that an
-#: in-core run and a streamed one, which never holds the whole cloud, decide alike
-AUTO_SAMPLE = 200_000
+#: in-core run and a streamed one, which never holds the whole cloud, decide alike. The
+#: balance hardly depends on the sample's size: on 200,000 and on 50,000 points, 0.32 and
+#: 0.40 on the Lone Star tile, 0.72 and 0.77 on Autzen, 0.015 and 0.014 on a 1 M random
+#: bunny, 0.000 and 0.001 on a 2 M sphere; 50,000 take a quarter of the time
+AUTO_SAMPLE = 50_000
 
 
 def surface_balance(normals: np.ndarray, pieces: np.ndarray, area: np.ndarray | None = None) -> float:
