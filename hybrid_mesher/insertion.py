@@ -635,10 +635,20 @@ def _to_try(cand: np.ndarray, faces: np.ndarray, n_points: int, unused: bool) ->
 def _start_faces(points: np.ndarray, normals: np.ndarray, work: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """(t,) int64: for each point of ``targets``, the face of ``work`` ((m, 3) int) its walk
     starts from: among the nearest centroids, the first facing the point's side."""
-    centroids = points[work].mean(axis=1)
-    fn = np.cross(points[work[:, 1]] - points[work[:, 0]], points[work[:, 2]] - points[work[:, 0]])
+    p0, p1, p2 = (points[work[:, c]] for c in range(3))
+    centroids = p0 + p1  # (summed in the order of ``mean(axis=1)``: the same values, no (m, 3, 3) copy)
+    centroids += p2
+    centroids /= 3
+    p1 -= p0
+    p2 -= p0
+    fn = np.cross(p1, p2)
+    del p0, p1, p2
     k = min(_START_CANDIDATES, len(work))
-    _, near = cKDTree(centroids).query(points[targets], k=k, workers=-1)
+    # (an unbalanced tree builds in half the time; the neighbours found are the same)
+    tree = cKDTree(centroids, balanced_tree=False, compact_nodes=False)
+    del centroids
+    _, near = tree.query(points[targets], k=k, workers=-1)
+    del tree
     near = near.reshape(len(targets), k)
     agree = np.einsum("ijk,ik->ij", fn[near], normals[targets]) > 0
     pick = np.where(agree.any(axis=1), np.argmax(agree, axis=1), 0)

@@ -58,13 +58,27 @@ def half_edge_twins(faces: np.ndarray, n_vertices: int) -> np.ndarray:
         ``3 g + kk`` for edge ``kk`` of face ``g``, or -1 when there is none or several,
         or when the edge itself repeats (an orientation conflict links nothing).
     """
+    return edge_links(faces, n_vertices, twins=True, open_edges=False)[0]
+
+
+def open_half_edges(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j of ``faces``,
+    (m, 3) int) lies in no other face."""
+    return edge_links(faces, n_vertices, twins=False, open_edges=True)[1]
+
+
+def edge_links(faces: np.ndarray, n_vertices: int, *, twins: bool, open_edges: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`half_edge_twins` ((m, 3), or (0, 3) without ``twins``) and
+    :func:`open_half_edges` ((3 m,), or (0,) without ``open_edges``) in one pass."""
     f = np.asarray(faces)
-    small = 3 * len(f) < 2**31 and n_vertices < 2**31
+    m = len(f)
+    small = 3 * m < 2**31 and n_vertices < 2**31
     f = np.ascontiguousarray(f, np.int32 if small else np.int64)  # (one compiled version)
-    out = np.full((len(f), 3), -1, np.int32 if small else np.int64)
-    if len(f):
-        _twin_codes(f, np.int64(n_vertices), out)
-    return out
+    twin = np.full((m if twins else 0, 3), -1, np.int32 if small else np.int64)
+    is_open = np.zeros(3 * m if open_edges else 0, np.bool_)
+    if m:
+        _edge_links(f, np.int64(max(n_vertices, 1)), twin, is_open)
+    return twin, is_open
 
 
 @numba.njit(**JIT_HELPER)
@@ -89,18 +103,22 @@ def _faces_by_vertex(faces, n):
 
 
 @numba.njit(**JIT_KERNEL)
-def _twin_codes(faces, n, out):
-    """Writes :func:`half_edge_twins` into ``out`` ((m, 3), -1 filled).
+def _edge_links(faces, n, twin, is_open):
+    """Writes :func:`edge_links` into ``twin`` ((m, 3), -1 filled) and ``is_open`` ((3 m,)
+    False filled), each when it has rows.
 
     The faces are listed by vertex (a counting sort) and each edge a -> b is looked for
     among the faces at a: a few reads of nearby rows per edge, where a hash table of all
     edge keys misses the cache at every look-up."""
     m = faces.shape[0]
+    want_twins = twin.shape[0] > 0
+    want_open = is_open.shape[0] > 0
     start, at_vertex = _faces_by_vertex(faces, n)
     for f in range(m):
         for k in range(3):
             a = faces[f, k]
             b = faces[f, (k + 1) % 3]
+            shared = False
             same = 0
             back = 0
             code = -1
@@ -110,41 +128,27 @@ def _twin_codes(faces, n, out):
                 if g == last:  # (a face with a twice is listed twice in a row)
                     continue
                 last = g
-                for kk in range(3):
-                    u = faces[g, kk]
-                    w = faces[g, (kk + 1) % 3]
-                    if u == a and w == b:
-                        same += 1
-                    elif u == b and w == a:
-                        back += 1
-                        code = 3 * g + kk
-            if a == b:  # (a degenerate edge is its own reverse)
-                back = same
-                code = 3 * f + k
-            if same == 1 and back == 1:
-                out[f, k] = code
-
-
-@numba.njit(**JIT_KERNEL)
-def open_half_edges(faces, n):
-    """(3 m,) bool: whether half-edge ``h = k * m + j`` (edge k of face j) lies in no other
-    face. Faces are listed by vertex (a counting sort), and each edge a -> b is looked
-    for among the faces at a: a few memory reads per edge, no sort of all edge keys."""
-    m = faces.shape[0]
-    start, at_vertex = _faces_by_vertex(faces, n)
-    open_edge = np.zeros(3 * m, np.bool_)
-    for f in range(m):
-        for k in range(3):
-            a = faces[f, k]
-            b = faces[f, (k + 1) % 3]
-            shared = False
-            for i in range(start[a], start[a + 1]):
-                g = at_vertex[i]
                 if g != f and (faces[g, 0] == b or faces[g, 1] == b or faces[g, 2] == b):
                     shared = True
-                    break
-            open_edge[k * m + f] = not shared
-    return open_edge
+                    if not want_twins:
+                        break
+                if want_twins:
+                    for kk in range(3):
+                        u = faces[g, kk]
+                        w = faces[g, (kk + 1) % 3]
+                        if u == a and w == b:
+                            same += 1
+                        elif u == b and w == a:
+                            back += 1
+                            code = 3 * g + kk
+            if want_open:
+                is_open[k * m + f] = not shared
+            if want_twins:
+                if a == b:  # (a degenerate edge is its own reverse)
+                    back = same
+                    code = 3 * f + k
+                if same == 1 and back == 1:
+                    twin[f, k] = code
 
 
 def face_adjacency(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -560,7 +564,10 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
     n = len(points)
     m = len(faces)
     nk = np.int64(max(n, 1))
-    is_boundary = open_half_edges(faces, max(n, 1)).reshape(3, m)  # half-edge k * m + j
+    # (twins of all the faces given: those of the half-edges the walk turns around, at a
+    # boundary vertex, are the same as among the faces touching one, which lists all theirs)
+    twin_code, is_boundary = edge_links(faces, n, twins=True, open_edges=True)
+    is_boundary = is_boundary.reshape(3, m)  # half-edge k * m + j
     lo = np.minimum(faces, np.roll(faces, -1, axis=1)).T  # (3, m): edge k of face j
     hi = np.maximum(faces, np.roll(faces, -1, axis=1)).T
     # (sorted, not made unique: they are only searched, and the sort is most of a unique)
@@ -588,9 +595,13 @@ def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | Non
     b_he = np.flatnonzero(is_boundary[:, sel].ravel())  # same (k, face) order as topology.boundary_edges
 
     # twins: the unique half-edge running the other way, when this one is unique too
-    code = half_edge_twins(faces[sel], n).T.ravel().astype(np.int64)  # (3 g + kk, in the order h)
-    he_twin = np.where(code >= 0, (code % 3) * ms + code // 3, -1)
-    del code
+    code = twin_code[sel].T.ravel().astype(np.int64)  # (3 g + kk, in the order h)
+    del twin_code
+    at_sel = np.full(m, -1, np.int64)
+    at_sel[sel] = np.arange(ms)
+    twin_row = at_sel[np.maximum(code, 0) // 3]
+    he_twin = np.where((code >= 0) & (twin_row >= 0), (code % 3) * ms + twin_row, -1)
+    del code, twin_row, at_sel
     he_next = (np.arange(3 * ms, dtype=np.int64) + ms) % (3 * ms)
     he_bid = np.full(3 * ms, -1, dtype=np.int64)
     he_bid[b_he] = np.arange(len(b_he))
