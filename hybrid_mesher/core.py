@@ -89,20 +89,34 @@ class ReconstructionResult:
 def first_occurrences(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """The rows of ``idx`` whose point did not occur earlier in ``idx``, in order.
 
-    Duplicates share their x: one sort of x finds the few runs of equal x, and only those
-    rows are compared on all three coordinates (several times faster than
-    ``np.unique(axis=0)`` on clouds with few duplicates)."""
+    Duplicates share a 64-bit hash of their coordinates' bits: one sort of the hashes
+    finds the few rows that share theirs, and only those are compared on all three
+    coordinates (several times faster than ``np.unique(axis=0)`` on clouds with few
+    duplicates, and than a sort on x alone where x takes few values, as in LiDAR).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Finite coordinates at the rows ``idx``.
+    idx : (k,) int
+    """
     if len(idx) < 2:
         return idx
-    x = points[idx, 0]
-    order = np.argsort(x)  # need not be stable: the rows of each run are sorted below
-    xs = x[order]
-    same_x = xs[1:] == xs[:-1]
-    if not same_x.any():
+    p = points[idx].astype(np.float64, copy=False)  # (a copy: the fancy index makes one)
+    p += 0.0  # (-0.0 becomes 0.0: equal coordinates, equal bits)
+    bits = p.view(np.uint64)
+    key = bits[:, 0] * _ROW_HASH[0]
+    key ^= bits[:, 1] * _ROW_HASH[1]
+    key ^= bits[:, 2] * _ROW_HASH[2]
+    del p, bits
+    order = np.argsort(key)  # need not be stable: the rows of each run are sorted below
+    ks = key[order]
+    same_key = ks[1:] == ks[:-1]
+    if not same_key.any():
         return idx
     in_run = np.zeros(len(idx), bool)
-    in_run[1:] |= same_x
-    in_run[:-1] |= same_x
+    in_run[1:] |= same_key
+    in_run[:-1] |= same_key
     cand = np.sort(order[in_run])  # positions in idx, in input order
     p = points[idx[cand]]
     sub = np.lexsort((p[:, 2], p[:, 1], p[:, 0]))  # stable: the first occurrence leads a run
@@ -112,6 +126,10 @@ def first_occurrences(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     keep = np.ones(len(idx), bool)
     keep[cand[sub[repeat]]] = False
     return idx[keep]
+
+
+#: odd multipliers mixing the bits of x, y and z into one key (wrapping uint64 products)
+_ROW_HASH = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F), np.uint64(0x165667B19E3779F9))
 
 
 def estimate_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
