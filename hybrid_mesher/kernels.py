@@ -4,10 +4,9 @@ The kernels are compiled on their first use in a new installation (about 26 s
 of CPU for the example cloud's run) and cached; later runs load them in a fraction of a second. numba caches a
 function next to its source (``__pycache__`` in the package folder) when that folder is
 writable, else in the per-user cache (``~/.cache/numba``), or wherever
-``NUMBA_CACHE_DIR`` says. When none of these can be written, numba refuses to define the
-function at all; :func:`configure_cache` adds a last resort that compiles for the
-running process only (reading a cache already in the package folder, if any), with one
-warning.
+``NUMBA_CACHE_DIR`` says. When none of these can be written, numba refuses to define a
+cached function at all: :func:`configure_cache` then turns caching off, and the kernels
+are compiled for the running process only, with one warning.
 
 :func:`compile_report` counts the compilations through numba's event API
 (``numba.core.event``) and tells the user about them; :func:`quiet_thread` keeps a
@@ -18,6 +17,8 @@ anything.
 from __future__ import annotations
 
 import contextlib
+import glob
+import inspect
 import logging
 import math
 import os
@@ -76,7 +77,6 @@ JIT_TYPED_HELPER = {**JIT_HELPER, "cache": True}
 
 _configured = False
 _no_cache_warned = False
-_read_only_locator: type | None = None  # set when the last-resort locator is installed
 _lock = threading.Lock()
 
 
@@ -100,74 +100,80 @@ def _user_cache_dir() -> str:
     return os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "numba")
 
 
+def _source_folders() -> list[str]:
+    """The folders of the kernels' source files: numba caches a function next to its file."""
+    folders = [_PACKAGE_DIR]
+    for name in KERNEL_MODULES:
+        folder = os.path.join(_PACKAGE_DIR, name)
+        if os.path.isdir(folder):  # (a subpackage; else a module of the package folder)
+            folders.append(folder)
+    return folders
+
+
+def _can_cache() -> bool:
+    """Can numba cache the kernels anywhere? Its folders, in its order: ``NUMBA_CACHE_DIR``,
+    the ``__pycache__`` next to each source file, the per-user cache."""
+    user_dir = os.environ.get("NUMBA_CACHE_DIR")
+    if user_dir and _writable(user_dir):
+        return True
+    if all(_writable(os.path.join(folder, "__pycache__")) for folder in _source_folders()):
+        return True
+    return _writable(_user_cache_dir())
+
+
 def configure_cache() -> None:
     """Make sure the kernels can be defined wherever the package is installed.
 
-    Called when the package is imported, before any kernel module: numba picks a kernel's
-    cache folder when the function is defined. Where the package folder is writable,
-    numba's own locators suffice and numba is not imported here (a run whose kernels come
-    from the cache loads it in the background). Otherwise, or when numba is loaded
-    already (at no cost then), a last-resort cache locator goes to the end of numba's
-    list: it is used only when no folder can be written, reads the kernels from the
-    package's ``__pycache__`` if they are there (a cache filled at installation), and
-    never writes.
+    Called when the package is imported, before any kernel module: every kernel module
+    takes its ``numba.njit`` options from :data:`JIT_KERNEL` and :data:`JIT_TYPED_HELPER`
+    when it is imported. numba refuses to define a cached function when it can write
+    none of its cache folders; then caching is turned off in those options (the kernels
+    are compiled for the running process only) and the first compilation warns once.
+    numba is not imported here unless nothing can be written (a run whose kernels come
+    from the cache loads it in the background).
     """
     global _configured
     with _lock:
         if _configured:
             return
         _configured = True
-    if "numba" not in sys.modules and _writable(os.path.join(_PACKAGE_DIR, "__pycache__")):
+    if _can_cache():
         return
+    JIT_KERNEL["cache"] = False
+    JIT_TYPED_HELPER["cache"] = False
     try:
-        _install_fallback_locator()
-    except Exception:  # an unknown numba: its own locators (and errors) then stand
-        logger.debug("cannot add the read-only cache locator", exc_info=True)
-
-
-def _install_fallback_locator() -> None:
-    from numba.core import caching, event
-
-    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl")
-    base = getattr(caching, "InTreeCacheLocator", None) or getattr(caching, "_InTreeCacheLocator")
-
-    class ReadOnlyLocator(base):
-        """The package's ``__pycache__``, read only: found whatever can be written."""
-
-        def ensure_cache_path(self) -> None:
-            pass  # nothing is ever saved through this locator (see _no_save_listener)
-
-        @classmethod
-        def from_function(cls, py_func, py_file):
-            if not os.path.exists(py_file):
-                return None
-            return cls(py_func, py_file)
-
-    global _read_only_locator
-    _read_only_locator = ReadOnlyLocator
-    impl._locator_classes.append(ReadOnlyLocator)
-    event.register("numba:compile", _no_save_listener(ReadOnlyLocator))
+        _warn_at_first_compilation()
+    except Exception:  # an unknown numba: run without the warning
+        logger.debug("cannot listen to numba's compilations", exc_info=True)
 
 
 def dispatcher_cache_folder(dispatcher) -> str | None:
     """The folder a numba dispatcher saves its compilations in, or ``None`` when it saves
-    none (no cache, or only the read-only one)."""
-    cache = getattr(dispatcher, "_cache", None)
-    impl = getattr(cache, "_impl", None)
-    if cache is None or impl is None or not getattr(cache, "_enabled", False):
+    none (not cached)."""
+    try:
+        return dispatcher.stats.cache_path
+    except AttributeError:
         return None
-    if _read_only_locator is not None and isinstance(getattr(impl, "locator", None), _read_only_locator):
-        return None
-    return getattr(cache, "cache_path", None)
 
 
 def dispatcher_is_cached(dispatcher) -> bool:
-    """Whether numba's cache holds compilations of ``dispatcher`` (its index file exists;
-    they may still be stale); ``True`` when that cannot be told."""
+    """Whether numba's cache holds compilations of ``dispatcher``: an index file of its
+    function is in its cache folder (they may still be stale). ``False`` for a dispatcher
+    that is not cached, ``True`` when it cannot be told."""
     try:
-        return os.path.exists(dispatcher._cache._cache_file._index_path)
-    except AttributeError:
+        folder = dispatcher.stats.cache_path
+        py_func = dispatcher.py_func
+        stem = os.path.splitext(os.path.basename(inspect.getfile(py_func)))[0]
+        qualname = py_func.__qualname__
+    except (AttributeError, TypeError):
         return True
+    if folder is None:
+        return False
+    # numba's index file: "<file stem>.<qualname>-<first line>.py<version><abiflags>.nbi",
+    # without the "<" and ">" of a qualname such as "f.<locals>.g"
+    name = f"{stem}.{qualname}".replace("<", "").replace(">", "")
+    version = f"py{sys.version_info[0]}{sys.version_info[1]}"
+    return bool(glob.glob(os.path.join(glob.escape(folder), f"{glob.escape(name)}-*.{version}*.nbi")))
 
 
 def kernels_cache_folder() -> str | None:
@@ -190,23 +196,22 @@ def _no_cache_warning() -> None:
     )
 
 
-def _no_save_listener(locator_class):
+def _warn_at_first_compilation() -> None:
+    """Warn (once) when numba first compiles a function of the package."""
     from numba.core import event
 
-    class NoSave(event.Listener):
-        """Turns off saving for a kernel about to be compiled whose cache is read only."""
+    prefix = __package__ + "."
 
+    class Warn(event.Listener):
         def on_start(self, ev) -> None:
-            cache = getattr(ev.data["dispatcher"], "_cache", None)
-            impl = getattr(cache, "_impl", None)
-            if isinstance(getattr(impl, "locator", None), locator_class):
-                cache.disable()  # (what it loaded stays loaded)
+            py_func = getattr(ev.data.get("dispatcher"), "py_func", None)
+            if getattr(py_func, "__module__", "").startswith(prefix):
                 _no_cache_warning()
 
         def on_end(self, ev) -> None:
             pass
 
-    return NoSave()
+    event.register("numba:compile", Warn())
 
 
 # --------------------------------------------------------------------------- reporting
@@ -317,7 +322,6 @@ def _listen() -> None:
     """Register the one listener that feeds the active reports (once per process)."""
     global _listening
     from numba.core import event
-    from numba.core.caching import NullCache
 
     class Listener(event.Listener):
         where: str | None = None
@@ -325,9 +329,9 @@ def _listen() -> None:
         def on_start(self, ev) -> None:
             if not _reports:
                 return
-            dispatcher = ev.data["dispatcher"]
-            if not isinstance(getattr(dispatcher, "_cache", None), NullCache):
-                self.where = dispatcher_cache_folder(dispatcher)
+            folder = dispatcher_cache_folder(ev.data["dispatcher"])
+            if folder is not None:
+                self.where = folder
             # else a helper (or numba's own function), never cached: it is compiled within
             # a kernel's compilation, and goes where that kernel goes
             for report in list(_reports):

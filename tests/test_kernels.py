@@ -1,9 +1,9 @@
 """The compiled kernels on a first run: what gets compiled, what is said, and a cache that cannot be written.
 
 The first-run tests start a fresh interpreter on a copy of the package without any
-cache, in which every numba cache folder is made unwritable (numba's cache locators
-fail, as on a read-only installation with an unwritable home; CI runs as root, where
-permissions cannot simulate that), and count the compilations through numba's event
+cache, in which every numba cache folder is made unwritable (writing the test file that
+numba and the package write into a cache folder fails, as on a read-only installation
+with an unwritable home; CI runs as root, where permissions cannot simulate that), and count the compilations through numba's event
 API (``numba.core.event``).
 """
 
@@ -29,20 +29,20 @@ from helpers import EXAMPLE_CLOUD
 
 import hybrid_mesher
 from hybrid_mesher.cli import main
-from hybrid_mesher.kernels import CompileReport, compile_report, dispatcher_cache_folder
+from hybrid_mesher.kernels import CompileReport, compile_report, dispatcher_cache_folder, dispatcher_is_cached
 
 # Runs the command in a fresh interpreter with every numba cache folder unwritable and
 # writes the compilations, per kernel, as JSON.
 _DRIVER = textwrap.dedent(
     """
-    import collections, json, sys
-    import numba.core.caching as caching
+    import collections, json, sys, tempfile
     import numba.core.event as event
 
-    def unwritable(self):
-        raise PermissionError(13, "Permission denied", self.get_cache_path())
+    def unwritable(*args, dir=None, **kwargs):
+        raise PermissionError(13, "Permission denied", dir)
 
-    caching._CacheLocator.ensure_cache_path = unwritable
+    # how numba (and the package) tell whether a cache folder can be written
+    tempfile.TemporaryFile = unwritable
     compiled = collections.Counter()
 
     class Count(event.Listener):
@@ -191,6 +191,44 @@ def test_compile_line_names_the_kernels_cache_folder_not_a_helpers(tmp_path, mon
         assert tiny_kernels.kernel(np.int64(3)) == 8
     assert report.count >= 2
     assert stream.getvalue() == f"compiling the numba kernels, once (cached in {folder}) ...\n"
+
+
+_IS_CACHED_DRIVER = textwrap.dedent(
+    """
+    import json, sys
+    import numba
+    from hybrid_mesher.kernels import dispatcher_is_cached
+
+    @numba.njit(cache=True)
+    def kernel(x):
+        return x + 1
+
+    @numba.njit(cache=False)
+    def uncached(x):
+        return x + 1
+
+    before = dispatcher_is_cached(kernel)
+    kernel(1), uncached(1)
+    print(json.dumps([before, dispatcher_is_cached(kernel), dispatcher_is_cached(uncached)]))
+    """
+)
+
+
+def test_dispatcher_is_cached_once_its_kernel_compiled_into_the_cache(tmp_path):
+    # a fresh interpreter, with a cache folder of its own (numba opens a dispatcher's
+    # cache when the function is defined)
+    (tmp_path / "is_cached.py").write_text(_IS_CACHED_DRIVER)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "cache")
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(hybrid_mesher.__file__).parents[1]), str(tmp_path)])
+    result = subprocess.run([sys.executable, str(tmp_path / "is_cached.py")], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout) == [False, True, False]
+    assert list((tmp_path / "cache").rglob("is_cached.kernel-*.nbi"))  # (where it was looked for)
+
+
+def test_dispatcher_is_cached_when_it_cannot_be_told():
+    assert dispatcher_is_cached(object()) is True
 
 
 def test_compile_report_on_a_terminal_counts_then_keeps_one_line():
