@@ -170,6 +170,16 @@ def test_vertex_list_property_is_dropped(tmp_path, caplog):
 HEAD = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
 BIN_HEAD = HEAD.replace(b"ascii", b"binary_little_endian")
 ROWS = b"0 0 0\n1 0 0\n0 1 0\n"
+# (a list property after the coordinates, in ASCII and in binary)
+LIST_HEAD = HEAD.replace(b"property float z\n", b"property float z\nproperty list uchar int tags\n")
+LIST_BIN_HEAD = LIST_HEAD.replace(b"ascii", b"binary_little_endian")
+
+
+def _list_rows(tags: list[list[int]]) -> bytes:
+    """Binary rows x, 0, 0 and their tags."""
+    return b"".join(np.array([x, 0, 0], "<f4").tobytes() + bytes([len(t)]) + np.array(t, "<i4").tobytes()
+                    for x, t in enumerate(tags))
+
 
 MALFORMED = [
     ("empty", b"", "file is empty"),
@@ -197,6 +207,39 @@ MALFORMED = [
     ("duplicate property", HEAD.replace(b"property float y", b"property float x"),
      "malformed header: two properties with same name"),
     ("binary bytes in ascii", HEAD + b"0 0 0\n\xff\xfe 0 0\n0 1 0\n", "malformed data: non-ASCII bytes in ASCII data"),
+    # truncated or malformed: told from where the file ends, not from the error
+    ("truncated ascii (whole rows, last with newline)", HEAD + b"0 0 0\n1 0 0\n",
+     "truncated data: element 'vertex': row 2: early end-of-file"),
+    ("malformed last line without newline", HEAD + b"0 0 0\n1 0 0\n0 1 zero",
+     "malformed data: element 'vertex': row 2: property 'z': malformed input"),
+    ("short and malformed last line without newline", HEAD + b"0 0 0\n1 0 0\n0 zero",
+     "malformed data: element 'vertex': row 2: property 'y': malformed input"),
+    ("too many values in the last line without newline", HEAD + b"0 0 0\n1 0 0\n0 1 0 0",
+     "malformed data: element 'vertex': row 2: expected end-of-line"),
+    ("short last line with newline", HEAD + b"0 0 0\n1 0 0\n0 1\n",
+     "malformed data: element 'vertex': row 2: property 'z': early end-of-line"),
+    ("short line, not the last", HEAD + b"0 0 0\n1 0\n0 1 0\n",
+     "malformed data: element 'vertex': row 1: property 'z': early end-of-line"),
+    ("bad number, then the file ends", HEAD + b"0 0 0\n1 zero 0\n",
+     "malformed data: element 'vertex': row 1: property 'y': malformed input"),
+    ("truncated ascii list (inside its values)", LIST_HEAD + b"0 0 0 2 1 2\n1 0 0 1 3\n2 0 0 3 4 5",
+     "truncated data: element 'vertex': row 2: property 'tags': early end-of-line"),
+    ("truncated ascii list (before its count)", LIST_HEAD + b"0 0 0 2 1 2\n1 0 0 1 3\n2 0 0",
+     "truncated data: element 'vertex': row 2: property 'tags': early end-of-line"),
+    ("malformed ascii list value in a cut last line", LIST_HEAD + b"0 0 0 2 1 2\n1 0 0 1 3\n2 0 0 3 4 x",
+     "malformed data: element 'vertex': row 2: property 'tags': malformed input"),
+    ("malformed ascii list count in the last line", LIST_HEAD + b"0 0 0 2 1 2\n1 0 0 1 3\n2 0 0 q 4 5",
+     "malformed data: element 'vertex': row 2: property 'tags': malformed input"),
+    ("truncated binary list element", LIST_BIN_HEAD + _list_rows([[1, 2], [3], [4, 5, 6]])[:-6],
+     "truncated data: element 'vertex': row 2: property 'tags': early end-of-file"),
+    ("truncated binary after a list element",
+     BIN_HEAD.replace(b"element vertex", b"element face 2\nproperty list uchar int vertex_indices\nelement vertex")
+     + (bytes([3]) + np.array([0, 1, 2], "<i4").tobytes()) * 2 + bytes(20),
+     "truncated data: element 'vertex': row 1: early end-of-file"),
+    ("truncated binary list element, before the vertices",
+     BIN_HEAD.replace(b"element vertex", b"element face 2\nproperty list uchar int vertex_indices\nelement vertex")
+     + (bytes([3]) + np.array([0, 1, 2], "<i4").tobytes()) + bytes([3]) + bytes(6),
+     "truncated data: element 'face': row 1: property 'vertex_indices': early end-of-file"),
 ]
 
 

@@ -174,11 +174,17 @@ def _check_vertex_element(path: str, ply: PlyHeader) -> plyfile.PlyElement:
     return vertex
 
 
+class _EarlyEnd(plyfile.PlyElementParseError):
+    """The file ends before the rows of an element do (found by this module; said as
+    plyfile says it: ``element 'vertex': row 2: early end-of-file``)."""
+
+    def __init__(self, element: plyfile.PlyElement, row: int) -> None:
+        super().__init__("early end-of-file", element, row)
+
+
 def _data_error(path: str, e: Exception) -> InputError:
-    if isinstance(e, plyfile.PlyElementParseError) and e.message == "early end-of-file":
-        return _fail(path, f"truncated data: {e}")
-    if isinstance(e, plyfile.PlyParseError):
-        return _fail(path, f"malformed data: {e}")
+    """The error of data that is there but cannot be read (see :func:`_truncated` for data
+    that is missing)."""
     if isinstance(e, UnicodeDecodeError):
         return _fail(path, "malformed data: non-ASCII bytes in ASCII data")
     if isinstance(e, OverflowError):
@@ -186,17 +192,70 @@ def _data_error(path: str, e: Exception) -> InputError:
     return _fail(path, f"malformed data: {e}")
 
 
-def _cut_in_last_line(e: Exception, stream: BinaryIO, start: int) -> bool:
-    """True when an ASCII row came up short because the file ends inside it (a truncated file)."""
-    if not (isinstance(e, plyfile.PlyElementParseError) and e.message == "early end-of-line" and e.row is not None):
+def _truncated(e: Exception, stream: BinaryIO, ply: PlyHeader, elt: plyfile.PlyElement, start: int) -> bool:
+    """Did reading fail because the file ends before the rows do (a file cut short)?
+
+    Told from the file, not from the error's text: an error of plyfile's (reading ASCII
+    rows, or binary rows with lists) names the row it failed at (``e.row``).
+
+    Parameters
+    ----------
+    e : Exception
+        What reading raised.
+    stream : binary stream
+        The file, where the failing read left it.
+    ply, elt : PlyHeader, plyfile.PlyElement
+        The header, and the vertex element (the one element read by plyfile in ASCII).
+    start : int
+        Offset of the vertex element's first row.
+    """
+    if isinstance(e, _EarlyEnd):
+        return True
+    if not isinstance(e, plyfile.PlyElementParseError) or e.row is None:
         return False
+    if not ply.text:
+        # (plyfile fails a binary row only on a short read: then nothing is left)
+        return not stream.read(1)
     # Error path only: walking the rows again is fine.
     stream.seek(start)
     for _ in range(e.row):
         if not stream.readline():
-            return False
+            return True
     line = stream.readline()
-    return not line.endswith(b"\n") and not stream.read(1)
+    if not line:
+        return True  # the file ends before the row
+    if line.endswith(b"\n") or stream.read(1):
+        return False  # a whole row, or not the last one
+    return e.prop is not None and _runs_out(line.split(), elt, e.prop.name)
+
+
+def _runs_out(tokens: list[bytes], elt: plyfile.PlyElement, name: str) -> bool:
+    """Do the ASCII row's ``tokens`` end inside property ``name`` (all before it there and
+    readable; what it needs missing, what it has readable)? Otherwise the row failed at
+    ``name`` for a value that is there, but wrong."""
+    i = 0
+    for p in elt.properties:
+        values = None  # (a list's values: its count token says how many)
+        if isinstance(p, plyfile.PlyListProperty) and i < len(tokens):
+            try:
+                n = int(tokens[i])
+            except ValueError:
+                return False  # (a count that is not one: at this property or before it)
+            values = tokens[i + 1 : i + 1 + n]
+            need = 1 + max(n, 0)
+        else:
+            need = 1
+        if p.name == name:
+            if i + need <= len(tokens):
+                return False
+            if values:
+                try:
+                    np.loadtxt(values, dtype=p.list_dtype()[1], ndmin=1)  # (how plyfile reads them)
+                except ValueError:
+                    return False
+            return True
+        i += need
+    return False
 
 
 class _OneElement(io.RawIOBase):
@@ -239,7 +298,7 @@ def _skip_element(elt: plyfile.PlyElement, stream: BinaryIO, ply: PlyHeader) -> 
         # One row per line; read on the binary stream so its position stays exact.
         for k in range(elt.count):
             if not stream.readline():
-                raise plyfile.PlyElementParseError("early end-of-file", elt, k)
+                raise _EarlyEnd(elt, k)
     elif not _has_lists(elt):
         size = elt.dtype(ply.byte_order).itemsize
         _check_room(elt, stream, size)
@@ -257,12 +316,12 @@ _READ_ROWS = 1 << 17
 
 
 def _check_room(elt: plyfile.PlyElement, stream: BinaryIO, row_bytes: int) -> None:
-    """Raise plyfile's "early end-of-file" when the file is too short for the element's
+    """Raise "early end-of-file" (:class:`_EarlyEnd`) when the file is too short for the element's
     rows, before anything is allocated for them (a header may promise any count)."""
     here = stream.tell()
     room = os.fstat(stream.fileno()).st_size - here
     if elt.count * row_bytes > room:
-        raise plyfile.PlyElementParseError("early end-of-file", elt, max(room, 0) // max(row_bytes, 1))
+        raise _EarlyEnd(elt, max(room, 0) // max(row_bytes, 1))
 
 
 def _read_binary_scalar(elt: plyfile.PlyElement, stream: BinaryIO, byte_order: str) -> np.ndarray:
@@ -281,7 +340,7 @@ def _read_binary_scalar(elt: plyfile.PlyElement, stream: BinaryIO, byte_order: s
         want = rows.nbytes
         got = stream.readinto(memoryview(rows.view(np.uint8)))
         if got is None or got < want:
-            raise plyfile.PlyElementParseError("early end-of-file", elt, done + (got or 0) // file_dtype.itemsize)
+            raise _EarlyEnd(elt, done + (got or 0) // file_dtype.itemsize)
         for name in vertex.dtype.names:
             vertex[name][done : done + len(rows)] = rows[name]
         done += len(rows)
@@ -370,7 +429,7 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
                 del data
             out_of_range = sanitize_vertex(vertex)
         except (plyfile.PlyParseError, UnicodeDecodeError, ValueError, OverflowError) as e:
-            if ply.text and _cut_in_last_line(e, stream, start):
+            if _truncated(e, stream, ply, elt, start):
                 raise _fail(path, f"truncated data: {e}") from None
             raise _data_error(path, e) from None
         except OSError as e:
