@@ -29,7 +29,6 @@ from .io.ply_writer import output_target
 from .io.filters import RETURN_MODES, PointFilter
 from .io.inputs import is_scan_set_file
 from .kernels import CompileReport, compile_report
-from .distributed import parse_cluster
 from .stats import ProgressCallback, ProgressLine, RunStats, release_freed_memory_promptly, write_json
 from .strategies import Strategy, mesh
 
@@ -423,7 +422,13 @@ class _Run:
             rotate_ball=not o.no_rotate,
         )
         self.limit = parse_size(o.memory_limit) if o.memory_limit is not None else None
-        self.local_workers = parse_cluster(o.cluster) if o.cluster is not None else None
+        self.local_workers = None
+        if o.cluster is not None:
+            # (imported here: the distributed module brings the slice tasks, and with them
+            # numba and scipy, which a run in core loads in the background instead)
+            from .distributed import parse_cluster
+
+            self.local_workers = parse_cluster(o.cluster)
         if o.scheduler is not None and not o.scheduler.strip():
             raise ConfigError("--scheduler needs an address such as tcp://HOST:PORT")
 

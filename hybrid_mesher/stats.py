@@ -233,7 +233,11 @@ class PeakMemoryMonitor:
     def __enter__(self) -> PeakMemoryMonitor:
         if resource is not None:
             self._maxrss_at_start = (_maxrss_bytes(resource.RUSAGE_SELF), _maxrss_bytes(resource.RUSAGE_CHILDREN))
-        self.sample()
+        # the children are searched for by the sampling thread, from its first sample on: a
+        # search reads every process's status (milliseconds), and a short run has none
+        self._children = []
+        self._next_search = 0.0
+        self._sample(search_children=False)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="PeakMemoryMonitor", daemon=True)
         self._thread.start()
@@ -244,7 +248,7 @@ class PeakMemoryMonitor:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-        self.sample()
+        self._sample(search_children=False)  # (the children the thread found; exited ones count by ru_maxrss)
         if resource is not None:
             start_self, start_children = getattr(self, "_maxrss_at_start", (0, 0))
             end_self = _maxrss_bytes(resource.RUSAGE_SELF)
