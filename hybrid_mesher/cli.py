@@ -425,7 +425,8 @@ class _Run:
         self.local_workers = None
         if o.cluster is not None:
             # (imported here: the distributed module brings the slice tasks, and with them
-            # numba and scipy, which a run in core loads in the background instead)
+            # numba and scipy: --help, --version and argument errors need neither, and a run
+            # in core loads them in the background)
             from .distributed import parse_cluster
 
             self.local_workers = parse_cluster(o.cluster)

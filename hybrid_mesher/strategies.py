@@ -55,7 +55,7 @@ def choose_strategy(input_paths: Sequence[str | os.PathLike], *, n_slices: int |
         if n_slices is not None or executor is not None:
             raise ConfigError.naming("$n_slices and an executor need a single input cloud; scan sets are meshed in core")
         return Strategy.SCAN_SET
-    from .streaming import needs_streaming
+    from .streaming.plan import needs_streaming  # (the slice tasks are loaded only to slice)
 
     if executor is not None or n_slices is not None or memory_limit is not None or needs_streaming(paths[0]):
         return Strategy.SLICED

@@ -48,23 +48,39 @@ neighbour's decided rows end would leave a crack across the wall there.
 
 from __future__ import annotations
 
-from .bounds import Bounds, scan_bounds
-from .driver import ProgressCallback, StreamStats, mesh_file_streaming, needs_streaming, slice_graph
-from .executors import ProcessSliceExecutor, SliceExecutor
-from .plan import (
-    BASELINE_BYTES,
-    BYTES_PER_POINT,
-    MIN_CORE_OVERLAPS,
-    OVERLAP_DIAMETERS,
-    WORKER_BASELINE_BYTES,
-    SlicePlan,
-    default_memory_limit,
-    plan_run,
-    plan_slices_from_histogram,
-)
-from .sampling import estimate_spacing_streaming
-from .tasks import BACK_WINDOW, SliceMesh, mesh_slice
-from .workspace import bucket_points, load_slice, slice_workspace
+import importlib
+from typing import Any
+
+#: where each public name lives: a module is loaded when one of its names is first asked
+#: for, so that deciding whether to slice (:func:`needs_streaming`, in ``plan``) does not
+#: load the slice tasks and, with them, numba and scipy
+_HOME = {
+    "Bounds": "bounds", "scan_bounds": "bounds",
+    "ProgressCallback": "driver", "StreamStats": "driver", "mesh_file_streaming": "driver", "slice_graph": "driver",
+    "ProcessSliceExecutor": "executors", "SliceExecutor": "executors",
+    "BASELINE_BYTES": "plan", "BYTES_PER_POINT": "plan", "MIN_CORE_OVERLAPS": "plan", "OVERLAP_DIAMETERS": "plan",
+    "WORKER_BASELINE_BYTES": "plan", "SlicePlan": "plan", "default_memory_limit": "plan", "needs_streaming": "plan",
+    "plan_run": "plan", "plan_slices_from_histogram": "plan",
+    "estimate_spacing_streaming": "sampling",
+    "BACK_WINDOW": "tasks", "SliceMesh": "tasks", "mesh_slice": "tasks",
+    "bucket_points": "workspace", "load_slice": "workspace", "slice_workspace": "workspace",
+}
+_MODULES = ("bounds", "driver", "executors", "orientation", "plan", "sampling", "scheduler", "tasks", "workspace")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+    globals()[name] = value  # (looked up once)
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "BACK_WINDOW",

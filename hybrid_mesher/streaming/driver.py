@@ -33,7 +33,7 @@ from .bounds import Bounds, scan_bounds
 from .executors import ProcessSliceExecutor, SliceExecutor
 from .orientation import OrientationVotes, orientation_rule
 from .plan import BASELINE_BYTES, BYTES_PER_POINT, MIN_CORE_OVERLAPS, OVERLAP_DIAMETERS, SlicePlan
-from .plan import default_memory_limit, plan_run, run_centre
+from .plan import default_memory_limit, needs_streaming, plan_run, run_centre
 from .sampling import estimate_spacing_streaming
 from .scheduler import TaskGraph
 from .tasks import MeshResult, NormalsMode, NormalsResult, SliceTask, mesh_task, normals_task
@@ -61,24 +61,6 @@ class StreamStats(RunStats):
     diameter: float = 0.0
     slice_points: list[int] = field(default_factory=list)
     workers: int = 1
-
-
-def needs_streaming(input_path: str | Path, memory_limit: int | None = None) -> bool:
-    """True when meshing the whole file in memory would exceed the memory budget.
-
-    Parameters
-    ----------
-    input_path : path
-        A PLY or LAS/LAZ file (only its header is read).
-    memory_limit : int, optional
-        Bytes; default :func:`~hybrid_mesher.streaming.plan.default_memory_limit`.
-    """
-    try:
-        n = open_source(input_path).n_vertices
-    except InputError:
-        return False  # the in-core reader reports the problem
-    limit = memory_limit if memory_limit is not None else default_memory_limit()
-    return BASELINE_BYTES + n * BYTES_PER_POINT > limit
 
 
 def _remap_output(global_index: np.ndarray, nonfinite: np.ndarray) -> np.ndarray:

@@ -14,11 +14,13 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import psutil
 
-from ..errors import ConfigError, literal
+from ..errors import ConfigError, InputError, literal
+from ..io.inputs import open_source
 from .bounds import AxisHistogram, Bounds
 
 __all__ = [
@@ -35,6 +37,7 @@ __all__ = [
     "plan_slices_from_histogram",
     "plan_run",
     "run_centre",
+    "needs_streaming",
 ]
 
 logger = logging.getLogger(__name__)
@@ -527,3 +530,21 @@ def run_centre(bounds: Bounds) -> tuple[float, float, float]:
     if max(np.abs(lo).max(), np.abs(hi).max()) <= 1e3:
         return (0.0, 0.0, 0.0)
     return tuple(float(c) for c in np.round(0.5 * (lo + hi), 0))
+
+
+def needs_streaming(input_path: str | Path, memory_limit: int | None = None) -> bool:
+    """True when meshing the whole file in memory would exceed the memory budget.
+
+    Parameters
+    ----------
+    input_path : path
+        A PLY or LAS/LAZ file (only its header is read).
+    memory_limit : int, optional
+        Bytes; default :func:`~hybrid_mesher.streaming.plan.default_memory_limit`.
+    """
+    try:
+        n = open_source(input_path).n_vertices
+    except InputError:
+        return False  # the in-core reader reports the problem
+    limit = memory_limit if memory_limit is not None else default_memory_limit()
+    return BASELINE_BYTES + n * BYTES_PER_POINT > limit
