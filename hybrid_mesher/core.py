@@ -128,7 +128,8 @@ def first_occurrences(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return idx[keep]
 
 
-#: odd multipliers mixing the bits of x, y and z into one key (wrapping uint64 products)
+#: odd multipliers mixing the bits of x, y and z into one key (wrapping uint64 products);
+#: the first is ``hashing.HASH_MULTIPLIER``, written out: that module loads numba
 _ROW_HASH = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F), np.uint64(0x165667B19E3779F9))
 
 

@@ -560,13 +560,14 @@ def open_boundary_edges(faces: np.ndarray, n: int) -> np.ndarray:
 
 def _walk_boundary(points: np.ndarray, faces: np.ndarray, near: np.ndarray | None = None) -> Boundary:
     """:func:`boundary_walk` over the faces given (all of them: no row selection)."""
-    faces = faces.astype(np.int64, copy=False)  # (the kernels take int64: one version of each)
     n = len(points)
     m = len(faces)
     nk = np.int64(max(n, 1))
     # (twins of all the faces given: those of the half-edges the walk turns around, at a
-    # boundary vertex, are the same as among the faces touching one, which lists all theirs)
+    # boundary vertex, are the same as among the faces touching one, which lists all theirs;
+    # taken before the int64 copy below, as edge_links takes the faces as they come)
     twin_code, is_boundary = edge_links(faces, n, twins=True, open_edges=True)
+    faces = faces.astype(np.int64, copy=False)  # (the kernels below take int64: one version of each)
     is_boundary = is_boundary.reshape(3, m)  # half-edge k * m + j
     lo = np.minimum(faces, np.roll(faces, -1, axis=1)).T  # (3, m): edge k of face j
     hi = np.maximum(faces, np.roll(faces, -1, axis=1)).T
