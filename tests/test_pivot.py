@@ -133,6 +133,44 @@ def test_growing_ball_closes_sparse_region():
     assert grown.edges_boundary < small.edges_boundary
 
 
+def test_later_balls_go_only_where_the_ball_before_fell_through(monkeypatch):
+    """A larger ball is tried at a front edge only where the smaller one touched no point:
+    where it touched one but could make no face (clutter, a disagreeing normal), the
+    sampling is not what stopped it. The clutter's edges are flagged and never queued again,
+    while the sparse half of the plane still gets the larger balls."""
+    import hybrid_mesher.pivot.fronts as fronts
+
+    rng = np.random.default_rng(5)
+    points, normals = plane_grid_cloud(40, 40, jitter=0.2, seed=5)
+    sparse = (points[:, 0] > 20) & (np.arange(len(points)) % 2 == 0)
+    points, normals = points[~sparse], normals[~sparse]
+    clutter = rng.uniform([2.0, 2.0, 5.0], [14.0, 14.0, 11.0], (3000, 3))  # (out of the plane balls' reach)
+    clutter_normals = rng.normal(size=(3000, 3))
+    clutter_normals /= np.linalg.norm(clutter_normals, axis=1, keepdims=True)
+    points = np.concatenate([points, clutter])
+    normals = np.concatenate([normals, clutter_normals])
+    queued = []
+    queue_front = fronts.queue_front
+
+    def recorded(front, only_deferred=False):
+        queue_front(front, only_deferred)
+        ne = int(front.counters[1])
+        live = front.enf[:ne] == 1
+        queued.append((int(np.count_nonzero(live & (front.touched[:ne] == 1))),
+                       int(np.count_nonzero(front.inq[:ne] & (front.touched[:ne] == 1)))))
+
+    monkeypatch.setattr(fronts, "queue_front", recorded)
+    result = ball_pivot(points, normals, [2.0, 3.0, 4.5], region_points=0)
+    assert len(queued) == 3
+    # the clutter leaves flagged front edges, and none of them is queued for a larger ball
+    assert queued[1][0] > 0 and queued[2][0] >= queued[1][0]
+    assert all(in_queue == 0 for _, in_queue in queued)
+    # the larger balls still close the sparse half, whose edges the first ball fell through
+    assert result.passes[1].triangles_added > 0
+    plane = mesh_report(result.faces[(result.faces < 40 * 40 - int(sparse.sum())).all(axis=1)], len(points))
+    assert plane.vertices_used == 40 * 40 - int(sparse.sum())
+
+
 def test_deterministic():
     points, normals = torus_cloud(60, 20, jitter=0.05)
     a = ball_pivot(points, normals, _diameters(points)).faces

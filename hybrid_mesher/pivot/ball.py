@@ -13,6 +13,11 @@ from ..kernels import JIT_HELPER
 from .edges import find_edge, on_front
 from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of, n_blocks
 
+#: what :func:`pivot_edge` returns when the first point its ball touches has a normal that
+#: disagrees (-1: the ball touches no point)
+BLOCKED = -2
+
+
 @numba.njit(**JIT_HELPER)
 def _circumcenter(P, i, j, k):
     """Circumcenter, squared circumradius and unnormalised normal (pj-pi)x(pk-pi)."""
@@ -190,7 +195,8 @@ def _turn(y, x, eps):
 
 @numba.njit(**JIT_HELPER)
 def pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, side, min_agree, fold_cos, eps, max_block):
-    """Pivot the ball around front edge e; return the first point it hits (or -1).
+    """Pivot the ball around front edge e; return the first point it hits (-1: none; BLOCKED:
+    one whose normals disagree).
 
     The edge a->b belongs to face (a, b, c); the new face is (b, a, k). With side=+1 the
     ball is on the normal side; with side=-1 it rests on the other side and rolls the
@@ -269,7 +275,7 @@ def pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows
                 best_agrees = agree >= min_agree
     # the first point the ball touches decides; if its normal disagrees the ball is blocked
     if best >= 0 and not best_agrees:
-        return -1
+        return BLOCKED
     return best
 
 

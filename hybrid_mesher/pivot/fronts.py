@@ -19,7 +19,7 @@ def stamp_dtype(n_points: int) -> type:
 #: a front's arrays of one entry per edge slot, and the fill of the slots not in use (None:
 #: left undefined); the ring buffer ``queue`` is apart (a grown one starts over at 0)
 EDGE_ARRAYS = (("ev", None), ("eopp", None), ("eopp2", -1), ("enf", 0), ("enext", None), ("inq", False), ("stamp", None),
-               ("deferred", 0))
+               ("deferred", 0), ("touched", 0))
 #: those :func:`merge_fronts` carries over (the queue flags restart, the stamps are made anew)
 CARRIED_ARRAYS = tuple((name, fill) for name, fill in EDGE_ARRAYS if name not in ("inq", "stamp"))
 
@@ -50,6 +50,9 @@ class Front:
         self.stamp = np.empty(edge_cap, stamp_dtype(len(vhead)))
         # 1 for an edge whose ball touched another region's point first
         self.deferred = np.zeros(edge_cap, np.int8)
+        # 1 for a front edge whose ball touched a point but made no face there: the
+        # sampling is not too sparse for that ball, and a larger one is not tried
+        self.touched = np.zeros(edge_cap, np.int8)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         return (self.faces, self.ev, self.eopp, self.eopp2, self.enf, self.enext, self.vhead, self.counters, self.queue, self.inq, self.stamp)
@@ -97,15 +100,16 @@ class Front:
 
 
 def queue_front(front: Front, only_deferred: bool = False) -> None:
-    """Give every front edge another chance with the next ball, oldest first: appended to
-    the queue in order of creation (an edge queued already keeps its place), and the seed
-    search starts over. (Here rather than in the kernel: numpy's sort, not a compiled one.)
+    """Give every front edge where the last ball fell through (it touched no point) another
+    chance with the next ball, oldest first: appended to the queue in order of creation (an
+    edge queued already keeps its place), and the seed search starts over. (Here rather
+    than in the kernel: numpy's sort, not a compiled one.)
 
     With ``only_deferred``, only the edges a region left to the pass over all points (their
     ball first touched another region's point): the others failed for reasons of their
     own, and the next ball tries them."""
     c = front.counters
-    live = front.enf[: c[1]] == 1
+    live = (front.enf[: c[1]] == 1) & (front.touched[: c[1]] == 0)
     if only_deferred:
         live &= front.deferred[: c[1]] != 0
     edges = np.flatnonzero(live)
@@ -158,6 +162,7 @@ def front_pass(
             np.int64(max_block),
             front.seed_blocked,
             front.deferred,
+            front.touched,
         )
         added, seeds = added + int(a), seeds + int(s)
         if not status:

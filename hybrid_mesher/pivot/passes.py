@@ -7,7 +7,7 @@ import numba
 import numpy as np
 
 from ..kernels import JIT_HELPER, JIT_KERNEL
-from .ball import ball_center, ball_is_empty, close_ear, face_allowed, holds_one_of, pivot_edge
+from .ball import BLOCKED, ball_center, ball_is_empty, close_ear, face_allowed, holds_one_of, pivot_edge
 from .edges import add_face, on_front, release_edge, release_vertex
 from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of, n_blocks
 
@@ -163,6 +163,7 @@ def run_pass(
     max_block,
     seed_blocked,
     deferred,
+    touched,
 ):
     """One pass at one ball radius: pivot every queued front edge, then seed new components
     (the caller queues the front first, :func:`queue_front`).
@@ -172,6 +173,8 @@ def run_pass(
     stays on the front (``deferred``) for a later pass over all points. Runs without the
     GIL, so regions (disjoint owned sets, each with its own front) can be pivoted by
     parallel threads.
+    An edge whose ball (either side) touched a point but made no face there is flagged in
+    ``touched``: the next ball skips it (:func:`~hybrid_mesher.pivot.fronts.queue_front`).
     Returns (triangles added, seeds, status) with status 1 when the capacity ran out before
     the next step: the caller grows the arrays and calls again, which goes on exactly where
     this call stopped."""
@@ -199,18 +202,24 @@ def run_pass(
             if region >= 0 and (owner[a] != region or owner[b] != region):
                 deferred[e] = 1  # (an edge at the seam of later passes' regions)
                 continue
+            touched[e] = 0
             k = pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, 1.0, np.int64(3), fold_cos, eps, max_block)
             if k >= 0 and region >= 0 and owner[k] != region:
                 deferred[e] = 1
                 continue  # another region's point: the pass over all points decides
+            contact = k == BLOCKED
             if k < 0 and rotate:
                 k = pivot_edge(P, N, e, radius, ev, eopp, origin, cell, dims, keys, starts, rows, order, -1.0, np.int64(2), fold_cos, eps, max_block)
                 if k >= 0 and region >= 0 and owner[k] != region:
                     deferred[e] = 1
                     continue
+                contact = contact or k == BLOCKED
             if k < 0 or not face_allowed(P, N, np.int64(b), np.int64(a), np.int64(k), vhead, ev, eopp, eopp2, enext, enf):
+                contact = contact or k >= 0
                 k = close_ear(P, N, e, radius, ev, eopp, eopp2, enf, enext, vhead, fold_cos)
                 if k < 0:
+                    if contact:
+                        touched[e] = 1  # (no larger ball for it: see queue_front)
                     continue
                 if region >= 0 and owner[k] != region:
                     deferred[e] = 1  # (a front neighbour at a seam)
