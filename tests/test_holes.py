@@ -503,17 +503,26 @@ def test_open_half_edges_match_a_count_of_the_edge_keys():
 
 
 @pytest.mark.parametrize("insert_later", [True, False])
-def test_a_loop_pinched_beside_a_patch_is_opened_through_that_patch(insert_later):
+def test_a_loop_pinched_beside_a_patch_is_opened_through_that_patch(insert_later, monkeypatch):
     """Noise of 0.1 spacings along the normal: the ring around one stubborn loop of this
     random sphere holds faces of the patch just made for the loop beside it. The ring takes
     them, the two patches merge into one, and the sphere comes out closed; every patch still
     replaces input rows of its own (dropping it and restoring them gives a clean mesh back)."""
     from helpers import random_sphere_cloud
 
+    import hybrid_mesher.holes.rings as rings
     from hybrid_mesher.pivot import ball_pivot
     from hybrid_mesher.spacing import estimate_spacing_profile
 
-    points, normals = random_sphere_cloud(10000, noise=0.1, seed=1)
+    merges = []
+    merge_patches = rings._merge_patches
+
+    def counted(*args):
+        merges.append(1)
+        return merge_patches(*args)
+
+    monkeypatch.setattr(rings, "_merge_patches", counted)
+    points, normals = random_sphere_cloud(10000, noise=0.1, seed=5)
     d = estimate_spacing_profile(points).diameter
     faces = ball_pivot(points, normals, [d, 1.5 * d, 2.25 * d]).faces
     n = len(points)
@@ -523,6 +532,7 @@ def test_a_loop_pinched_beside_a_patch_is_opened_through_that_patch(insert_later
                      max_width=1.125 * d)
     report = mesh_report(res.faces, n)
     assert report.is_clean and report.edges_boundary == 0, report
+    assert merges  # (the case this sphere is here for)
     stays = np.ones(len(faces), bool)
     stays[res.faces_removed] = False
     kept = int(stays.sum())
