@@ -21,8 +21,11 @@ logger = logging.getLogger(__name__)
 #: a loop opened up by removing the faces around a stubborn hole may have up to this many
 #: times ``max_hole_edges`` edges
 RING_GROWTH = 3
-#: rounds of opening up stubborn loops (a loop whose faces around it are folded may need two)
-RING_ROUNDS = 2
+#: rounds of opening up stubborn loops. A second round looks again at the loops through what
+#: the first changed (one whose faces around it are folded may need it), but on none of the
+#: shared scans, random samples and LiDAR tiles measured did it change a face, while its two
+#: walks of the whole boundary cost a tenth of a forest tile's run
+RING_ROUNDS = 1
 #: rings of faces around the boundary that hole filling can look at: the first round's
 #: faces touch a boundary vertex; the flap round's reach one ring further, and each round of
 #: opening up one more beyond the faces it can remove (see :func:`faces_within_a_ring`)
