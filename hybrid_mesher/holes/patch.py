@@ -54,7 +54,10 @@ class PatchFiller:
         else:
             self.free_idx = np.zeros(0, np.int64)
         self.taken = np.zeros(len(self.free_idx), bool)
-        self.tree = cKDTree(points[self.free_idx]) if len(self.free_idx) else None
+        # (only asked for points within a distance, in sorted order or counted: an unbalanced
+        # tree gives the same answers and builds in half the time)
+        free_points = points[self.free_idx]
+        self.tree = cKDTree(free_points, balanced_tree=False, compact_nodes=False) if len(free_points) else None
         # Surface lying inside a hole (a fragment, an island) has an outer rim: a loop running
         # against its faces. Index the vertices of such rims and of open chains, each with the
         # summed area vector of its boundary edges' faces.
