@@ -127,9 +127,12 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     def keys(ijk: np.ndarray) -> np.ndarray:
         return (ijk[:, 0] * dims + ijk[:, 1]) * dims + ijk[:, 2]
 
-    target_cells = np.floor((points[targets] - lo) / cell).astype(np.int64) + 1
-    offsets = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
-    wanted = np.unique(keys((target_cells[:, None, :] + offsets[None, :, :]).reshape(-1, 3)))
+    # the distinct cells first (points to insert crowd a few cells: the 27 neighbours of
+    # each would be sorted many times over), then their neighbours (a key is linear in
+    # the cell's indices)
+    target_cells = np.unique(keys(np.floor((points[targets] - lo) / cell).astype(np.int64) + 1))
+    offsets = keys(np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3))
+    wanted = np.unique((target_cells[:, None] + offsets[None, :]).ravel())
     # every point is tested (a point no face uses touches no face below): cheaper than
     # finding the mesh's vertices first
     inside = _in_cells(points, np.arange(len(points), dtype=np.int64), lo, float(cell), dims, wanted)
@@ -635,7 +638,7 @@ def _to_try(cand: np.ndarray, faces: np.ndarray, n_points: int, unused: bool) ->
 def _start_faces(points: np.ndarray, normals: np.ndarray, work: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """(t,) int64: for each point of ``targets``, the face of ``work`` ((m, 3) int) its walk
     starts from: among the nearest centroids, the first facing the point's side."""
-    p0, p1, p2 = (points[work[:, c]] for c in range(3))
+    p0, p1, p2 = (np.take(points, work[:, c], axis=0) for c in range(3))  # (np.take: faster for rows)
     centroids = p0 + p1  # (summed in the order of ``mean(axis=1)``: the same values, no (m, 3, 3) copy)
     centroids += p2
     centroids /= 3
