@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numba
@@ -46,6 +48,8 @@ OUTSIDE_FRACTION = 0.25
 _WALK_STEPS = 64
 #: centroids looked at to find a start face whose normal agrees with the point's
 _START_CANDIDATES = 8
+#: points to insert from which their start faces are found in a thread beside other work
+START_FACES_BESIDE = 20_000
 
 # insertion outcome codes (InsertResult.status)
 NOT_TRIED, INSERTED, OFF_SURFACE, NEAR_VERTEX, OUTSIDE, FOLD = 0, 1, 2, 3, 4, 5
@@ -610,9 +614,14 @@ def _insert_into_part(
     out = np.empty((len(rows) + 2 * len(targets), 3), dtype=np.int32)
     out[: len(rows)] = faces[rows]
     nbr = np.full(out.shape, -1, dtype=np.int32)
-    nbr[: len(rows)] = _work_adjacency(faces, rows, ring, len(points))
-    start = _start_faces(points, normals, out[: len(rows)], targets)
-    table, fill = _edge_set(faces, ring, len(targets), len(points))
+    # many points: the start faces' tree beside the adjacency and the edge set (compiled,
+    # without the interpreter lock), which are independent of it and only read the same
+    # arrays (few: not worth a thread, whose allocations the C allocator keeps apart)
+    with ThreadPoolExecutor(1) if len(targets) >= START_FACES_BESIDE else nullcontext() as pool:
+        starting = pool.submit(_start_faces, points, normals, out[: len(rows)], targets) if pool else None
+        nbr[: len(rows)] = _work_adjacency(faces, rows, ring, len(points))
+        table, fill = _edge_set(faces, ring, len(targets), len(points))
+        start = starting.result() if starting else _start_faces(points, normals, out[: len(rows)], targets)
     status = np.zeros(len(targets), dtype=np.int8)
     nf = _insert_kernel(
         points, normals, targets, start, out, nbr, len(rows), table, fill, max_distance, min_cos,
