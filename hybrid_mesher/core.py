@@ -19,7 +19,8 @@ import numpy as np
 from .config import Settings
 from .errors import ConfigError, InputError, ReconstructionError
 from .normals_policy import MESHING_NORMALS, NormalsPolicy, ResolvedNormals, meshing_normals, resolve_normals
-from .spacing import measured_beside
+from .concurrency import beside
+from .spacing import MEASURED_BESIDE_POINTS, SpacingEstimate, estimate_spacing_profile
 from .stats import PassStats, ProgressCallback
 
 __all__ = [
@@ -444,10 +445,10 @@ def prepare_points(points: np.ndarray, normals: np.ndarray | None = None, *, cop
     return PreparedPoints(local, given, rows, n_total, centre, float(np.linalg.norm(extent)))
 
 
-def choose_diameters(points: np.ndarray, settings: Settings, measured: Any = None) -> list[float]:
+def choose_diameters(points: np.ndarray, settings: Settings, measured: SpacingEstimate | None = None) -> list[float]:
     """The ball diameters of the passes: from ``settings.diameter``, else from the spacing
-    (``measured``, a :class:`~hybrid_mesher.spacing.SpacingEstimate` of ``points`` when
-    the caller has one).
+    (``measured``: :func:`~hybrid_mesher.spacing.estimate_spacing_profile` of ``points``,
+    when the caller has it).
 
     Raises
     ------
@@ -456,7 +457,7 @@ def choose_diameters(points: np.ndarray, settings: Settings, measured: Any = Non
     """
     if settings.diameter is not None:
         return settings.diameters(settings.diameter)
-    from .spacing import estimate_spacing_profile, log_chosen_diameter
+    from .spacing import log_chosen_diameter
 
     if measured is None:
         measured = estimate_spacing_profile(points)
@@ -606,15 +607,15 @@ def mesh_points(
     """
     stats = ReconstructionStats(points=prepared.n_input)
     t0 = time.perf_counter()
-    beside = settings.diameter is None and workers > 1
-    with measured_beside(prepared.points, beside) as measuring:
+    spaced = settings.diameter is None and workers > 1 and len(prepared.points) >= MEASURED_BESIDE_POINTS
+    with beside(spaced, estimate_spacing_profile, prepared.points) as measured:  # (orienting uses one core)
         resolved = resolve_normals(prepared.points, prepared.take_normals(), policy, prepared.centre)
         stats.normals_source, stats.orientation = resolved.source, resolved.orientation
         stats.normals_time_s = time.perf_counter() - t0
         if progress:
             progress("normals", 1, 1)
         along, stats.height_field = meshing_normals(prepared.points, resolved, policy)
-        diameters = choose_diameters(prepared.points, settings, None if measuring is None else measuring.result())
+        diameters = choose_diameters(prepared.points, settings, measured() if spaced else None)
     stats.diameter = diameters[0]
     faces, fragments, unreached = _pivot_and_fill(prepared, along, diameters, settings, stats, rotate_ball=rotate_ball,
                                                   initial_faces=initial_faces, workers=workers, progress=progress)

@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import logging
 import math
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .concurrency import beside
 from .geometry import cross, in_plane, triangle_edges
 from .hashing import key_in_sorted, key_set_add, key_set_find, key_set_remove
 from .kernels import JIT_HELPER, JIT_KERNEL, JIT_TYPED_HELPER
@@ -617,11 +616,10 @@ def _insert_into_part(
     # many points: the start faces' tree beside the adjacency and the edge set (compiled,
     # without the interpreter lock), which are independent of it and only read the same
     # arrays (few: not worth a thread, whose allocations the C allocator keeps apart)
-    with ThreadPoolExecutor(1) if len(targets) >= START_FACES_BESIDE else nullcontext() as pool:
-        starting = pool.submit(_start_faces, points, normals, out[: len(rows)], targets) if pool else None
+    with beside(len(targets) >= START_FACES_BESIDE, _start_faces, points, normals, out[: len(rows)], targets) as start_faces:
         nbr[: len(rows)] = _work_adjacency(faces, rows, ring, len(points))
         table, fill = _edge_set(faces, ring, len(targets), len(points))
-        start = starting.result() if starting else _start_faces(points, normals, out[: len(rows)], targets)
+        start = start_faces()
     status = np.zeros(len(targets), dtype=np.int8)
     nf = _insert_kernel(
         points, normals, targets, start, out, nbr, len(rows), table, fill, max_distance, min_cos,

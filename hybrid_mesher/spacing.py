@@ -22,9 +22,6 @@ neighbours, so they choose the same diameter.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,7 +39,6 @@ __all__ = [
     "spacing_from_neighbours",
     "delaunay_radii",
     "estimate_spacing_profile",
-    "measured_beside",
     "log_chosen_diameter",
 ]
 
@@ -50,8 +46,8 @@ logger = logging.getLogger(__name__)
 
 #: points whose nearest-neighbour distance gives the median spacing
 SPACING_SAMPLE = 20_000
-#: clouds from this size are measured in a thread beside other work (:func:`measured_beside`;
-#: smaller ones take milliseconds either way)
+#: clouds from this size are measured in a thread beside other work, where a caller can
+#: (:func:`hybrid_mesher.concurrency.beside`; smaller ones take milliseconds either way)
 MEASURED_BESIDE_POINTS = 100_000
 #: of those, points whose Voronoi cell is measured (every k-th sampled point)
 PROFILE_SAMPLE = 4_000
@@ -284,18 +280,6 @@ def estimate_spacing_profile(points: np.ndarray, tree=None, sample: int = SPACIN
     dq, iq = tree.query(prof, k=q, distance_upper_bound=reach, workers=-1)
     radius = profile_from_neighbours(prof, points, iq.reshape(len(prof), -1), dq.reshape(len(prof), -1))
     return SpacingEstimate(spacing, radius)
-
-
-@contextmanager
-def measured_beside(points: np.ndarray, wanted: bool = True) -> Iterator[Future | None]:
-    """:func:`estimate_spacing_profile` of ``points`` in a thread of its own while the
-    caller works on (the normals: their orientation runs on one core); None when not
-    ``wanted`` or for a small cloud. The thread only reads ``points``."""
-    if not wanted or len(points) < MEASURED_BESIDE_POINTS:
-        yield None
-        return
-    with ThreadPoolExecutor(1) as pool:
-        yield pool.submit(estimate_spacing_profile, points)
 
 
 def log_chosen_diameter(measured: SpacingEstimate) -> None:
