@@ -12,7 +12,9 @@ from .edges import add_face, on_front, release_edge, release_vertex
 from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_of, n_blocks
 
 #: a seed triangle at a vertex is looked for among this many of its nearest unused neighbours
-SEED_NEIGHBOURS = 16
+#: (most seeds rest on the nearest few; on a LiDAR tile, where most attempts fail in clutter,
+#: 16 tested twice the pairs for 0.03 % more faces)
+SEED_NEIGHBOURS = 12
 
 
 @numba.njit(**JIT_HELPER)
