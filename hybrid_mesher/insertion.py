@@ -92,7 +92,7 @@ class InsertResult:
 #: the mesh indexed around the points to insert reaches this many typical edge lengths
 #: beyond each (a location walk rarely crosses more than a few faces; one that reaches the
 #: edge of the indexed part stops there)
-INDEX_REACH_EDGES = 6
+INDEX_REACH_EDGES = 3
 
 
 def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -137,8 +137,11 @@ def _rows_around(points: np.ndarray, faces: np.ndarray, targets: np.ndarray) -> 
     offsets = keys(np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3))
     wanted = np.unique((target_cells[:, None] + offsets[None, :]).ravel())
     # every point is tested (a point no face uses touches no face below): cheaper than
-    # finding the mesh's vertices first
-    inside = _in_cells(points, np.arange(len(points), dtype=np.int64), lo, float(cell), dims, wanted)
+    # finding the mesh's vertices first; a 64 KiB filter of the keys (it stays in the
+    # cache) settles most of them with one read
+    slots = np.zeros(1 << 16, np.bool_)
+    slots[wanted & ((1 << 16) - 1)] = True
+    inside = _in_cells(points, lo, float(cell), dims, wanted, slots)
     rows = np.flatnonzero(faces_touching(inside, faces))
     if 2 * len(rows) > m:
         return _all_rows(m)
@@ -153,17 +156,18 @@ def _all_rows(m: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @numba.njit(**JIT_KERNEL)
-def _in_cells(points, vertices, lo, cell, dims, wanted):
-    """(n,) bool: the ``vertices`` whose grid cell (``(i * dims + j) * dims + k``, indices
-    from 1) is among the sorted keys ``wanted`` (one pass, no (n, 3) temporaries)."""
+def _in_cells(points, lo, cell, dims, wanted, slots):
+    """(n,) bool: the points whose grid cell (``(i * dims + j) * dims + k``, indices from 1)
+    is among the sorted keys ``wanted`` (``slots[key % len(slots)]`` set for each): one
+    pass, no (n, 3) temporaries, a binary search only where the filter lets a key through."""
     inside = np.zeros(points.shape[0], np.bool_)
-    for t in range(vertices.shape[0]):
-        v = vertices[t]
+    mask = slots.shape[0] - 1
+    for v in range(points.shape[0]):
         i = np.int64(math.floor((points[v, 0] - lo[0]) / cell)) + 1
         j = np.int64(math.floor((points[v, 1] - lo[1]) / cell)) + 1
         k = np.int64(math.floor((points[v, 2] - lo[2]) / cell)) + 1
         key = (i * dims + j) * dims + k
-        inside[v] = key_in_sorted(wanted, key)
+        inside[v] = slots[key & mask] and key_in_sorted(wanted, key)
     return inside
 
 
