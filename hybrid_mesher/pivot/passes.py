@@ -13,7 +13,7 @@ from .grid import NO_BLOCK_LIMIT, block_points, block_range, cell_number, cell_o
 
 #: a seed triangle at a vertex is looked for among this many of its nearest unused neighbours
 #: (most seeds rest on the nearest few; on a LiDAR tile, where most attempts fail in clutter,
-#: 16 tested twice the pairs for 0.03 % more faces)
+#: 16 tested twice the pairs for 0.02 % more faces)
 SEED_NEIGHBOURS = 12
 
 
