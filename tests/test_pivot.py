@@ -146,6 +146,7 @@ def test_later_balls_go_only_where_the_ball_before_fell_through(monkeypatch):
     points, normals = points[~sparse], normals[~sparse]
     clutter = rng.uniform([2.0, 2.0, 5.0], [14.0, 14.0, 11.0], (3000, 3))  # (out of the plane balls' reach)
     clutter_normals = rng.normal(size=(3000, 3))
+    clutter_normals[:, 2] += 1.5  # (facing up on the whole, as a canopy's: seeds start there)
     clutter_normals /= np.linalg.norm(clutter_normals, axis=1, keepdims=True)
     points = np.concatenate([points, clutter])
     normals = np.concatenate([normals, clutter_normals])
