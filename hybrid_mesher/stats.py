@@ -35,6 +35,7 @@ __all__ = [
     "SUMMARY_KEYS",
     "format_duration",
     "tree_rss_bytes",
+    "descendants",
     "write_json",
 ]
 
@@ -58,16 +59,17 @@ class PassStats:
     points_reached: int = 0
 
 
-def tree_rss_bytes(process: psutil.Process) -> int:
-    """Resident set size of a process plus all its descendants, in bytes.
-
-    Processes that exit while being measured are left out.
+def tree_rss_bytes(process: psutil.Process, children: list[psutil.Process] | None = None) -> int:
+    """Resident set size of a process plus its descendants, in bytes: ``children`` when
+    given (as :func:`descendants` found them a moment ago), else all of them, searched for
+    now. Processes that exit while being measured are left out.
     """
     import psutil
 
     try:
         total = process.memory_info().rss
-        children = process.children(recursive=True)
+        if children is None:
+            children = process.children(recursive=True)
     except psutil.Error:
         return 0
     for child in children:
@@ -76,6 +78,18 @@ def tree_rss_bytes(process: psutil.Process) -> int:
         except psutil.Error:
             pass
     return total
+
+
+def descendants(process: psutil.Process) -> list[psutil.Process]:
+    """The descendants of ``process`` (none when it has exited). The search reads every
+    process of the system (1-3 ms of CPU, against 0.02 ms for one RSS): a sampler does it
+    every ``CHILDREN_SEARCH_INTERVAL`` seconds, not at every sample."""
+    import psutil
+
+    try:
+        return process.children(recursive=True)
+    except psutil.Error:
+        return []
 
 
 def _maxrss_bytes(who: int) -> int:
@@ -127,10 +141,9 @@ def return_free_pages() -> None:
         libc.malloc_trim(0)
 
 
-#: seconds between two searches for the process's children while sampling: a search
-#: reads every process of the system (about 3 ms of CPU, against 0.02 ms for one RSS),
-#: which at every sample would cost a sixth of a core for the whole run; children that
-#: live less than this are still counted through ``RUSAGE_CHILDREN``
+#: seconds between two searches for the process's children while sampling (see
+#: :func:`descendants`): at every sample of 0.02 s they would cost a tenth of a core for the
+#: whole run; children that live less than this are still counted through ``RUSAGE_CHILDREN``
 CHILDREN_SEARCH_INTERVAL = 0.5
 
 
@@ -180,7 +193,6 @@ class PeakMemoryMonitor:
         self.samples = 0
         import psutil
 
-        self._psutil = psutil
         self._process = psutil.Process(os.getpid())
         self._children: list[psutil.Process] = []
         self._next_search = 0.0
@@ -204,22 +216,10 @@ class PeakMemoryMonitor:
         return self._sample(search_children=True)
 
     def _sample(self, search_children: bool) -> int:
-        psutil = self._psutil
         if search_children:
-            try:
-                self._children = self._process.children(recursive=True)
-            except psutil.Error:
-                self._children = []
+            self._children = descendants(self._process)
             self._next_search = time.monotonic() + CHILDREN_SEARCH_INTERVAL
-        try:
-            rss = self._process.memory_info().rss
-        except psutil.Error:
-            rss = 0
-        for child in self._children:
-            try:
-                rss += child.memory_info().rss
-            except psutil.Error:  # exited since the search
-                pass
+        rss = tree_rss_bytes(self._process, self._children)
         with self._lock:
             self.samples += 1
             if rss > self.sampled_peak_bytes:

@@ -10,7 +10,7 @@ import time
 import pytest
 
 import hybrid_mesher
-from hybrid_mesher.stats import PeakMemoryMonitor, RunStats, RunTimer, tree_rss_bytes
+from hybrid_mesher.stats import PeakMemoryMonitor, RunStats, RunTimer, descendants, tree_rss_bytes
 
 MB = 2**20
 
@@ -73,6 +73,27 @@ def test_tree_rss_of_gone_process_is_zero():
     proc = psutil.Process(child.pid)
     child.wait()
     assert tree_rss_bytes(proc) == 0
+
+
+def test_tree_rss_counts_the_children_found_before():
+    import psutil
+
+    # a child that holds 60 MB until its stdin closes
+    code = "import sys; b = bytearray(b'x') * (60 * 2**20); print('ready', flush=True); sys.stdin.read()"
+    child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        me = psutil.Process()
+        found = descendants(me)
+        assert child.pid in [p.pid for p in found]
+        own = tree_rss_bytes(me, [])
+        with_child = tree_rss_bytes(me, found)
+        assert with_child - own >= 50 * MB
+        assert abs(tree_rss_bytes(me) - with_child) < 20 * MB  # (searched for again: the same tree)
+    finally:
+        child.stdin.close()
+        child.wait()
+    assert child.pid not in [p.pid for p in descendants(me)]
 
 
 def test_monitor_rejects_bad_interval():
