@@ -11,9 +11,9 @@ through most of a random cloud.
 So the initial ball is measured rather than derived: around each sampled point, the
 circumradii of its Delaunay triangles are the distances from the point to the vertices of its
 Voronoi cell in the tangent plane (computed from its nearest neighbours), and the initial ball
-radius is their 90th percentile, at least the median spacing. For a lattice this is the median
-spacing (as a fixed multiple would give); for a random sample it is large enough to rest on
-nine triangles in ten, and the growing passes reach the rest.
+radius is their 97th percentile (``BALL_QUANTILE``), at least the median spacing. For a
+lattice this is the median spacing (as a fixed multiple would give); for a random sample it
+is large enough to rest on 97 triangles in 100, and the growing passes reach the rest.
 
 Both the in-core and the streamed path measure the same sampled points with the same
 neighbours, so they choose the same diameter.
