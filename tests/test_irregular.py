@@ -178,6 +178,31 @@ def test_inserting_into_the_mesh_near_the_points_matches_indexing_the_whole_mesh
     assert mesh_report(local.faces, len(points)).is_clean
 
 
+def test_the_indexed_part_is_every_face_at_a_vertex_in_the_cells_around_the_points():
+    """:func:`insertion._rows_around` against its definition, computed here without the
+    compiled filter of cell keys (whose slots many cells outside the part share: those
+    points are settled by the search behind it)."""
+    from hybrid_mesher import insertion
+
+    rng = np.random.default_rng(3)
+    points, faces = plane_grid_mesh(np.arange(300, dtype=np.float64))
+    points[:, 2] = rng.normal(0.0, 0.5, len(points))  # (cells in 3-D: the surface crosses layers)
+    targets = rng.choice(len(points), 100, replace=False)
+    rows, ring = insertion._rows_around(points, faces, targets)
+    # the definition: grid cells of INDEX_REACH_EDGES median edge lengths (of the sampled
+    # faces' first edges) from the points' lowest corner, the 27 around each target's
+    sample = faces[:: max(1, len(faces) // 4096)]
+    typical = float(np.median(np.linalg.norm(points[sample[:, 1]] - points[sample[:, 0]], axis=1)))
+    cells = np.floor((points - points.min(axis=0)) / (insertion.INDEX_REACH_EDGES * typical)).astype(np.int64)
+    around = {tuple(c + np.array(d) - 1) for c in cells[targets] for d in np.ndindex(3, 3, 3)}
+    inside = np.array([tuple(c) in around for c in cells.tolist()])
+    assert 0 < len(rows) < len(faces) // 4
+    np.testing.assert_array_equal(rows, np.flatnonzero(inside[faces].any(axis=1)))
+    at = np.zeros(len(points), bool)
+    at[faces[rows].ravel()] = True
+    np.testing.assert_array_equal(ring, np.flatnonzero(at[faces].any(axis=1)))
+
+
 def test_points_far_from_every_face_are_not_inserted():
     from hybrid_mesher import insertion
 
