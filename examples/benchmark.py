@@ -260,7 +260,7 @@ def run_measured(
     """
     import psutil
 
-    from hybrid_mesher.stats import CHILDREN_SEARCH_INTERVAL, descendants, tree_rss_bytes
+    from hybrid_mesher.stats import TreeRss
 
     # appended, not with_suffix: "bunny.hybrid" and "bunny.open3d" must not share "bunny.out"
     out_path, err_path = log_stem.parent / (log_stem.name + ".out"), log_stem.parent / (log_stem.name + ".err")
@@ -275,14 +275,11 @@ def run_measured(
         try:
             root = psutil.Process(proc.pid)
             peak, samples, timed_out = 0, 0, False
-            # the descendants are searched for now and then (a search reads every process of
-            # the system: at every sample it would take a tenth of a core from the run measured)
-            children, next_search = [], 0.0
+            # (its descendants searched for now and then: a search reads every process of the
+            # system, and at every sample would take a tenth of a core from the run measured)
+            tree_rss = TreeRss(root)
             while True:
-                now = time.perf_counter()
-                if now >= next_search:
-                    children, next_search = descendants(root), now + CHILDREN_SEARCH_INTERVAL
-                peak = max(peak, tree_rss_bytes(root, children))
+                peak = max(peak, tree_rss())
                 samples += 1
                 pid, wstatus, usage = os.wait4(proc.pid, os.WNOHANG)
                 if pid:

@@ -36,6 +36,7 @@ __all__ = [
     "format_duration",
     "tree_rss_bytes",
     "descendants",
+    "TreeRss",
     "write_json",
 ]
 
@@ -68,11 +69,9 @@ def tree_rss_bytes(process: psutil.Process, children: list[psutil.Process] | Non
 
     try:
         total = process.memory_info().rss
-        if children is None:
-            children = process.children(recursive=True)
     except psutil.Error:
         return 0
-    for child in children:
+    for child in descendants(process) if children is None else children:
         try:
             total += child.memory_info().rss
         except psutil.Error:
@@ -147,6 +146,25 @@ def return_free_pages() -> None:
 CHILDREN_SEARCH_INTERVAL = 0.5
 
 
+class TreeRss:
+    """The RSS of a process and its descendants, sampled as often as wanted: the
+    descendants are searched for again every ``CHILDREN_SEARCH_INTERVAL`` seconds (the first
+    call searches), or when a call asks."""
+
+    def __init__(self, process: psutil.Process) -> None:
+        self.process = process
+        self._children: list[psutil.Process] = []
+        self._next_search = 0.0
+
+    def __call__(self, search_children: bool | None = None) -> int:
+        """Tree RSS in bytes; ``search_children`` True or False overrides the schedule."""
+        now = time.monotonic()
+        if search_children or (search_children is None and now >= self._next_search):
+            self._children = descendants(self.process)
+            self._next_search = now + CHILDREN_SEARCH_INTERVAL
+        return tree_rss_bytes(self.process, self._children)
+
+
 class PeakMemoryMonitor:
     """Peak resident memory of this process and its children while the block runs.
 
@@ -194,8 +212,7 @@ class PeakMemoryMonitor:
         import psutil
 
         self._process = psutil.Process(os.getpid())
-        self._children: list[psutil.Process] = []
-        self._next_search = 0.0
+        self._tree = TreeRss(self._process)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -215,11 +232,8 @@ class PeakMemoryMonitor:
         RSS in bytes."""
         return self._sample(search_children=True)
 
-    def _sample(self, search_children: bool) -> int:
-        if search_children:
-            self._children = descendants(self._process)
-            self._next_search = time.monotonic() + CHILDREN_SEARCH_INTERVAL
-        rss = tree_rss_bytes(self._process, self._children)
+    def _sample(self, search_children: bool | None) -> int:
+        rss = self._tree(search_children)
         with self._lock:
             self.samples += 1
             if rss > self.sampled_peak_bytes:
@@ -228,15 +242,14 @@ class PeakMemoryMonitor:
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval):
-            self._sample(search_children=time.monotonic() >= self._next_search)
+            self._sample(search_children=None)  # (on the tree's schedule)
 
     def __enter__(self) -> PeakMemoryMonitor:
         if resource is not None:
             self._maxrss_at_start = (_maxrss_bytes(resource.RUSAGE_SELF), _maxrss_bytes(resource.RUSAGE_CHILDREN))
         # the children are searched for by the sampling thread, from its first sample on: a
         # search reads every process's status (milliseconds), and a short run has none
-        self._children = []
-        self._next_search = 0.0
+        self._tree = TreeRss(self._process)
         self._sample(search_children=False)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="PeakMemoryMonitor", daemon=True)

@@ -10,7 +10,7 @@ import time
 import pytest
 
 import hybrid_mesher
-from hybrid_mesher.stats import PeakMemoryMonitor, RunStats, RunTimer, descendants, tree_rss_bytes
+from hybrid_mesher.stats import PeakMemoryMonitor, RunStats, RunTimer, TreeRss, descendants, tree_rss_bytes
 
 MB = 2**20
 
@@ -94,6 +94,23 @@ def test_tree_rss_counts_the_children_found_before():
         child.stdin.close()
         child.wait()
     assert child.pid not in [p.pid for p in descendants(me)]
+
+
+def test_tree_rss_sampler_searches_for_children_on_its_first_call_then_on_schedule():
+    import psutil
+
+    code = "import sys; b = bytearray(b'x') * (60 * 2**20); print('ready', flush=True); sys.stdin.read()"
+    child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        me = psutil.Process()
+        alone = TreeRss(me)(search_children=False)  # (none searched for yet)
+        sampler = TreeRss(me)
+        assert sampler() - alone >= 50 * MB  # the first call searches
+        assert sampler() - alone >= 50 * MB  # later ones keep what it found
+    finally:
+        child.stdin.close()
+        child.wait()
 
 
 def test_monitor_rejects_bad_interval():
