@@ -20,7 +20,7 @@ from .config import Settings
 from .errors import ConfigError, InputError, ReconstructionError
 from .normals_policy import MESHING_NORMALS, NormalsPolicy, ResolvedNormals, meshing_normals, resolve_normals
 from .concurrency import beside
-from .spacing import MEASURED_BESIDE_POINTS, SpacingEstimate, estimate_spacing_profile
+from .spacing import MEASURED_BESIDE_POINTS, SpacingEstimate, estimate_spacing_profile, log_chosen_diameter
 from .stats import PassStats, ProgressCallback
 
 __all__ = [
@@ -457,8 +457,6 @@ def choose_diameters(points: np.ndarray, settings: Settings, measured: SpacingEs
     """
     if settings.diameter is not None:
         return settings.diameters(settings.diameter)
-    from .spacing import log_chosen_diameter
-
     if measured is None:
         measured = estimate_spacing_profile(points)
     settings.with_chosen_diameter(measured.diameter)  # (checks it against --max-diameter)
